@@ -1,0 +1,1 @@
+"""binpick cell application: config, device interfaces, backends, run loop, MCAP recorder."""

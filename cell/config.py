@@ -1,0 +1,262 @@
+"""The cell's validated configuration (TOML → pydantic).
+
+Every field has the paper's or the sim cell's default, so an empty file is a valid sim config. A bad value
+fails at start with :class:`cell.errors.ConfigError` naming the field and the fix.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from cell.errors import ConfigError
+from cell.types import BinGeometry
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class GripperConfig(_Section):
+    """Parallel two-finger gripper. Defaults: OnRobot RG2 (110 mm stroke), the paper's gripper family."""
+
+    model: Literal["sim", "onrobot_rg2", "onrobot_rg6", "robotiq_2f85", "robotiq_2f140", "digital_io"] = "sim"
+    max_width: float = Field(0.110, gt=0.02, le=0.20, description="maximum opening between the pads, m")
+    min_width: float = Field(0.0, ge=0.0, description="width when fully closed, m")
+    force: float = Field(20.0, gt=0.0, le=200.0, description="closing force, N")
+    finger_length: float = Field(0.075, gt=0.01, le=0.25, description="pad centre below the palm, m")
+    finger_width: float = Field(0.020, gt=0.002, le=0.06, description="pad size along the closing axis' normal, m")
+    finger_thickness: float = Field(0.012, gt=0.002, le=0.04, description="pad size along the closing axis, m")
+    palm_depth: float = Field(0.05, gt=0.0, le=0.2, description="gripper body height above the fingers, m")
+    object_detect_width: float = Field(0.004, ge=0.0, description="stalled wider than this = object held, m")
+
+    @property
+    def d(self) -> float:
+        """Distance from the finger baseline (pad centres) to the gripper base (flange), eq. (1)."""
+        return self.finger_length + self.palm_depth
+
+
+class BinConfig(_Section):
+    center: tuple[float, float, float] = (0.70, 0.0, 0.0)
+    size_x: float = Field(0.60, gt=0.05, le=2.0)
+    size_y: float = Field(0.40, gt=0.05, le=2.0)
+    wall_height: float = Field(0.15, gt=0.0, le=1.0)
+    wall_thickness: float = Field(0.01, gt=0.0, le=0.1)
+    x_limit: float | None = Field(None, description="approach-region half size on the top plane; default size_x/2")
+    y_limit: float | None = Field(None, description="approach-region half size on the top plane; default size_y/2")
+
+    def geometry(self) -> BinGeometry:
+        return BinGeometry(
+            center=tuple(float(v) for v in self.center),
+            size_x=self.size_x,
+            size_y=self.size_y,
+            wall_height=self.wall_height,
+            x_limit=self.x_limit if self.x_limit is not None else self.size_x / 2,
+            y_limit=self.y_limit if self.y_limit is not None else self.size_y / 2,
+        )
+
+
+class CameraConfig(_Section):
+    """Depth camera. Sim defaults model an L515 about 1 m above the bin (640x480; 1024x768 optional)."""
+
+    serial: str | None = None
+    recording: str | None = Field(None, description="play a .db3/.bag recording instead of a live camera")
+    preset: str = "short_range"
+    width: int = 640
+    height: int = 480
+    fx: float | None = Field(None, description="override; default: L515-like 70 deg horizontal field of view")
+    fy: float | None = None
+    height_above_bin: float = Field(1.0, gt=0.3, le=3.0, description="sim: camera above the bin floor, m")
+    depth_noise: bool = True
+    depth_noise_std: float = Field(0.001, ge=0.0, le=0.02, description="sim: depth noise at 1 m, m")
+    timeout_s: float = Field(2.0, gt=0.0)
+    T_base_camera: list[list[float]] | None = Field(None, description="real: from hand-eye calibration")
+
+    @field_validator("width")
+    @classmethod
+    def _w(cls, v: int) -> int:
+        if v not in (640, 1024, 1280, 320):
+            raise ValueError("camera width must be 320, 640, 1024 or 1280 (L515/D400 depth modes)")
+        return v
+
+    @model_validator(mode="after")
+    def _aspect(self) -> "CameraConfig":
+        if self.height <= 0 or self.height > self.width:
+            raise ValueError(f"camera height {self.height} must be in (0, width]")
+        if self.T_base_camera is not None:
+            T = np.asarray(self.T_base_camera, dtype=float)
+            if T.shape != (4, 4):
+                raise ValueError("camera.T_base_camera must be a 4x4 nested list")
+        return self
+
+
+class PerceptionConfig(_Section):
+    """Step 1 (PGA tiles) and step 2 (contacts) parameters. Defaults follow the paper."""
+
+    tiles_x: int = Field(10, ge=1, le=40, description="tiles along the bin's x axis (10 x 6 = the paper's 60)")
+    tiles_y: int = Field(6, ge=1, le=40)
+    tile_size: float = Field(0.14, gt=0.02, le=1.0, description="tile side on the bin floor, m (> max opening)")
+    tile_pixels: int = Field(32, ge=8, le=256, description="tile side after resizing, for the CNN")
+    top_k: int = Field(2, ge=1, le=60, description="PGAs passed to step 2 (paper: 2)")
+    min_couples: int = Field(5, ge=1, description="antipodal couples that make a tile a PGA (paper: 5)")
+    gradient_threshold: float = Field(0.25, gt=0.0, description="depth-gradient magnitude of a contour, m/m")
+    couple_angle_tol_deg: float = Field(20.0, gt=0.0, le=60.0)
+    finger_clearance: float = Field(0.015, gt=0.0, description="free depth beside a contour for a finger, m")
+    voxel_size: float = Field(0.003, gt=0.0, le=0.02, description="cloud downsampling, m")
+    normal_radius: float = Field(0.012, gt=0.0, le=0.1)
+    outlier_neighbors: int = Field(12, ge=2)
+    outlier_std_ratio: float = Field(2.0, gt=0.0)
+    friction: float = Field(0.5, gt=0.0, le=2.0, description="friction coefficient mu of the cone test")
+    baseline_angle_min_deg: float = Field(60.0, ge=0.0, le=90.0)
+    baseline_angle_max_deg: float = Field(120.0, ge=90.0, le=180.0)
+    free_radius: float = Field(0.03, gt=0.0, le=0.1, description="free sphere around contacts (labels), m")
+    score_threshold: float = Field(0.5, gt=0.0, lt=1.0, description="O-PointNet point score threshold")
+    max_candidates: int = Field(400, ge=1, description="contact candidates kept per tile (speed bound)")
+
+    @model_validator(mode="after")
+    def _angles(self) -> "PerceptionConfig":
+        if self.baseline_angle_min_deg >= self.baseline_angle_max_deg:
+            raise ValueError("perception.baseline_angle_min_deg must be below baseline_angle_max_deg")
+        return self
+
+
+class MotionConfig(_Section):
+    joint_speed: float = Field(1.5, gt=0.0, le=3.14, description="rad/s")
+    joint_accel: float = Field(3.0, gt=0.0, le=40.0, description="rad/s^2")
+    linear_speed: float = Field(0.4, gt=0.0, le=1.0, description="m/s")
+    linear_accel: float = Field(1.5, gt=0.0, le=10.0, description="m/s^2")
+    approach_speed: float = Field(0.2, gt=0.0, le=1.0, description="last straight segment to the grasp, m/s")
+    pregrasp_distance: float = Field(0.10, gt=0.0, le=0.5, description="back-off along -a before the grasp, m")
+    lift_height: float = Field(0.20, gt=0.0, le=0.8, description="lift above the bin's top plane, m")
+    home_joints: tuple[float, float, float, float, float, float] = (
+        0.0, -1.9, 1.9, -1.571, -1.571, 0.0)
+    place_joints: tuple[float, float, float, float, float, float] = (
+        1.571, -1.5, 1.5, -1.571, -1.571, 0.0)
+    joint_lower: tuple[float, float, float, float, float, float] = (
+        -6.2832, -6.2832, -3.1416, -6.2832, -6.2832, -6.2832)
+    joint_upper: tuple[float, float, float, float, float, float] = (
+        6.2832, 6.2832, 3.1416, 6.2832, 6.2832, 6.2832)
+
+    @model_validator(mode="after")
+    def _limits(self) -> "MotionConfig":
+        lo, hi = np.asarray(self.joint_lower), np.asarray(self.joint_upper)
+        if np.any(lo >= hi):
+            raise ValueError("motion.joint_lower must be below motion.joint_upper for every joint")
+        for name in ("home_joints", "place_joints"):
+            q = np.asarray(getattr(self, name))
+            if np.any(q < lo) or np.any(q > hi):
+                raise ValueError(f"motion.{name} is outside the joint limits")
+        return self
+
+
+class CycleConfig(_Section):
+    retries_per_capture: int = Field(2, ge=0, le=20, description="next candidates tried before re-capture")
+    max_consecutive_failures: int = Field(3, ge=1, le=100, description="failed cycles in a row that end the run")
+    max_cycles: int = Field(50, ge=1)
+
+
+class SimConfig(_Section):
+    objects: int = Field(10, ge=0, le=60)
+    seed: int = 0
+    object_scale: tuple[float, float] = (0.55, 0.70)
+    physics_hz: int = Field(240, ge=60, le=2000)
+    solver_iterations: int = Field(50, ge=1, le=500)
+    time_scale: float = Field(0.0, ge=0.0, le=10.0, description="0: as fast as possible; 1: real time")
+    poll_dt: float = Field(0.05, gt=0.0, le=1.0, description="sim seconds advanced per motion poll")
+    gui: bool = False
+    object_mass: float = Field(0.1, gt=0.0, le=5.0, description="kg")
+    object_friction: float = Field(1.0, gt=0.0, le=3.0)
+
+
+class RobotConfig(_Section):
+    host: str = "192.168.1.10"
+    frequency: float = Field(500.0, gt=0.0, le=500.0)
+    payload: float = Field(1.0, ge=0.0, le=12.0, description="kg, gripper included")
+
+
+class LoggingConfig(_Section):
+    directory: str = "logs"
+    level: Literal["debug", "info", "warning", "error"] = "info"
+    record_images: bool = True
+
+
+class CellConfig(_Section):
+    backend: Literal["sim", "real"] = "sim"
+    robot: RobotConfig = RobotConfig()
+    gripper: GripperConfig = GripperConfig()
+    camera: CameraConfig = CameraConfig()
+    bin: BinConfig = BinConfig()
+    place_bin: BinConfig = BinConfig(center=(0.0, 0.75, 0.0), size_x=0.40, size_y=0.40, wall_height=0.12)
+    perception: PerceptionConfig = PerceptionConfig()
+    motion: MotionConfig = MotionConfig()
+    cycle: CycleConfig = CycleConfig()
+    sim: SimConfig = SimConfig()
+    logging: LoggingConfig = LoggingConfig()
+
+    @model_validator(mode="after")
+    def _cross(self) -> "CellConfig":
+        if self.perception.tile_size <= self.gripper.max_width:
+            raise ValueError(
+                f"perception.tile_size ({self.perception.tile_size} m) must exceed gripper.max_width "
+                f"({self.gripper.max_width} m) so a tile shows the gripper's full opening")
+        return self
+
+    def with_overrides(self, **sections: dict) -> "CellConfig":
+        """A copy with some fields replaced, validated again: ``cfg.with_overrides(sim={"objects": 5})``."""
+        data = self.model_dump()
+        for sec, vals in sections.items():
+            data.setdefault(sec, {}).update(vals)
+        return parse_config(data)
+
+
+def _format_validation_error(err: ValidationError, source: str) -> str:
+    lines = [f"invalid configuration in {source}:"]
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        msg = e["msg"]
+        if e["type"] == "extra_forbidden":
+            msg = "unknown field (check the spelling; see README 'Configuration' for the fields)"
+        lines.append(f"  - {loc}: {msg} (got {e.get('input')!r})")
+    lines.append("fix the named fields, or delete them to use the defaults")
+    return "\n".join(lines)
+
+
+def parse_config(data: dict, source: str = "<dict>") -> CellConfig:
+    try:
+        return CellConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_validation_error(err, source)) from None
+
+
+def load_config(path: str | Path | None) -> CellConfig:
+    """Read and validate a TOML config; ``None`` gives the defaults."""
+    if path is None:
+        return CellConfig()
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config file {p} does not exist; pass --config with an existing TOML file "
+                          f"(see cell.example.toml)")
+    try:
+        data = tomllib.loads(p.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"config file {p} is not valid TOML: {err}; fix the syntax at that line") from None
+    return parse_config(data, str(p))
+
+
+def default_intrinsics(cam: CameraConfig):
+    """L515-like intrinsics for the sim camera: 70 deg horizontal field of view, principal point centred."""
+    from cell.types import CameraIntrinsics
+
+    fx = cam.fx if cam.fx is not None else (cam.width / 2) / math.tan(math.radians(35.0))
+    fy = cam.fy if cam.fy is not None else fx
+    return CameraIntrinsics(cam.width, cam.height, fx, fy, (cam.width - 1) / 2, (cam.height - 1) / 2)

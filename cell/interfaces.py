@@ -1,0 +1,148 @@
+"""Device interfaces shared by the sim and the real cell.
+
+Nothing above ``cell/`` knows which implementation it holds. Motions never block: ``move_*``, ``open`` and
+``close`` start an action and return at once; the caller polls ``poll()`` until it reports SUCCEEDED or FAILED,
+and may ``stop()`` it at any time (py_trees: start in ``initialise``, poll in ``update``, stop in
+``terminate``).
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+
+import numpy as np
+
+from cell.types import GripperState, MotionProgress, RGBDFrame, RobotState
+
+
+class Camera(abc.ABC):
+    """A calibrated RGB-D camera whose pose in the base frame is known (``T_base_camera`` of each frame)."""
+
+    name: str = "camera"
+
+    def connect(self) -> None:
+        """Open the device. Raises :class:`cell.errors.CameraError` naming the device and the fix."""
+
+    def disconnect(self) -> None:
+        """Release the device; safe to call twice."""
+
+    @abc.abstractmethod
+    def capture(self, timeout_s: float = 2.0) -> RGBDFrame:
+        """Return one aligned frame or raise :class:`cell.errors.CameraError` (timeout, no device)."""
+
+
+class Arm(abc.ABC):
+    """A 6-axis arm with its TCP at the gripper's fingertip centre."""
+
+    name: str = "arm"
+
+    def connect(self) -> None:
+        pass
+
+    def disconnect(self) -> None:
+        pass
+
+    @abc.abstractmethod
+    def move_joints(self, q: np.ndarray, speed: float, accel: float) -> None:
+        """Start a joint-space move to ``q`` (rad) at ``speed`` rad/s, ``accel`` rad/s^2."""
+
+    @abc.abstractmethod
+    def move_linear(self, T_base_tcp: np.ndarray, speed: float, accel: float) -> None:
+        """Start a straight-line TCP move to ``T_base_tcp`` at ``speed`` m/s, ``accel`` m/s^2."""
+
+    @abc.abstractmethod
+    def poll(self) -> MotionProgress:
+        """Advance/inspect the current motion. IDLE when none was started."""
+
+    @abc.abstractmethod
+    def stop(self) -> None:
+        """Stop any motion now (decelerate and hold)."""
+
+    @abc.abstractmethod
+    def state(self) -> RobotState:
+        """Joints, TCP pose, robot mode and safety status, read now."""
+
+
+class Gripper(abc.ABC):
+    """A parallel two-finger gripper."""
+
+    name: str = "gripper"
+    max_width: float = 0.085
+
+    def connect(self) -> None:
+        pass
+
+    def disconnect(self) -> None:
+        pass
+
+    @abc.abstractmethod
+    def open(self, width: float | None = None) -> None:
+        """Start opening to ``width`` m (default: fully)."""
+
+    @abc.abstractmethod
+    def close(self, force: float | None = None) -> None:
+        """Start closing with at most ``force`` N until the fingers stall or meet."""
+
+    @abc.abstractmethod
+    def poll(self) -> MotionProgress:
+        pass
+
+    @abc.abstractmethod
+    def state(self) -> GripperState:
+        pass
+
+
+@dataclass(frozen=True)
+class AttemptTruth:
+    """What only a simulator knows about one grasp attempt, used to score outcomes honestly."""
+
+    held_object: int | None
+    collision: bool
+    collision_with: tuple[str, ...] = ()
+
+
+class SimOracle(abc.ABC):
+    """Ground truth a sim backend exposes for scoring. The tree never uses it to decide what to do."""
+
+    @abc.abstractmethod
+    def objects_in_bin(self) -> int: ...
+
+    @abc.abstractmethod
+    def objects_placed(self) -> int: ...
+
+    @abc.abstractmethod
+    def begin_attempt(self) -> None:
+        """Start recording contacts of the gripper and arm (before closing)."""
+
+    @abc.abstractmethod
+    def mark_closing(self) -> None:
+        """The gripper starts closing: contacts from now on are part of the grasp, not collisions."""
+
+    @abc.abstractmethod
+    def attempt_truth(self) -> AttemptTruth: ...
+
+    @abc.abstractmethod
+    def sim_time_s(self) -> float: ...
+
+
+@dataclass
+class Backend:
+    """The devices of one cell, built by :func:`cell.factory.make_backend`. ``oracle`` is None on a real cell."""
+
+    camera: Camera
+    arm: Arm
+    gripper: Gripper
+    oracle: SimOracle | None = None
+    kind: str = "sim"
+
+    def connect(self) -> None:
+        for dev in (self.camera, self.arm, self.gripper):
+            dev.connect()
+
+    def disconnect(self) -> None:
+        for dev in (self.gripper, self.arm, self.camera):
+            try:
+                dev.disconnect()
+            except Exception:  # noqa: BLE001 - best effort on shutdown, the cause is logged by the caller
+                pass

@@ -138,8 +138,9 @@ class MotionConfig(_Section):
     approach_speed: float = Field(0.2, gt=0.0, le=1.0, description="last straight segment to the grasp, m/s")
     pregrasp_distance: float = Field(0.10, gt=0.0, le=0.5, description="back-off along -a before the grasp, m")
     lift_height: float = Field(0.20, gt=0.0, le=0.8, description="lift above the bin's top plane, m")
+    # Home is where the camera captures from: out of its view, above the place bin (so placing ends at home).
     home_joints: tuple[float, float, float, float, float, float] = (
-        0.0, -1.9, 1.9, -1.571, -1.571, 0.0)
+        1.571, -1.5, 1.5, -1.571, -1.571, 0.0)
     place_joints: tuple[float, float, float, float, float, float] = (
         1.571, -1.5, 1.5, -1.571, -1.571, 0.0)
     joint_lower: tuple[float, float, float, float, float, float] = (
@@ -162,6 +163,7 @@ class MotionConfig(_Section):
 class CycleConfig(_Section):
     retries_per_capture: int = Field(2, ge=0, le=20, description="next candidates tried before re-capture")
     max_consecutive_failures: int = Field(3, ge=1, le=100, description="failed cycles in a row that end the run")
+    no_grasp_limit: int = Field(2, ge=1, le=100, description="captures in a row with no grasp that end the run")
     max_cycles: int = Field(50, ge=1)
 
 
@@ -196,7 +198,7 @@ class CellConfig(_Section):
     gripper: GripperConfig = GripperConfig()
     camera: CameraConfig = CameraConfig()
     bin: BinConfig = BinConfig()
-    place_bin: BinConfig = BinConfig(center=(0.0, 0.75, 0.0), size_x=0.40, size_y=0.40, wall_height=0.12)
+    place_bin: BinConfig = BinConfig(center=(0.16, -0.73, 0.0), size_x=0.40, size_y=0.40, wall_height=0.12)
     perception: PerceptionConfig = PerceptionConfig()
     motion: MotionConfig = MotionConfig()
     cycle: CycleConfig = CycleConfig()

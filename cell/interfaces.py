@@ -109,11 +109,13 @@ class SimOracle(abc.ABC):
     def objects_in_bin(self) -> int: ...
 
     @abc.abstractmethod
-    def objects_placed(self) -> int: ...
+    def objects_placed(self) -> int:
+        """Objects delivered to the place bin since the run started."""
 
     @abc.abstractmethod
-    def begin_attempt(self) -> None:
-        """Start recording contacts of the gripper and arm (before closing)."""
+    def begin_attempt(self, target_point: np.ndarray | None = None) -> None:
+        """Start recording contacts of the gripper and arm with anything but the target: the object seen
+        at ``target_point`` (the grasp's contact point)."""
 
     @abc.abstractmethod
     def mark_closing(self) -> None:

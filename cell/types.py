@@ -322,3 +322,27 @@ class PickOutcome:
     grasp: Grasp | None = None
     collision: bool | None = None
     timings: CycleTimings = field(default_factory=CycleTimings)
+
+
+@dataclass(frozen=True, eq=False)
+class PGAStage:
+    """Result of step 1: every tile with its score, the top-k kept for step 2, and the bin's cloud (base frame,
+    cropped to the bin) that step 2 uses for free-space checks. ``bin_empty`` when nothing stands above the
+    floor; ``reason`` says why ``selected`` is empty when it is."""
+
+    tiles: tuple[PGATile, ...]
+    selected: tuple[PGATile, ...]
+    bin_points: np.ndarray
+    cloud_s: float = 0.0
+    pga_s: float = 0.0
+    bin_empty: bool = False
+    reason: str = ""
+
+
+@dataclass(frozen=True, eq=False)
+class ContactStage:
+    """Result of step 2: grasp candidates reconstructed from the contacts found in the selected tiles."""
+
+    candidates: tuple[Grasp, ...]
+    contacts_s: float = 0.0
+    reason: str = ""

@@ -1,0 +1,212 @@
+"""Motion, gripper and verification steps. Every motion starts in ``initialise``, is polled in ``update`` (never
+blocking a tick) and is stopped in ``terminate`` when the behaviour is interrupted."""
+
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import numpy as np
+import py_trees
+from py_trees.common import Status
+
+from behaviours.common import AttemptRecord, client, fail, update_last_attempt
+from cell.config import CellConfig
+from cell.errors import CellError
+from cell.interfaces import Arm, Gripper, SimOracle
+from cell.types import BinGeometry, MotionStatus, OutcomeKind
+from planning.motion import plan_pick
+
+
+class RobotHealthy(py_trees.behaviour.Behaviour):
+    """Guard ticked before every step: FAILURE (which stops any running motion) as soon as the robot reports
+    a protective stop, an emergency stop, a fault or a lost connection."""
+
+    def __init__(self, arm: Arm, name: str = "Robot healthy"):
+        super().__init__(name)
+        self.arm = arm
+        self.bb = client(self, reads=("failure",), writes=("failure",))
+
+    def update(self) -> Status:
+        try:
+            st = self.arm.state()
+        except CellError as err:
+            return fail(self, self.bb, OutcomeKind.FAULT, f"arm state unreadable: {err}")
+        if st.faulted:
+            reason = f"robot {st.mode.value}/{st.safety.value}: {st.message or 'stopped'}"
+            self.bb.failure = None  # a fault outranks whatever the cycle was doing
+            return fail(self, self.bb, OutcomeKind.FAULT, reason)
+        self.feedback_message = ""
+        return Status.SUCCESS
+
+
+class _Motion(py_trees.behaviour.Behaviour):
+    """Base of arm motions: subclasses start the move in ``_start``."""
+
+    failure_kind = OutcomeKind.FAULT
+
+    def __init__(self, name: str, arm: Arm, reads: tuple[str, ...] = ()):
+        super().__init__(name)
+        self.arm = arm
+        self.bb = client(self, reads=("failure", "timing", *reads), writes=("failure",))
+        self._t0 = 0.0
+
+    def _start(self) -> None:
+        raise NotImplementedError
+
+    def initialise(self) -> None:
+        self._t0 = time.perf_counter()
+        self._start()
+
+    def update(self) -> Status:
+        p = self.arm.poll()
+        if p.status is MotionStatus.RUNNING:
+            return Status.RUNNING
+        self.bb.timing.motion_s += time.perf_counter() - self._t0
+        self._t0 = time.perf_counter()
+        if p.status is MotionStatus.SUCCEEDED:
+            return Status.SUCCESS
+        return fail(self, self.bb, self.failure_kind, f"{self.name}: {p.message or 'motion failed'}")
+
+    def terminate(self, new_status: Status) -> None:
+        if new_status == Status.INVALID:
+            self.arm.stop()
+
+
+class MoveJoints(_Motion):
+    def __init__(self, name: str, arm: Arm, target: Callable[[object], np.ndarray], speed: float, accel: float,
+                 reads: tuple[str, ...] = ()):
+        super().__init__(name, arm, reads)
+        self.target, self.speed, self.accel = target, speed, accel
+
+    def _start(self) -> None:
+        self.arm.move_joints(self.target(self.bb), self.speed, self.accel)
+
+
+class MoveLinear(_Motion):
+    def __init__(self, name: str, arm: Arm, target: Callable[[object], np.ndarray], speed: float, accel: float,
+                 reads: tuple[str, ...] = ()):
+        super().__init__(name, arm, reads)
+        self.target, self.speed, self.accel = target, speed, accel
+
+    def _start(self) -> None:
+        self.arm.move_linear(self.target(self.bb), self.speed, self.accel)
+
+
+class GripperAction(py_trees.behaviour.Behaviour):
+    """Open or close the gripper; closing tells the sim oracle that contacts from now on are the grasp."""
+
+    def __init__(self, name: str, gripper: Gripper, close: bool, oracle: SimOracle | None = None):
+        super().__init__(name)
+        self.gripper, self.closing, self.oracle = gripper, close, oracle
+        self.bb = client(self, reads=("failure",), writes=("failure",))
+
+    def initialise(self) -> None:
+        if self.closing:
+            if self.oracle is not None:
+                self.oracle.mark_closing()
+            self.gripper.close()
+        else:
+            self.gripper.open()
+
+    def update(self) -> Status:
+        p = self.gripper.poll()
+        if p.status is MotionStatus.RUNNING:
+            return Status.RUNNING
+        if p.status is MotionStatus.FAILED:
+            return fail(self, self.bb, OutcomeKind.FAULT, f"gripper: {p.message}")
+        return Status.SUCCESS
+
+
+class NextCandidate(py_trees.behaviour.Behaviour):
+    """Take the next ranked grasp that the arm can reach (IK of pre-grasp, grasp, lift and the straight
+    segments between them); unreachable ones are skipped."""
+
+    def __init__(self, arm: Arm, cfg: CellConfig, bin: BinGeometry, oracle: SimOracle | None = None,
+                 name: str = "Next candidate"):
+        super().__init__(name)
+        self.arm, self.cfg, self.bin, self.oracle = arm, cfg, bin, oracle
+        self.bb = client(self, reads=("ranked", "candidate_index", "attempts", "failure"),
+                         writes=("candidate_index", "pick_plan", "attempts", "failure"))
+
+    def update(self) -> Status:
+        ranked, i = self.bb.ranked, self.bb.candidate_index
+        q_seed = np.asarray(self.cfg.motion.home_joints)
+        skipped = 0
+        last_err = ""
+        while i < len(ranked):
+            g = ranked[i]
+            i += 1
+            try:
+                plan = plan_pick(g, q_seed, self.cfg.motion, self.cfg.gripper, self.bin)
+            except CellError as err:
+                skipped += 1
+                last_err = str(err)
+                continue
+            self.bb.candidate_index = i
+            self.bb.pick_plan = plan
+            self.bb.attempts = self.bb.attempts + (AttemptRecord(grasp=g),)
+            if self.oracle is not None:
+                self.oracle.begin_attempt(g.contact)
+            self.feedback_message = f"candidate {i}/{len(ranked)} ({skipped} unreachable skipped)"
+            return Status.SUCCESS
+        self.bb.candidate_index = i
+        if self.bb.attempts:
+            return fail(self, self.bb, OutcomeKind.MISSED, "no further candidate to try")
+        return fail(self, self.bb, OutcomeKind.UNREACHABLE,
+                    f"none of {len(ranked)} candidates is reachable ({last_err})")
+
+
+class AttemptStarted(py_trees.behaviour.Behaviour):
+    """Condition: the current cycle has executed at least one grasp (so there is something to back off from)."""
+
+    def __init__(self, name: str = "Attempt started?"):
+        super().__init__(name)
+        self.bb = client(self, reads=("attempts", "candidate_index", "ranked"))
+
+    def update(self) -> Status:
+        return Status.SUCCESS if self.bb.attempts else Status.FAILURE
+
+
+class VerifyHeld(py_trees.behaviour.Behaviour):
+    """Is an object between the fingers? Reads the gripper (as on a real cell); the sim oracle only adds what
+    it knows (collisions before closing) to the attempt record for scoring."""
+
+    def __init__(self, gripper: Gripper, oracle: SimOracle | None, when: str, failure_kind: OutcomeKind,
+                 name: str | None = None):
+        super().__init__(name or f"Verify held ({when})")
+        self.gripper, self.oracle, self.when, self.kind = gripper, oracle, when, failure_kind
+        self.bb = client(self, reads=("attempts", "failure"), writes=("attempts", "failure"))
+
+    def update(self) -> Status:
+        st = self.gripper.state()
+        changes = {"held": bool(st.object_detected)}
+        collided = False
+        if self.oracle is not None and self.when == "after lift":
+            truth = self.oracle.attempt_truth()
+            changes.update(collision=truth.collision, collision_with=truth.collision_with)
+            collided = truth.collision
+        if st.object_detected:
+            update_last_attempt(self.bb, **changes)
+            self.feedback_message = f"held, width {st.width * 1000:.0f} mm"
+            return Status.SUCCESS
+        reason = f"nothing held {self.when} (fingers at {st.width * 1000:.0f} mm)"
+        update_last_attempt(self.bb, reason=reason, **changes)
+        kind = OutcomeKind.COLLISION if collided else self.kind
+        if collided:
+            reason += f"; touched {', '.join(changes['collision_with'])} before closing"
+        # The retry loop decides what comes next; the cycle's failure is the last attempt's.
+        self.bb.failure = None
+        return fail(self, self.bb, kind, reason)
+
+
+class Delivered(py_trees.behaviour.Behaviour):
+    """After release: the cycle picked its object."""
+
+    def __init__(self, name: str = "Delivered"):
+        super().__init__(name)
+        self.bb = client(self, writes=("delivered",))
+
+    def update(self) -> Status:
+        self.bb.delivered = True
+        return Status.SUCCESS

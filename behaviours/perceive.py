@@ -1,0 +1,110 @@
+"""Perception and planning steps of the cycle: Capture → Find PGAs → Detect contacts → Filter → Select."""
+
+from __future__ import annotations
+
+import time
+
+import py_trees
+from py_trees.common import Status
+
+from behaviours.common import client, fail
+from cell.errors import CellError
+from cell.interfaces import Camera
+from cell.types import BinGeometry, OutcomeKind
+from planning import selection
+from planning.planner import StagedPlanner
+
+
+class Capture(py_trees.behaviour.Behaviour):
+    """Grab one RGB-D frame. Camera errors and unusable frames end the cycle as a fault, never a crash."""
+
+    def __init__(self, camera: Camera, timeout_s: float, name: str = "Capture"):
+        super().__init__(name)
+        self.camera, self.timeout_s = camera, timeout_s
+        self.bb = client(self, reads=("timing", "failure"), writes=("frame", "failure"))
+
+    def update(self) -> Status:
+        t0 = time.perf_counter()
+        try:
+            frame = self.camera.capture(self.timeout_s)
+        except CellError as err:
+            return fail(self, self.bb, OutcomeKind.FAULT, f"camera: {err}")
+        self.bb.timing.capture_s = time.perf_counter() - t0
+        self.bb.frame = frame
+        self.feedback_message = f"frame {frame.frame_id}, {frame.valid_fraction:.0%} valid depth"
+        return Status.SUCCESS
+
+
+class FindPGAs(py_trees.behaviour.Behaviour):
+    """Step 1: score the bin's tiles as Potential Grasp Areas and keep the top-k."""
+
+    def __init__(self, planner: StagedPlanner, bin: BinGeometry, name: str = "Find PGAs"):
+        super().__init__(name)
+        self.planner, self.bin = planner, bin
+        self.bb = client(self, reads=("frame", "failure"), writes=("pgas", "failure"))
+
+    def update(self) -> Status:
+        try:
+            stage = self.planner.find_pgas(self.bb.frame, self.bin)
+        except CellError as err:
+            return fail(self, self.bb, OutcomeKind.NO_GRASP, f"step 1 failed: {err}")
+        self.bb.pgas = stage
+        if stage.bin_empty:
+            return fail(self, self.bb, OutcomeKind.BIN_EMPTY, stage.reason or "bin is empty")
+        if not stage.selected:
+            return fail(self, self.bb, OutcomeKind.NO_GRASP, stage.reason or "no potential grasp area")
+        self.feedback_message = ", ".join(f"tile {t.index}: {t.score:.2f}" for t in stage.selected)
+        return Status.SUCCESS
+
+
+class DetectContacts(py_trees.behaviour.Behaviour):
+    """Step 2: contact points and widths in the selected tiles, reconstructed into grasp candidates."""
+
+    def __init__(self, planner: StagedPlanner, bin: BinGeometry, name: str = "Detect contacts"):
+        super().__init__(name)
+        self.planner, self.bin = planner, bin
+        self.bb = client(self, reads=("frame", "pgas", "failure"), writes=("contacts", "failure"))
+
+    def update(self) -> Status:
+        try:
+            stage = self.planner.detect_contacts(self.bb.frame, self.bin, self.bb.pgas)
+        except CellError as err:
+            return fail(self, self.bb, OutcomeKind.NO_GRASP, f"step 2 failed: {err}")
+        self.bb.contacts = stage
+        if not stage.candidates:
+            return fail(self, self.bb, OutcomeKind.NO_GRASP, stage.reason or "no valid contact in the PGAs")
+        self.feedback_message = f"{len(stage.candidates)} candidates"
+        return Status.SUCCESS
+
+
+class FilterApproachRegion(py_trees.behaviour.Behaviour):
+    """Eqs. (6)-(8): keep grasps whose approach line crosses the bin's top plane inside the safe rectangle."""
+
+    def __init__(self, bin: BinGeometry, name: str = "Filter approach region"):
+        super().__init__(name)
+        self.bin = bin
+        self.bb = client(self, reads=("contacts", "failure"), writes=("filtered", "failure"))
+
+    def update(self) -> Status:
+        kept = selection.filter_approach_region(self.bb.contacts.candidates, self.bin)
+        self.bb.filtered = kept
+        if not kept:
+            return fail(self, self.bb, OutcomeKind.NO_GRASP,
+                        f"all {len(self.bb.contacts.candidates)} candidates approach from outside the safe region")
+        self.feedback_message = f"{len(kept)} of {len(self.bb.contacts.candidates)} kept"
+        return Status.SUCCESS
+
+
+class SelectHighest(py_trees.behaviour.Behaviour):
+    """Rank the remaining grasps highest first (the paper's selection rule)."""
+
+    def __init__(self, name: str = "Select highest"):
+        super().__init__(name)
+        self.bb = client(self, reads=("filtered",), writes=("ranked", "candidate_index"))
+
+    def update(self) -> Status:
+        self.bb.ranked = selection.rank_by_height(self.bb.filtered)
+        self.bb.candidate_index = 0
+        best = self.bb.ranked[0]
+        self.feedback_message = f"best at z={best.center[2]:.3f} m, width {best.width * 1000:.0f} mm"
+        return Status.SUCCESS

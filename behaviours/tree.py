@@ -1,0 +1,134 @@
+"""The behaviour tree of one pick cycle.
+
+```
+Cell (sequence, no memory: the guard is ticked every tick)
+├── Robot healthy                      guard: a robot fault fails the cycle and stops the running motion
+└── Pick cycle (sequence, memory)
+    ├── Reset cycle
+    ├── Go home                        out of the camera's view
+    ├── Capture
+    ├── Find PGAs                      step 1, top-k tiles
+    ├── Detect contacts                step 2, grasp candidates
+    ├── Filter approach region         eqs. (6)-(8)
+    ├── Select highest
+    ├── Try candidates (retry: 1 + cycle.retries_per_capture)
+    │   └── Attempt or back off (selector, memory)
+    │       ├── Attempt (sequence, memory)
+    │       │   ├── Next candidate     IK-reachable pre-grasp, grasp, lift
+    │       │   ├── Open gripper
+    │       │   ├── Pre-grasp          joint move
+    │       │   ├── Approach           straight line along a
+    │       │   ├── Close gripper
+    │       │   ├── Lift               straight up above the bin
+    │       │   └── Verify held (after lift)
+    │       └── Back off (sequence, memory)
+    │           ├── Attempt started?
+    │           ├── Open gripper, Retreat up
+    │           └── Attempt failed
+    ├── To place bin                   joint move
+    ├── Verify held (before release)   dropped during transport?
+    ├── Release
+    └── Delivered
+```
+The run loop ticks it until the root leaves RUNNING (one cycle), turns the blackboard into a typed
+:class:`cell.types.PickOutcome`, and ticks it again for the next cycle.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import py_trees
+from py_trees.common import Status
+
+from behaviours.act import (AttemptStarted, Delivered, GripperAction, MoveJoints, MoveLinear, NextCandidate,
+                            RobotHealthy, VerifyHeld)
+from behaviours.common import StageClock, client
+from behaviours.perceive import Capture, DetectContacts, FilterApproachRegion, FindPGAs, SelectHighest
+from cell.config import CellConfig
+from cell.interfaces import Backend
+from cell.types import OutcomeKind
+from planning.planner import StagedPlanner
+
+CYCLE_KEYS = ("frame", "pgas", "contacts", "filtered", "ranked", "candidate_index", "pick_plan", "attempts",
+              "failure", "delivered", "timing")
+
+
+class ResetCycle(py_trees.behaviour.Behaviour):
+    """Clear the previous cycle's blackboard entries and start its clocks."""
+
+    def __init__(self, backend: Backend, name: str = "Reset cycle"):
+        super().__init__(name)
+        self.backend = backend
+        self.bb = client(self, writes=CYCLE_KEYS)
+
+    def update(self) -> Status:
+        for k in CYCLE_KEYS:
+            setattr(self.bb, k, None)
+        self.bb.attempts = ()
+        self.bb.candidate_index = 0
+        self.bb.delivered = False
+        sim0 = self.backend.oracle.sim_time_s() if self.backend.oracle is not None else 0.0
+        self.bb.timing = StageClock(start=time.perf_counter(), sim_start=sim0)
+        return Status.SUCCESS
+
+
+def init_blackboard() -> None:
+    """Create the cycle's keys before the first tick (a guard failing on tick 1 still finds them)."""
+    bb = py_trees.blackboard.Client(name="init", namespace="/cell")
+    for k in CYCLE_KEYS:
+        bb.register_key(k, access=py_trees.common.Access.WRITE)
+        setattr(bb, k, None)
+    bb.attempts = ()
+    bb.candidate_index = 0
+    bb.delivered = False
+    bb.timing = StageClock()
+
+
+def build_tree(backend: Backend, planner: StagedPlanner, cfg: CellConfig) -> py_trees.behaviour.Behaviour:
+    arm, gripper, oracle = backend.arm, backend.gripper, backend.oracle
+    bin_geom = cfg.bin.geometry()
+    m = cfg.motion
+    home = np.asarray(m.home_joints)
+    place = np.asarray(m.place_joints)
+
+    attempt = py_trees.composites.Sequence("Attempt", memory=True, children=[
+        NextCandidate(arm, cfg, bin_geom, oracle),
+        GripperAction("Open gripper", gripper, close=False),
+        MoveJoints("Pre-grasp", arm, lambda bb: bb.pick_plan.q_pregrasp, m.joint_speed, m.joint_accel,
+                   reads=("pick_plan",)),
+        MoveLinear("Approach", arm, lambda bb: bb.pick_plan.T_base_grasp, m.approach_speed, m.linear_accel,
+                   reads=("pick_plan",)),
+        GripperAction("Close gripper", gripper, close=True, oracle=oracle),
+        MoveLinear("Lift", arm, lambda bb: bb.pick_plan.T_base_lift, m.linear_speed, m.linear_accel,
+                   reads=("pick_plan",)),
+        VerifyHeld(gripper, oracle, "after lift", OutcomeKind.MISSED),
+    ])
+    back_off = py_trees.composites.Sequence("Back off", memory=True, children=[
+        AttemptStarted(),
+        GripperAction("Open to back off", gripper, close=False),
+        MoveLinear("Retreat", arm, lambda bb: bb.pick_plan.T_base_lift, m.linear_speed, m.linear_accel,
+                   reads=("pick_plan",)),
+        py_trees.behaviours.Failure("Attempt failed"),
+    ])
+    tries = py_trees.decorators.Retry(
+        "Try candidates",
+        py_trees.composites.Selector("Attempt or back off", memory=True, children=[attempt, back_off]),
+        num_failures=1 + cfg.cycle.retries_per_capture)
+
+    cycle = py_trees.composites.Sequence("Pick cycle", memory=True, children=[
+        ResetCycle(backend),
+        MoveJoints("Go home", arm, lambda bb: home, m.joint_speed, m.joint_accel),
+        Capture(backend.camera, cfg.camera.timeout_s),
+        FindPGAs(planner, bin_geom),
+        DetectContacts(planner, bin_geom),
+        FilterApproachRegion(bin_geom),
+        SelectHighest(),
+        tries,
+        MoveJoints("To place bin", arm, lambda bb: place, m.joint_speed, m.joint_accel),
+        VerifyHeld(gripper, None, "before release", OutcomeKind.DROPPED),
+        GripperAction("Release", gripper, close=False),
+        Delivered(),
+    ])
+    return py_trees.composites.Sequence("Cell", memory=False, children=[RobotHealthy(arm), cycle])

@@ -1,0 +1,28 @@
+"""Build a backend from the config's ``backend`` type. SDKs are imported lazily inside their backends, so the
+sim runs without hardware SDKs and the real backend never imports pybullet."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cell.config import CellConfig
+from cell.errors import ConfigError
+from cell.interfaces import Backend
+
+BACKENDS = ("sim", "real")
+
+
+def make_backend(cfg: CellConfig, rng: np.random.Generator | None = None) -> Backend:
+    kind = cfg.backend
+    if kind == "sim":
+        from sim_backend.backend import make_sim_backend
+
+        return make_sim_backend(cfg, rng)
+    if kind == "real":
+        try:
+            from cell.real import make_real_backend  # noqa: F401  (arrives with the real-cell issue)
+        except ImportError:
+            raise ConfigError("backend 'real' (UR10 via ur-rtde, RealSense, gripper drivers) is not part of this "
+                              "release yet; use --backend sim") from None
+        return make_real_backend(cfg)
+    raise ConfigError(f"unknown backend {kind!r}; choose one of {', '.join(BACKENDS)}")

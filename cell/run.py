@@ -1,0 +1,351 @@
+"""``python -m cell.run``: run the pick cell (sim by default) until the bin is empty or nothing is graspable.
+
+Prints one line per cycle and a final summary; every cycle is recorded to an MCAP file under ``logs/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cell.config import CellConfig, load_config
+from cell.errors import CellError, ConfigError
+from cell.types import CycleTimings, OutcomeKind, PickOutcome, PlanTimings
+
+#: A cycle that has not finished after this many ticks is stopped as a hung tree.
+MAX_TICKS_PER_CYCLE = 20000
+SUMMARY_KEYS = ("objects", "picked", "attempts", "cycles", "success_rate", "collision_free_rate", "completion",
+                "cycle_time_mean_s", "plan_time_p50_s", "mcap")
+
+
+@dataclass
+class RunStats:
+    objects: int | None
+    outcomes: list[PickOutcome] = field(default_factory=list)
+    collisions: list[bool] = field(default_factory=list)
+
+    def add(self, o: PickOutcome, attempt_collisions: list[bool | None]) -> None:
+        self.outcomes.append(o)
+        self.collisions.extend(c for c in attempt_collisions if c is not None)
+
+    def summary(self, mcap: str, stop_reason: str) -> dict:
+        picked = sum(o.kind is OutcomeKind.PICKED for o in self.outcomes)
+        attempts = sum(o.attempts for o in self.outcomes)
+        worked = [o for o in self.outcomes if o.kind is not OutcomeKind.BIN_EMPTY]
+        cyc = [o.timings.cycle_s for o in worked]
+        sim = [o.timings.sim_s for o in worked]
+        plans = [o.timings.plan for o in worked if o.timings.plan.total_s > 0]
+
+        def pct(vals, q):
+            return float(np.percentile(vals, q)) if vals else None
+
+        stages = {}
+        for st in ("cloud_s", "pga_s", "contacts_s", "grasps_s", "total_s"):
+            vals = [getattr(p, st) for p in plans]
+            stages[st] = {"p50": pct(vals, 50), "p95": pct(vals, 95)}
+        kinds: dict[str, int] = {}
+        for o in self.outcomes:
+            kinds[o.kind.value] = kinds.get(o.kind.value, 0) + 1
+        return {
+            "objects": self.objects,
+            "picked": picked,
+            "attempts": attempts,
+            "cycles": len(self.outcomes),
+            "success_rate": picked / attempts if attempts else None,
+            "collision_free_rate": (1 - sum(self.collisions) / len(self.collisions)) if self.collisions else None,
+            "completion": picked / self.objects if self.objects else None,
+            "cycle_time_mean_s": float(np.mean(cyc)) if cyc else None,
+            "plan_time_p50_s": stages["total_s"]["p50"],
+            "mcap": mcap,
+            "sim_cycle_time_mean_s": float(np.mean(sim)) if sim else None,
+            "capture_time_mean_s": float(np.mean([o.timings.capture_s for o in worked])) if worked else None,
+            "plan_stages_s": stages,
+            "outcomes": kinds,
+            "stop_reason": stop_reason,
+        }
+
+
+def build_config(args: argparse.Namespace) -> CellConfig:
+    cfg = load_config(args.config)
+    overrides: dict[str, dict] = {}
+    if args.backend is not None:
+        overrides.setdefault("top", {})["backend"] = args.backend
+    if args.objects is not None:
+        overrides.setdefault("sim", {})["objects"] = args.objects
+    if args.seed is not None:
+        overrides.setdefault("sim", {})["seed"] = args.seed
+    if args.gui:
+        overrides.setdefault("sim", {})["gui"] = True
+    if args.max_cycles is not None:
+        overrides.setdefault("cycle", {})["max_cycles"] = args.max_cycles
+    if args.log_dir is not None:
+        overrides.setdefault("logging", {})["directory"] = args.log_dir
+    if args.no_depth_noise:
+        overrides.setdefault("camera", {})["depth_noise"] = False
+    top = overrides.pop("top", {})
+    data = cfg.model_dump()
+    data.update(top)
+    for sec, vals in overrides.items():
+        data[sec].update(vals)
+    from cell.config import parse_config
+
+    return parse_config(data, "command line")
+
+
+class CellRunner:
+    """Owns the backend, planner, tree and recorder of one run; ticks the tree cycle by cycle."""
+
+    def __init__(self, cfg: CellConfig, planner_name: str = "geometric", echo=print, recorder=None):
+        import py_trees
+
+        from behaviours.tree import build_tree, init_blackboard
+        from cell.factory import make_backend
+        from planning.planner import as_staged, make_planner
+
+        self.cfg, self.echo = cfg, echo
+        self.backend = make_backend(cfg, np.random.default_rng(cfg.sim.seed))
+        self.planner = as_staged(make_planner(planner_name, cfg))
+        py_trees.blackboard.Blackboard.clear()
+        init_blackboard()
+        self.root = build_tree(self.backend, self.planner, cfg)
+        self.tree = py_trees.trees.BehaviourTree(self.root)
+        self.bb = py_trees.blackboard.Client(name="runner", namespace="/cell")
+        from behaviours.tree import CYCLE_KEYS
+
+        for k in CYCLE_KEYS:
+            self.bb.register_key(k, access=py_trees.common.Access.READ)
+        self.recorder = recorder
+        self._last_tree: tuple | None = None
+        self._logged_frame = None
+        self._logged_plan = None
+        self.backend.connect()
+        oracle = self.backend.oracle
+        self.stats = RunStats(objects=oracle.objects_in_bin() if oracle is not None else None)
+        self.tick_count = 0
+
+    # -- logging helpers ----------------------------------------------------------------------------------
+    def _snapshot(self) -> tuple:
+        return tuple((b.name, b.status.value, b.feedback_message) for b in self.root.iterate())
+
+    def _after_tick(self, cycle: int) -> None:
+        rec = self.recorder
+        if rec is None:
+            return
+        snap = self._snapshot()
+        if snap != self._last_tree:
+            rec.log_tree(snap)
+            self._last_tree = snap
+        frame = self.bb.frame
+        if frame is not None and frame is not self._logged_frame:
+            rec.log_frame(frame, cycle)
+            self._logged_frame = frame
+        contacts = self.bb.contacts
+        pgas = self.bb.pgas
+        key = (id(pgas), id(contacts), id(self.bb.ranked))
+        if pgas is not None and key != self._logged_plan and (contacts is not None or self.bb.failure is not None
+                                                              or self.bb.ranked is not None):
+            self._log_plan(cycle)
+            self._logged_plan = key
+        if self.tick_count % 5 == 0:
+            rec.log_robot(self.backend.arm.state(), self.backend.gripper.state())
+
+    def _plan_result(self):
+        from cell.types import PlanResult
+
+        pgas, contacts = self.bb.pgas, self.bb.contacts
+        ranked = self.bb.ranked or ()
+        return PlanResult(
+            grasps=tuple(ranked), tiles=pgas.tiles if pgas else (),
+            selected_tiles=tuple(t.index for t in pgas.selected) if pgas else (),
+            candidates=contacts.candidates if contacts else (),
+            timings=self._plan_timings(), reason=(self.bb.failure.reason if self.bb.failure else ""),
+            bin_empty=bool(pgas.bin_empty) if pgas else False)
+
+    def _log_plan(self, cycle: int) -> None:
+        pgas = self.bb.pgas
+        if pgas is not None and len(pgas.bin_points):
+            self.recorder.log_cloud(np.asarray(pgas.bin_points, dtype=np.float32), cycle)
+        ranked = self.bb.ranked
+        self.recorder.log_plan(self._plan_result(), cycle, ranked[0] if ranked else None, self.bb.frame)
+
+    def _plan_timings(self) -> PlanTimings:
+        pgas, contacts = self.bb.pgas, self.bb.contacts
+        return PlanTimings(cloud_s=pgas.cloud_s if pgas else 0.0, pga_s=pgas.pga_s if pgas else 0.0,
+                           contacts_s=contacts.contacts_s if contacts else 0.0,
+                           grasps_s=getattr(self.planner, "last_select_s", 0.0) if contacts else 0.0)
+
+    # -- cycles ------------------------------------------------------------------------------------------
+    def run_cycle(self, cycle: int) -> PickOutcome:
+        from py_trees.common import Status
+
+        placed_before = self.backend.oracle.objects_placed() if self.backend.oracle is not None else 0
+        t0 = time.perf_counter()
+        ticks = 0
+        hung = False
+        while True:
+            self.tree.tick()
+            self.tick_count += 1
+            ticks += 1
+            self._after_tick(cycle)
+            if self.root.status != Status.RUNNING:
+                break
+            if ticks >= MAX_TICKS_PER_CYCLE:
+                self.root.stop(Status.INVALID)
+                hung = True
+                break
+        bb = self.bb
+        timing = bb.timing
+        wall = time.perf_counter() - (timing.start if timing is not None else t0)
+        sim_s = (self.backend.oracle.sim_time_s() - timing.sim_start) if (self.backend.oracle and timing) else 0.0
+        attempts = bb.attempts or ()
+        grasp = attempts[-1].grasp if attempts else (bb.ranked[0] if bb.ranked else None)
+        if hung:
+            kind, reason = OutcomeKind.FAULT, f"cycle did not finish in {MAX_TICKS_PER_CYCLE} ticks"
+        elif self.root.status == Status.SUCCESS and bb.delivered:
+            kind, reason = OutcomeKind.PICKED, "delivered to the place bin"
+            if self.backend.oracle is not None:
+                if self.backend.oracle.objects_placed() <= placed_before:
+                    kind, reason = OutcomeKind.DROPPED, "released, but nothing arrived in the place bin"
+        elif bb.failure is not None:
+            kind, reason = bb.failure.kind, bb.failure.reason
+        else:
+            kind, reason = OutcomeKind.FAULT, "cycle ended without an outcome"
+        collisions = [a.collision for a in attempts]
+        outcome = PickOutcome(
+            cycle=cycle, kind=kind, reason=reason, attempts=len(attempts), grasp=grasp,
+            collision=(any(c for c in collisions if c is not None) if any(c is not None for c in collisions)
+                       else None),
+            timings=CycleTimings(capture_s=timing.capture_s if timing else 0.0, plan=self._plan_timings(),
+                                 motion_s=timing.motion_s if timing else 0.0, cycle_s=wall, sim_s=sim_s))
+        self.stats.add(outcome, collisions)
+        if self.recorder is not None:
+            self.recorder.log_outcome(outcome)
+        return outcome
+
+    def run(self) -> str:
+        """Cycles until a termination rule fires; returns the reason."""
+        cfg = self.cfg.cycle
+        consecutive = 0
+        no_grasp = 0
+        for cycle in range(1, cfg.max_cycles + 1):
+            o = self.run_cycle(cycle)
+            t = o.timings
+            self.echo(f"cycle {cycle:3d}  {o.kind.value:<11s} attempts={o.attempts}  "
+                      f"wall={t.cycle_s:5.2f}s sim={t.sim_s:5.2f}s  capture={t.capture_s:.3f}s "
+                      f"plan={t.plan.total_s:.3f}s (cloud {t.plan.cloud_s:.3f} pga {t.plan.pga_s:.3f} "
+                      f"contacts {t.plan.contacts_s:.3f} grasps {t.plan.grasps_s:.3f})  {o.reason}")
+            if o.kind is OutcomeKind.BIN_EMPTY:
+                return "bin empty"
+            if o.kind is OutcomeKind.FAULT:
+                return f"fault: {o.reason}"
+            if o.kind is OutcomeKind.PICKED:
+                consecutive, no_grasp = 0, 0
+                continue
+            consecutive += 1
+            no_grasp = no_grasp + 1 if o.kind is OutcomeKind.NO_GRASP else 0
+            if no_grasp >= cfg.no_grasp_limit:
+                return f"no grasp found in {no_grasp} consecutive captures"
+            if consecutive >= cfg.max_consecutive_failures:
+                return f"{consecutive} consecutive failed cycles"
+        return f"reached max cycles ({cfg.max_cycles})"
+
+    def close(self) -> None:
+        self.backend.disconnect()
+        world = getattr(self.backend, "world", None)
+        if world is not None:
+            world.close()
+
+
+def format_summary(s: dict) -> str:
+    def f(v, pct=False):
+        if v is None:
+            return "n/a"
+        return f"{v:.1%}" if pct else (f"{v:.3f}" if isinstance(v, float) else str(v))
+
+    return "\n".join([
+        "summary",
+        f"  objects            {f(s['objects'])}",
+        f"  picked             {f(s['picked'])}",
+        f"  attempts           {f(s['attempts'])}",
+        f"  cycles             {f(s['cycles'])}",
+        f"  success rate       {f(s['success_rate'], True)}",
+        f"  collision-free     {f(s['collision_free_rate'], True)}",
+        f"  completion         {f(s['completion'], True)}",
+        f"  mean cycle (wall)  {f(s['cycle_time_mean_s'])} s",
+        f"  mean cycle (sim)   {f(s['sim_cycle_time_mean_s'])} s",
+        f"  plan p50           {f(s['plan_time_p50_s'])} s",
+        f"  stopped because    {s['stop_reason']}",
+        f"  mcap               {s['mcap']}",
+    ])
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m cell.run", description=__doc__.splitlines()[0])
+    p.add_argument("--backend", choices=None, default=None, help="sim (default) or real")
+    p.add_argument("--config", type=Path, default=None, help="TOML config file (see cell.example.toml)")
+    p.add_argument("--objects", type=int, default=None, help="sim: objects dropped into the bin")
+    p.add_argument("--seed", type=int, default=None, help="sim: seed of the scene and the noise")
+    p.add_argument("--max-cycles", type=int, default=None, help="stop after this many cycles")
+    p.add_argument("--planner", default="geometric", help="geometric (default) or module:callable")
+    p.add_argument("--summary", type=Path, default=None, help="write the final summary as JSON here")
+    p.add_argument("--log-dir", default=None, help="directory of the MCAP files (default logs/)")
+    p.add_argument("--no-depth-noise", action="store_true", help="sim: perfect depth")
+    p.add_argument("--gui", action="store_true", help="sim: open pybullet's viewer (needs a display)")
+    p.add_argument("--quiet", action="store_true", help="no per-cycle lines")
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    from cell.logs import configure_logging
+
+    runner = None
+    rec = None
+    try:
+        if args.backend is not None and args.backend not in ("sim", "real"):
+            raise ConfigError(f"unknown backend {args.backend!r}; choose 'sim' or 'real'")
+        cfg = build_config(args)
+        log = configure_logging(cfg.logging.level)
+        from cell.recorder import Recorder
+
+        rec = Recorder.open_run(Path(cfg.logging.directory), metadata={
+            "backend": cfg.backend, "planner": args.planner, "seed": str(cfg.sim.seed),
+            "objects": str(cfg.sim.objects), "config": cfg.model_dump_json()},
+            record_images=cfg.logging.record_images)
+        echo = (lambda *_: None) if args.quiet else print
+        runner = CellRunner(cfg, args.planner, echo=echo, recorder=rec)
+        log.info("run_start", backend=cfg.backend, objects=runner.stats.objects, mcap=str(rec.path))
+        reason = runner.run()
+        summary = runner.stats.summary(str(rec.path), reason)
+    except KeyboardInterrupt:
+        reason = "interrupted (Ctrl-C)"
+        summary = runner.stats.summary(str(rec.path), reason) if runner and rec else None
+        print("\ninterrupted: closing the log cleanly", file=sys.stderr)
+    except CellError as err:
+        print(f"error: {err}", file=sys.stderr)
+        if rec is not None:
+            rec.close({"error": str(err)})
+        if runner is not None:
+            runner.close()
+        return 2
+    if rec is not None:
+        rec.close(summary)
+    if runner is not None:
+        runner.close()
+    if summary is None:
+        return 130
+    print(format_summary(summary))
+    if args.summary is not None:
+        args.summary.parent.mkdir(parents=True, exist_ok=True)
+        args.summary.write_text(json.dumps(summary, indent=2, sort_keys=True))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

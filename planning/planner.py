@@ -1,0 +1,277 @@
+"""Grasp planners: the interface every planner meets, the geometric (rule-based) planner and a registry.
+
+A planner turns one captured frame into ranked grasps::
+
+    planner = make_planner("geometric", cfg)
+    result = planner.plan(frame, cfg.bin.geometry())
+    result.grasps        # best first, base frame, already inside the approach region (eqs. 6-8)
+
+The geometric planner is the method of DESIGN.md section 2 with the networks replaced by their labelling rules
+(``perception.pga_rule`` for step 1 and ``perception.contacts_rule`` for step 2). The behaviour tree runs its
+two steps separately (:class:`StagedPlanner`: :meth:`find_pgas`, :meth:`detect_contacts`) so each shows as a
+node; :meth:`plan` runs both and the selection in one call (benchmark, post-mortem replay).
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from collections.abc import Callable
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from cell.config import CellConfig
+from cell.errors import ConfigError, InputError
+from cell.types import BinGeometry, CameraIntrinsics, ContactStage, Grasp, PGAStage, PlanResult, PlanTimings, RGBDFrame
+from planning.grasps import reconstruct
+from planning.selection import select_grasps
+
+__all__ = [
+    "Planner",
+    "StagedPlanner",
+    "GeometricPlanner",
+    "make_planner",
+    "register_planner",
+    "planner_names",
+    "MIN_VALID_FRACTION",
+    "MIN_OBJECT_POINTS",
+    "OBJECT_HEIGHT",
+]
+
+#: A frame with a smaller fraction of valid depth pixels is not planned on.
+MIN_VALID_FRACTION = 0.05
+#: The bin counts as empty when fewer bin-cloud points than this stand more than OBJECT_HEIGHT above its floor.
+MIN_OBJECT_POINTS = 50
+OBJECT_HEIGHT = 0.01
+
+
+@runtime_checkable
+class Planner(Protocol):
+    """What every planner provides.
+
+    ``plan(frame, bin)`` takes one captured :class:`RGBDFrame` (metric depth, its intrinsics and
+    ``T_base_camera``) and the bin's geometry, and returns a :class:`PlanResult`: grasps in the base frame,
+    ranked best first and already filtered by the approach region (eqs. 6-8); every candidate before that
+    filter in ``candidates``; the tiles it scored; per-stage timings. It never raises because there is nothing
+    to grasp: it returns an empty result whose ``reason`` says why, with ``bin_empty=True`` when no points
+    stand above the bin floor. Errors it does raise are :class:`cell.errors.CellError` subclasses.
+    """
+
+    name: str
+
+    def plan(self, frame: RGBDFrame, bin: BinGeometry) -> PlanResult: ...
+
+
+@runtime_checkable
+class StagedPlanner(Planner, Protocol):
+    """A planner whose two steps can be run (and shown, timed, logged) one at a time by the behaviour tree.
+
+    ``find_pgas`` is step 1 (frame checks, bin cloud, tiles, top-k PGAs; ``bin_empty``/``reason`` as in
+    :meth:`Planner.plan`); ``detect_contacts`` is step 2 on the PGAs it returned (grasp candidates before the
+    approach-region filter). Neither raises for "nothing found".
+    """
+
+    def find_pgas(self, frame: RGBDFrame, bin: BinGeometry) -> PGAStage: ...
+
+    def detect_contacts(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage) -> ContactStage: ...
+
+
+def _bin_pixel_box(intr: CameraIntrinsics, T_base_camera: np.ndarray, bin: BinGeometry
+                   ) -> tuple[int, int, int, int] | None:
+    """Pixel box ``(row0, row1, col0, col1)`` (half-open, clipped to the image) that holds the projection of the
+    bin's floor and top rectangles; ``None`` when none of it is in front of the camera or in the image."""
+    cx, cy, _ = bin.center
+    xs = (cx - bin.size_x / 2, cx + bin.size_x / 2)
+    ys = (cy - bin.size_y / 2, cy + bin.size_y / 2)
+    P = np.array([[x, y, z] for x in xs for y in ys for z in (bin.floor_z, bin.top_z)])
+    R, t = T_base_camera[:3, :3], T_base_camera[:3, 3]
+    Pc = (P - t) @ R  # = R^T (p - t), points in the camera frame
+    Pc = Pc[Pc[:, 2] > 1e-6]
+    if len(Pc) == 0:
+        return None
+    u = intr.fx * Pc[:, 0] / Pc[:, 2] + intr.cx
+    v = intr.fy * Pc[:, 1] / Pc[:, 2] + intr.cy
+    c0 = int(np.clip(np.floor(u.min()), 0, intr.width))
+    c1 = int(np.clip(np.ceil(u.max()) + 1, 0, intr.width))
+    r0 = int(np.clip(np.floor(v.min()), 0, intr.height))
+    r1 = int(np.clip(np.ceil(v.max()) + 1, 0, intr.height))
+    if r1 <= r0 or c1 <= c0:
+        return None
+    return r0, r1, c0, c1
+
+
+def _perception():
+    # Imported when used, so that planning/ imports (and its tests run) without perception's heavy deps.
+    from perception import cloud, contacts_rule, pga_rule
+
+    return cloud, pga_rule, contacts_rule
+
+
+class GeometricPlanner:
+    """Rule-based two-step planner: PGA tiles scored by the antipodal-couple rule, contacts by the geometric
+    contact rule, grasps by eqs. (1)-(4), selection by eqs. (6)-(8) and height."""
+
+    name = "geometric"
+
+    def __init__(self, cfg: CellConfig):
+        self.cfg = cfg
+
+    # -- step 1 ---------------------------------------------------------------------------------------------
+    def find_pgas(self, frame: RGBDFrame, bin: BinGeometry) -> PGAStage:
+        """Check the frame, crop the bin's cloud, score the tiles and keep the top-k with a non-zero score."""
+        cloud, pga_rule, _ = _perception()
+        pcfg = self.cfg.perception
+        empty = np.zeros((0, 3), dtype=np.float32)
+        t0 = time.perf_counter()
+        vf = frame.valid_fraction
+        if vf < MIN_VALID_FRACTION:
+            return PGAStage((), (), empty, cloud_s=time.perf_counter() - t0, reason=(
+                f"depth image has only {vf:.1%} valid pixels (need {MIN_VALID_FRACTION:.0%}): check the camera "
+                "(cover, exposure, range) before planning"))
+        box = _bin_pixel_box(frame.intrinsics, np.asarray(frame.T_base_camera), bin)
+        if box is None:
+            return PGAStage((), (), empty, cloud_s=time.perf_counter() - t0, reason=(
+                "the bin is not in the camera's view: check camera.T_base_camera and bin.center"))
+        r0, r1, c0, c1 = box
+        sub = frame.depth[r0:r1, c0:c1]
+        if not np.any(np.isfinite(sub) & (sub > 0)):
+            return PGAStage((), (), empty, cloud_s=time.perf_counter() - t0, reason=(
+                f"no valid depth in the bin's image region (rows {r0}-{r1}, cols {c0}-{c1}): check the camera's "
+                "view of the bin and its depth range"))
+        points, _ = cloud.depth_to_points(frame.depth, frame.intrinsics, frame.T_base_camera)
+        bin_points = np.asarray(points)[np.asarray(cloud.crop_to_bin(points, bin), dtype=bool)]
+        n_obj = int(np.count_nonzero(bin_points[:, 2] > bin.floor_z + OBJECT_HEIGHT))
+        cloud_s = time.perf_counter() - t0
+        if n_obj < MIN_OBJECT_POINTS:
+            return PGAStage((), (), bin_points, cloud_s=cloud_s, bin_empty=True, reason=(
+                f"bin empty: {n_obj} points stand more than {OBJECT_HEIGHT * 100:.0f} cm above its floor "
+                f"(< {MIN_OBJECT_POINTS})"))
+
+        t1 = time.perf_counter()
+        tiles = pga_rule.make_tiles(frame.intrinsics, frame.T_base_camera, bin, pcfg)
+        scored = tuple(pga_rule.score_tiles(frame.depth, frame.intrinsics, tiles, pcfg, self.cfg.gripper.max_width))
+        selected = tuple(t for t in pga_rule.top_tiles(scored, pcfg.top_k) if t.score > 0)
+        pga_s = time.perf_counter() - t1
+        reason = "" if selected else f"no potential grasp area: none of {len(scored)} tiles holds an antipodal couple"
+        return PGAStage(scored, selected, bin_points, cloud_s=cloud_s, pga_s=pga_s, reason=reason)
+
+    # -- step 2 ---------------------------------------------------------------------------------------------
+    def _contacts(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage
+                  ) -> tuple[tuple[Grasp, ...], float, float, str]:
+        """(candidates, contacts_s, reconstruct_s, reason) for the selected tiles."""
+        cloud, _, contacts_rule = _perception()
+        pcfg, gcfg = self.cfg.perception, self.cfg.gripper
+        t0 = time.perf_counter()
+        found, sparse = [], []
+        for tile in pgas.selected:
+            try:
+                tc = cloud.tile_cloud(frame, tile, bin, pcfg)
+            except InputError:
+                sparse.append(tile.index)  # too few points in this tile for normals/contacts
+                continue
+            found.append((tile.index, contacts_rule.find_contacts(tc, pgas.bin_points, bin, pcfg, gcfg)))
+        contacts_s = time.perf_counter() - t0
+
+        t1 = time.perf_counter()
+        candidates: list[Grasp] = []
+        n_wide = 0
+        for index, cs in found:
+            for g in reconstruct(cs.points, cs.baselines, cs.widths, cs.scores, tile_index=index):
+                if g.width <= gcfg.max_width:
+                    candidates.append(g)
+                else:
+                    n_wide += 1
+        recon_s = time.perf_counter() - t1
+
+        reason = ""
+        if not candidates:
+            tiles = [t.index for t in pgas.selected]
+            reason = f"no antipodal contact in the selected tiles {tiles}"
+            if sparse:
+                reason += f" (tiles {sparse} had too few points)"
+            if n_wide:
+                reason += f" ({n_wide} wider than the gripper's {gcfg.max_width * 1000:.0f} mm opening)"
+        return tuple(candidates), contacts_s, recon_s, reason
+
+    def detect_contacts(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage) -> ContactStage:
+        """Contacts in ``pgas.selected`` and the grasps they make (``contacts_s`` includes reconstruction)."""
+        if not pgas.selected:
+            return ContactStage((), reason=pgas.reason or "no potential grasp area selected")
+        candidates, contacts_s, recon_s, reason = self._contacts(frame, bin, pgas)
+        return ContactStage(candidates, contacts_s=contacts_s + recon_s, reason=reason)
+
+    # -- the whole plan -------------------------------------------------------------------------------------
+    def plan(self, frame: RGBDFrame, bin: BinGeometry) -> PlanResult:
+        pgas = self.find_pgas(frame, bin)
+        selected_idx = tuple(t.index for t in pgas.selected)
+        if pgas.bin_empty or not pgas.selected:
+            return PlanResult((), tiles=pgas.tiles, selected_tiles=selected_idx,
+                              timings=PlanTimings(cloud_s=pgas.cloud_s, pga_s=pgas.pga_s),
+                              reason=pgas.reason or "no potential grasp area", bin_empty=pgas.bin_empty)
+        candidates, contacts_s, recon_s, reason = self._contacts(frame, bin, pgas)
+        t0 = time.perf_counter()
+        grasps = select_grasps(candidates, bin)
+        grasps_s = recon_s + time.perf_counter() - t0
+        if candidates and not grasps:
+            reason = f"all {len(candidates)} candidates approach from outside the bin's safe region (eqs. 6-8)"
+        return PlanResult(grasps, tiles=pgas.tiles, selected_tiles=selected_idx, candidates=candidates,
+                          timings=PlanTimings(pgas.cloud_s, pgas.pga_s, contacts_s, grasps_s), reason=reason)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Registry
+
+PlannerFactory = Callable[[CellConfig], Planner]
+
+_REGISTRY: dict[str, PlannerFactory] = {"geometric": GeometricPlanner}
+
+
+def register_planner(name: str, factory: PlannerFactory) -> None:
+    """Add a planner under ``name`` (``factory(cfg)`` builds it). Names containing ':' are reserved."""
+    if not name or ":" in name:
+        raise ConfigError(f"planner name {name!r} must be non-empty and contain no ':'")
+    _REGISTRY[name] = factory
+
+
+def planner_names() -> tuple[str, ...]:
+    return tuple(sorted(_REGISTRY))
+
+
+def make_planner(name: str, cfg: CellConfig) -> Planner:
+    """Build the planner registered as ``name``, or an external one given as ``"package.module:callable"``
+    (``callable(cfg)`` must return an object with a ``plan(frame, bin)`` method; the callable may be a class or
+    a dotted attribute path). Raises :class:`ConfigError` for unknown names or unusable external planners."""
+    if ":" in name:
+        return _make_external(name, cfg)
+    try:
+        factory = _REGISTRY[name]
+    except KeyError:
+        raise ConfigError(
+            f"unknown planner {name!r}; choose one of {', '.join(planner_names())}, "
+            "or give an external planner as 'package.module:callable'") from None
+    return factory(cfg)
+
+
+def _make_external(spec: str, cfg: CellConfig) -> Planner:
+    mod_name, _, attr = spec.partition(":")
+    if not mod_name or not attr:
+        raise ConfigError(f"external planner {spec!r} must look like 'package.module:callable'")
+    try:
+        obj = importlib.import_module(mod_name)
+    except ImportError as err:
+        raise ConfigError(f"external planner {spec!r}: cannot import module {mod_name!r} ({err}); "
+                          "install it or put it on PYTHONPATH") from None
+    for part in attr.split("."):
+        try:
+            obj = getattr(obj, part)
+        except AttributeError:
+            raise ConfigError(f"external planner {spec!r}: {mod_name!r} has no attribute {attr!r}") from None
+    if not callable(obj):
+        raise ConfigError(f"external planner {spec!r}: {attr!r} is not callable; it must take the config "
+                          "and return a planner")
+    planner = obj(cfg)
+    if not callable(getattr(planner, "plan", None)):
+        raise ConfigError(f"external planner {spec!r} returned {type(planner).__name__}, which has no "
+                          "plan(frame, bin) method")
+    return planner

@@ -1,0 +1,353 @@
+"""The sim backend: pybullet devices behind the cell's ``Camera``, ``Arm`` and ``Gripper`` interfaces.
+
+The arm emulates a UR controller: a joint move follows a synchronised trapezoidal profile, a linear move a
+straight TCP line (position lerp, rotation slerp) turned into joints by the UR10's analytic IK; both are
+executed as joint trajectories by the physics' position motors, advanced ``sim.poll_dt`` sim seconds per
+``poll()`` so a tree tick never blocks on a whole motion. The gripper's fingers are force-limited motors.
+The oracle records what only a simulator knows (held object, contacts before closing) for honest scoring.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from cell.config import CellConfig
+from cell.errors import ArmError, CameraError, InputError
+from cell.interfaces import Arm, AttemptTruth, Backend, Camera, Gripper, SimOracle
+from cell.types import (GripperState, MotionProgress, MotionStatus, RGBDFrame, RobotMode, RobotState,
+                        SafetyStatus)
+from planning import kinematics
+from sim_backend.world import SimWorld
+
+_FORCES = [330.0, 330.0, 150.0, 56.0, 56.0, 56.0]
+
+
+def trapezoid(distance: float, v: float, a: float) -> tuple[float, callable]:
+    """Duration and normalised progress s(t) in [0, 1] of a rest-to-rest trapezoidal profile."""
+    D = float(abs(distance))
+    if D < 1e-9:
+        return 0.0, lambda t: 1.0
+    if D <= v * v / a:  # triangular
+        ta = math.sqrt(D / a)
+        T, vp = 2 * ta, a * ta
+    else:
+        ta, vp = v / a, v
+        T = D / v + v / a
+
+    def s(t: float) -> float:
+        t = min(max(t, 0.0), T)
+        if t < ta:
+            d = 0.5 * a * t * t
+        elif t > T - ta:
+            r = T - t
+            d = D - 0.5 * a * r * r
+        else:
+            d = 0.5 * a * ta * ta + vp * (t - ta)
+        return min(d / D, 1.0)
+
+    return T, s
+
+
+class _Trajectory:
+    def __init__(self, times: np.ndarray, q: np.ndarray, start: float, kind: str):
+        self.times, self.q, self.start, self.kind = times, q, start, kind
+
+    @property
+    def end(self) -> float:
+        return self.start + float(self.times[-1])
+
+    def at(self, t: float) -> np.ndarray:
+        tau = t - self.start
+        return np.array([np.interp(tau, self.times, self.q[:, j]) for j in range(self.q.shape[1])])
+
+
+class SimArm(Arm):
+    name = "sim UR10"
+
+    def __init__(self, world: SimWorld, cfg: CellConfig):
+        self.world, self.cfg = world, cfg
+        self.lower = np.asarray(cfg.motion.joint_lower)
+        self.upper = np.asarray(cfg.motion.joint_upper)
+        self.T_flange_tcp = kinematics.T_flange_tcp(cfg.gripper.d)
+        self._traj: _Trajectory | None = None
+        self._status = MotionProgress(MotionStatus.IDLE)
+        self._commanded = world.joint_positions()
+        self.safety = SafetyStatus.NORMAL
+        self.safety_message = ""
+        world.step_hooks.hooks.append(self._on_step)
+
+    # -- trajectory generation -----------------------------------------------------------------------------
+    def _check_q(self, q: np.ndarray) -> np.ndarray:
+        q = np.asarray(q, dtype=float)
+        if q.shape != (6,) or not np.all(np.isfinite(q)):
+            raise InputError(f"joint target must be 6 finite values, got {q!r}")
+        if np.any(q < self.lower - 1e-9) or np.any(q > self.upper + 1e-9):
+            raise ArmError(f"joint target {np.round(q, 3).tolist()} is outside the configured joint limits")
+        return q
+
+    def _refuse(self, msg: str) -> None:
+        self._traj = None
+        self._status = MotionProgress(MotionStatus.FAILED, msg)
+
+    def move_joints(self, q, speed: float, accel: float) -> None:
+        try:
+            q = self._check_q(q)
+        except (InputError, ArmError) as err:
+            return self._refuse(str(err))
+        q0 = self._commanded.copy()
+        dq = q - q0
+        T, s = trapezoid(float(np.max(np.abs(dq))), speed, accel)
+        n = max(2, int(T / 0.01) + 1)
+        times = np.linspace(0.0, max(T, 1e-3), n)
+        Q = q0 + np.outer([s(t) for t in times], dq)
+        self._start(times, Q, "joint")
+
+    def move_linear(self, T_base_tcp, speed: float, accel: float) -> None:
+        T_goal = np.asarray(T_base_tcp, dtype=float)
+        if T_goal.shape != (4, 4) or not np.all(np.isfinite(T_goal)):
+            return self._refuse("linear target must be a finite 4x4 pose")
+        q0 = self._commanded.copy()
+        T_start = kinematics.fk(q0) @ self.T_flange_tcp
+        p0, p1 = T_start[:3, 3], T_goal[:3, 3]
+        rots = Rotation.from_matrix(np.stack([T_start[:3, :3], T_goal[:3, :3]]))
+        ang = float((rots[0].inv() * rots[1]).magnitude())
+        dist = float(np.linalg.norm(p1 - p0))
+        # Rotation rides on the path parameter; 1 rad of rotation counts as 0.25 m of travel.
+        length = max(dist, 0.25 * ang)
+        T, s = trapezoid(length, speed, accel)
+        n = max(2, int(max(length / 0.005, T / 0.01)) + 1)
+        times = np.linspace(0.0, max(T, 1e-3), n)
+        slerp = Slerp([0.0, 1.0], rots)
+        Q = np.empty((n, 6))
+        q_prev = q0
+        inv_tcp = np.linalg.inv(self.T_flange_tcp)
+        for i, t in enumerate(times):
+            u = s(t)
+            Ti = np.eye(4)
+            Ti[:3, :3] = slerp([u]).as_matrix()[0]
+            Ti[:3, 3] = p0 + u * (p1 - p0)
+            qi = kinematics.ik(Ti @ inv_tcp, q_prev, self.lower, self.upper)
+            if qi is None or np.max(np.abs(qi - q_prev)) > 0.5:
+                return self._refuse(f"linear move not feasible: no continuous IK at {u:.0%} of the path "
+                                    f"(target {np.round(p1, 3).tolist()})")
+            Q[i] = qi
+            q_prev = qi
+        self._start(times, Q, "linear")
+
+    def _start(self, times: np.ndarray, Q: np.ndarray, kind: str) -> None:
+        if self.safety is not SafetyStatus.NORMAL:
+            return self._refuse(f"motion refused: robot is in {self.safety.value}")
+        self._traj = _Trajectory(times, Q, self.world.sim_time, kind)
+        self._commanded = Q[-1].copy()
+        self._status = MotionProgress(MotionStatus.RUNNING, kind)
+
+    def _on_step(self) -> None:
+        if self._traj is None:
+            return
+        q = self._traj.at(self.world.sim_time)
+        pb = self.world.pb
+        pb.setJointMotorControlArray(self.world.robot, self.world.arm_joints, pb.POSITION_CONTROL,
+                                     targetPositions=q.tolist(), forces=_FORCES, positionGains=[0.3] * 6,
+                                     physicsClientId=self.world.client)
+
+    def poll(self) -> MotionProgress:
+        if self._traj is None or self._status.status is not MotionStatus.RUNNING:
+            return self._status
+        remaining = self._traj.end - self.world.sim_time
+        steps = max(1, int(math.ceil(min(self.cfg.sim.poll_dt, remaining + 0.03) / self.world.dt)))
+        self.world.step(steps)
+        if self.world.sim_time >= self._traj.end + 0.02:
+            err = float(np.max(np.abs(self.world.joint_positions() - self._commanded)))
+            self._traj = None
+            if err > 0.05:
+                self._status = MotionProgress(MotionStatus.FAILED, f"tracking error {err:.3f} rad: arm blocked")
+            else:
+                self._status = MotionProgress(MotionStatus.SUCCEEDED)
+        return self._status
+
+    def stop(self) -> None:
+        if self._traj is not None:
+            self._commanded = self.world.joint_positions()
+            pb = self.world.pb
+            pb.setJointMotorControlArray(self.world.robot, self.world.arm_joints, pb.POSITION_CONTROL,
+                                         targetPositions=self._commanded.tolist(), forces=_FORCES,
+                                         physicsClientId=self.world.client)
+            self._traj = None
+            self._status = MotionProgress(MotionStatus.FAILED, "stopped")
+
+    def state(self) -> RobotState:
+        q = self.world.joint_positions()
+        return RobotState(joints=q, T_base_tcp=kinematics.fk(q) @ self.T_flange_tcp,
+                          mode=RobotMode.RUNNING, safety=self.safety, message=self.safety_message)
+
+
+class SimGripper(Gripper):
+    name = "sim parallel gripper"
+
+    def __init__(self, world: SimWorld, cfg: CellConfig):
+        self.world, self.cfg = world, cfg
+        self.max_width = cfg.gripper.max_width
+        self._busy_until = -1.0
+        self._closing = False
+        self._status = MotionProgress(MotionStatus.IDLE)
+        self._still = 0
+
+    def _command(self, half: float, force: float) -> None:
+        pb = self.world.pb
+        pb.setJointMotorControlArray(self.world.robot, self.world.finger_joints, pb.POSITION_CONTROL,
+                                     targetPositions=[half, half], forces=[force, force],
+                                     positionGains=[0.2, 0.2], physicsClientId=self.world.client)
+        self._busy_until = self.world.sim_time + 1.5
+        self._status = MotionProgress(MotionStatus.RUNNING)
+        self._still = 0
+
+    def open(self, width: float | None = None) -> None:
+        w = self.max_width if width is None else float(np.clip(width, 0.0, self.max_width))
+        self._closing = False
+        self._command(w / 2, self.cfg.gripper.force * 2)
+
+    def close(self, force: float | None = None) -> None:
+        self._closing = True
+        self._command(0.0, float(force if force is not None else self.cfg.gripper.force))
+
+    def _finger_states(self):
+        return self.world.pb.getJointStates(self.world.robot, self.world.finger_joints,
+                                            physicsClientId=self.world.client)
+
+    def poll(self) -> MotionProgress:
+        if self._status.status is not MotionStatus.RUNNING:
+            return self._status
+        self.world.step(max(1, int(round(min(self.cfg.sim.poll_dt, 0.05) / self.world.dt))))
+        st = self._finger_states()
+        speed = max(abs(s[1]) for s in st)
+        self._still = self._still + 1 if speed < 0.002 else 0
+        if self._still >= 2 or self.world.sim_time >= self._busy_until:
+            self._status = MotionProgress(MotionStatus.SUCCEEDED)
+        return self._status
+
+    def state(self) -> GripperState:
+        st = self._finger_states()
+        width = float(sum(s[0] for s in st))
+        busy = self._status.status is MotionStatus.RUNNING
+        detected = self._closing and not busy and width > self.cfg.gripper.object_detect_width
+        return GripperState(width=width, object_detected=bool(detected), busy=busy,
+                            force=self.cfg.gripper.force if self._closing else 0.0)
+
+
+class SimCamera(Camera):
+    name = "sim L515"
+
+    def __init__(self, world: SimWorld, cfg: CellConfig, rng: np.random.Generator):
+        self.world, self.cfg, self.rng = world, cfg, rng
+        self._count = 0
+
+    def capture(self, timeout_s: float = 2.0) -> RGBDFrame:
+        try:
+            color, depth, _ = self.world.render()
+        except Exception as err:  # noqa: BLE001 - pybullet raises plain errors
+            raise CameraError(f"sim camera render failed: {err}") from err
+        cam = self.cfg.camera
+        if cam.depth_noise and cam.depth_noise_std > 0:
+            valid = depth > 0
+            sigma = cam.depth_noise_std * np.square(depth[valid])
+            depth = depth.copy()
+            depth[valid] += self.rng.normal(0.0, 1.0, sigma.shape).astype(np.float32) * sigma
+            # A few missing returns, as a real time-of-flight sensor has.
+            drop = self.rng.random(depth.shape) < 0.002
+            depth[drop] = 0.0
+            # Depth unit of an L515: 0.25 mm.
+            depth = (np.round(depth / 0.00025) * 0.00025).astype(np.float32)
+        self._count += 1
+        return RGBDFrame(color=color, depth=depth, intrinsics=self.world.intrinsics,
+                         T_base_camera=self.world.T_base_camera, stamp_s=self.world.sim_time,
+                         frame_id=self._count)
+
+
+class SimOracleImpl(SimOracle):
+    def __init__(self, world: SimWorld):
+        self.world = world
+        self._recording = False
+        self._target: int | None = None
+        self._hits: set[str] = set()
+        self.placed_total = 0
+        world.step_hooks.hooks.append(self._on_step)
+
+    def objects_in_bin(self) -> int:
+        return sum(self.world.in_bin(o.body, self.world.cfg.bin) for o in self.world.objects)
+
+    def objects_placed(self) -> int:
+        here = sum(self.world.in_bin(o.body, self.world.cfg.place_bin, column=True) for o in self.world.objects)
+        return self.placed_total + here
+
+    def begin_attempt(self, target_point: np.ndarray | None = None) -> None:
+        self._hits = set()
+        self._target = None
+        if target_point is not None:
+            pb = self.world.pb
+            cam = self.world.T_base_camera[:3, 3]
+            p = np.asarray(target_point, dtype=float)
+            end = p + 0.02 * (p - cam) / max(np.linalg.norm(p - cam), 1e-9)
+            hit = pb.rayTest(cam.tolist(), end.tolist(), physicsClientId=self.world.client)[0]
+            if hit[0] >= 0:
+                self._target = hit[0]
+        self._recording = True
+
+    def mark_closing(self) -> None:
+        self._recording = False
+
+    def _names(self) -> dict[int, str]:
+        names = {b: "bin" for b in self.world.bin_bodies}
+        names.update({b: "place_bin" for b in self.world.place_bin_bodies})
+        names[self.world.ground] = "ground"
+        names.update({o.body: o.name for o in self.world.objects})
+        return names
+
+    def _on_step(self) -> None:
+        if not self._recording:
+            return
+        pts = self.world.pb.getContactPoints(bodyA=self.world.robot, physicsClientId=self.world.client)
+        if not pts:
+            return
+        names = self._names()
+        for c in pts:
+            other = c[2]
+            if other == self.world.robot or other == self._target:
+                continue
+            self._hits.add(names.get(other, f"body{other}"))
+
+    def attempt_truth(self) -> AttemptTruth:
+        pb, w = self.world.pb, self.world
+        held = None
+        left, right = w.finger_joints
+        for o in w.objects:
+            cl = pb.getContactPoints(bodyA=w.robot, bodyB=o.body, linkIndexA=left, physicsClientId=w.client)
+            cr = pb.getContactPoints(bodyA=w.robot, bodyB=o.body, linkIndexA=right, physicsClientId=w.client)
+            if cl and cr:
+                held = o.body
+                break
+        return AttemptTruth(held_object=held, collision=bool(self._hits), collision_with=tuple(sorted(self._hits)))
+
+    def sim_time_s(self) -> float:
+        return self.world.sim_time
+
+    def clear_placed(self) -> int:
+        """Remove objects resting in the place bin (they were delivered); returns how many."""
+        gone = [o for o in self.world.objects if self.world.in_bin(o.body, self.world.cfg.place_bin)]
+        for o in gone:
+            self.world.remove_object(o.body)
+        self.placed_total += len(gone)
+        return len(gone)
+
+
+def make_sim_backend(cfg: CellConfig, rng: np.random.Generator | None = None) -> Backend:
+    rng = rng if rng is not None else np.random.default_rng(cfg.sim.seed)
+    world = SimWorld(cfg, rng)
+    world.spawn_objects(cfg.sim.objects)
+    backend = Backend(camera=SimCamera(world, cfg, np.random.default_rng(rng.integers(2**32))),
+                      arm=SimArm(world, cfg), gripper=SimGripper(world, cfg),
+                      oracle=SimOracleImpl(world), kind="sim")
+    backend.world = world  # type: ignore[attr-defined]  # for tests and the GUI
+    return backend

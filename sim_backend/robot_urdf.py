@@ -1,0 +1,106 @@
+"""A URDF of a UR10 with a parallel two-finger gripper, built from the published UR10 DH parameters.
+
+The chain is exactly ``T_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)`` (the UR controller's kinematics, so the
+sim's forward kinematics equals :func:`planning.kinematics.fk`): joint ``i`` turns link ``i`` about the z axis
+of DH frame ``i-1``; the fixed part ``Tz(d_i) Tx(a_i) Rx(alpha_i)`` is the origin of joint ``i+1``. Links are
+capsule-like cylinders along those offsets with the UR10's published link masses; the gripper is a palm box
+on the flange and two force-limited prismatic fingers closing along the flange's x axis, with the TCP (pad
+centres) ``d = palm_depth + finger_length`` below the flange.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from cell.config import GripperConfig
+from planning.kinematics import UR10_DH
+
+# Published UR10 link masses (kg), shoulder .. wrist 3.
+_MASSES = (7.1, 12.7, 4.27, 2.0, 2.0, 0.365)
+_RADII = (0.075, 0.06, 0.05, 0.045, 0.045, 0.04)
+_EFFORT = (330.0, 330.0, 150.0, 56.0, 56.0, 56.0)
+_VELOCITY = (2.09, 2.09, 3.14, 3.14, 3.14, 3.14)
+
+
+def _rpy_of_rx(alpha: float) -> str:
+    return f"{alpha:.9f} 0 0"
+
+
+def _inertial(mass: float, r: float, length: float, xyz: str = "0 0 0") -> str:
+    ixx = mass * (3 * r * r + length * length) / 12 + 1e-4
+    izz = mass * r * r / 2 + 1e-4
+    return (f'<inertial><origin xyz="{xyz}"/><mass value="{mass}"/>'
+            f'<inertia ixx="{ixx:.6f}" iyy="{ixx:.6f}" izz="{izz:.6f}" ixy="0" ixz="0" iyz="0"/></inertial>')
+
+
+def _cyl(length: float, r: float, axis: str, offset_z: float = 0.0, color: str = "0.7 0.7 0.75 1") -> str:
+    """A cylinder from the link origin along +/-x or +/-z by ``length`` (signed)."""
+    if abs(length) < 1e-6:
+        return ""
+    if axis == "z":
+        origin = f'<origin xyz="0 0 {length / 2:.6f}"/>'
+    else:  # along x, placed at height offset_z
+        origin = f'<origin xyz="{length / 2:.6f} 0 {offset_z:.6f}" rpy="0 {math.pi / 2:.9f} 0"/>'
+    geom = f'<geometry><cylinder radius="{r}" length="{abs(length):.6f}"/></geometry>'
+    return (f"<visual>{origin}{geom}<material name=\"c\"><color rgba=\"{color}\"/></material></visual>"
+            f"<collision>{origin}{geom}</collision>")
+
+
+def _box(size: tuple[float, float, float], xyz: tuple[float, float, float], color: str) -> str:
+    s = " ".join(f"{v:.6f}" for v in size)
+    o = " ".join(f"{v:.6f}" for v in xyz)
+    geom = f'<geometry><box size="{s}"/></geometry>'
+    return (f'<visual><origin xyz="{o}"/>{geom}<material name="g"><color rgba="{color}"/></material></visual>'
+            f'<collision><origin xyz="{o}"/>{geom}</collision>')
+
+
+def ur10_gripper_urdf(gripper: GripperConfig, lower: tuple[float, ...], upper: tuple[float, ...]) -> str:
+    d, a, alpha = UR10_DH.d, UR10_DH.a, UR10_DH.alpha
+    parts = ['<?xml version="1.0"?>', '<robot name="ur10_parallel_gripper">',
+             f'<link name="base_link">{_inertial(4.0, 0.09, 0.05)}{_cyl(0.04, 0.09, "z")}</link>']
+    parent = "base_link"
+    origin = (0.0, 0.0, 0.0, 0.0)  # z, x, alpha of the previous link's fixed transform
+    for i in range(6):
+        name = f"link{i + 1}"
+        body = _cyl(d[i], _RADII[i], "z") + _cyl(a[i], _RADII[i], "x", offset_z=d[i])
+        length = abs(d[i]) + abs(a[i])
+        com = f"{a[i] / 2:.6f} 0 {d[i] / 2:.6f}"
+        parts.append(f'<link name="{name}">{_inertial(_MASSES[i], _RADII[i], max(length, 0.05), com)}{body}</link>')
+        oz, ox, oal = origin[0], origin[1], origin[2]
+        parts.append(
+            f'<joint name="joint{i + 1}" type="revolute"><parent link="{parent}"/><child link="{name}"/>'
+            f'<origin xyz="{ox:.6f} 0 {oz:.6f}" rpy="{_rpy_of_rx(oal)}"/><axis xyz="0 0 1"/>'
+            f'<limit lower="{lower[i]}" upper="{upper[i]}" effort="{_EFFORT[i]}" velocity="{_VELOCITY[i]}"/>'
+            f'<dynamics damping="0.5"/></joint>')
+        parent = name
+        origin = (d[i], a[i], alpha[i], 0.0)
+    # The flange (tool0) is DH frame 6.
+    oz, ox, oal = origin[0], origin[1], origin[2]
+    pd, fl = gripper.palm_depth, gripper.finger_length
+    palm_x = gripper.max_width + 2 * gripper.finger_thickness + 0.02
+    parts.append(f'<link name="tool0">{_inertial(0.8, 0.04, pd)}'
+                 f'{_box((palm_x, 0.05, pd), (0, 0, pd / 2), "0.2 0.2 0.2 1")}</link>')
+    parts.append(f'<joint name="flange" type="fixed"><parent link="link6"/><child link="tool0"/>'
+                 f'<origin xyz="{ox:.6f} 0 {oz:.6f}" rpy="{_rpy_of_rx(oal)}"/></joint>')
+    # Fingers: each finger's frame sits on the closing axis at the palm's underside; joint value s is the
+    # distance of its inner face from the centre line, so the opening is s_left + s_right.
+    tip_extra = 0.012  # finger tip below the pad centre
+    f_len = fl + tip_extra
+    t = gripper.finger_thickness
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        parts.append(
+            f'<link name="finger_{side}">{_inertial(0.08, 0.01, f_len, f"{sign * t / 2:.6f} 0 {f_len / 2:.6f}")}'
+            f'{_box((t, gripper.finger_width, f_len), (sign * t / 2, 0, f_len / 2), "0.9 0.5 0.1 1")}</link>')
+        parts.append(
+            f'<joint name="finger_{side}_joint" type="prismatic"><parent link="tool0"/>'
+            f'<child link="finger_{side}"/><origin xyz="0 0 {pd:.6f}"/><axis xyz="{sign} 0 0"/>'
+            f'<limit lower="0" upper="{gripper.max_width / 2:.6f}" effort="{gripper.force}" velocity="0.2"/>'
+            f'</joint>')
+    parts.append("</robot>")
+    return "\n".join(parts)
+
+
+def write_urdf(path: Path, gripper: GripperConfig, lower, upper) -> Path:
+    path.write_text(ur10_gripper_urdf(gripper, tuple(lower), tuple(upper)))
+    return path

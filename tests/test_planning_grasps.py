@@ -1,0 +1,124 @@
+"""Grasp reconstruction: eqs. (1)-(4)."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cell.errors import InputError
+from planning.grasps import approach_from_baseline, baseline_angle_deg, reconstruct
+
+Z = np.array([0.0, 0.0, 1.0])
+
+
+def _baseline(polar_deg: float, azimuth_deg: float) -> np.ndarray:
+    t, p = math.radians(polar_deg), math.radians(azimuth_deg)
+    return np.array([math.sin(t) * math.cos(p), math.sin(t) * math.sin(p), math.cos(t)])
+
+
+@settings(max_examples=300, deadline=None)
+@given(polar=st.floats(60.0, 120.0), azimuth=st.floats(-180.0, 180.0), scale=st.floats(0.1, 10.0))
+def test_approach_meets_the_papers_three_conditions_and_points_down(polar, azimuth, scale):
+    b = _baseline(polar, azimuth)
+    a = approach_from_baseline(scale * b)  # b need not be unit
+    assert np.linalg.norm(a) == pytest.approx(1.0, abs=1e-12)  # ||a|| = 1
+    assert abs(a @ b) < 1e-12  # a ⊥ b
+    # a in the vertical plane that contains b (eq. 3): a, b, z coplanar
+    assert abs(np.linalg.det(np.column_stack([a, b, Z]))) < 1e-12
+    assert a[2] < 0  # down
+    # and it is the most downward of all unit vectors perpendicular to b
+    assert a[2] == pytest.approx(-math.sqrt(1.0 - b[2] ** 2), abs=1e-12)
+
+
+def test_approach_hand_computed():
+    # horizontal baseline: straight down
+    np.testing.assert_allclose(approach_from_baseline([0.0, 1.0, 0.0]), [0, 0, -1], atol=1e-15)
+    # baseline 30 deg above horizontal in the x-z plane: a = (sin 30, 0, -cos 30)
+    b = np.array([math.cos(math.radians(30)), 0.0, math.sin(math.radians(30))])
+    np.testing.assert_allclose(approach_from_baseline(b), [0.5, 0.0, -math.sqrt(3) / 2], atol=1e-12)
+    # the same tilt below horizontal, along -y: a = (0, -sin 30, -cos 30)
+    b = np.array([0.0, -math.cos(math.radians(30)), -math.sin(math.radians(30))])
+    np.testing.assert_allclose(approach_from_baseline(b), [0.0, -0.5, -math.sqrt(3) / 2], atol=1e-12)
+
+
+@pytest.mark.parametrize("b", [[0, 0, 1], [0, 0, -1], [1e-4, 0, 1], [0, 0, 0], [np.nan, 0, 0], [1, 0]])
+def test_vertical_or_bad_baseline_is_rejected(b):
+    with pytest.raises(InputError):
+        approach_from_baseline(np.asarray(b, dtype=float))
+
+
+def test_just_off_vertical_is_accepted():
+    a = approach_from_baseline([0.01, 0.0, 1.0])
+    assert a[2] < 0 and abs(a @ np.array([0.01, 0, 1]) / np.linalg.norm([0.01, 0, 1])) < 1e-12
+
+
+@pytest.mark.parametrize("b, deg", [([1, 0, 0], 90), ([0, 0, 1], 0), ([0, 0, -2], 180), ([1, 0, 1], 45),
+                                    ([0, 1, -1], 135)])
+def test_baseline_angle(b, deg):
+    assert baseline_angle_deg(np.asarray(b, dtype=float)) == pytest.approx(deg, abs=1e-9)
+
+
+def test_reconstruct_eq1_centre_and_gripper_base():
+    p = np.array([0.10, 0.20, 0.30])
+    (g,) = reconstruct(p[None], np.array([[2.0, 0.0, 0.0]]), np.array([0.04]), np.array([0.9]), tile_index=7)
+    np.testing.assert_allclose(g.baseline, [1, 0, 0])  # normalised
+    np.testing.assert_allclose(g.approach, [0, 0, -1])
+    np.testing.assert_allclose(g.contact, p)
+    assert g.width == 0.04 and g.score == pytest.approx(0.9) and g.tile_index == 7
+    # eq. (1), our sign: centre = p + (w/2) b; base = centre - d a
+    np.testing.assert_allclose(g.center, [0.12, 0.20, 0.30], atol=1e-15)
+    np.testing.assert_allclose(g.base_position(0.125), [0.12, 0.20, 0.425], atol=1e-15)
+    np.testing.assert_allclose(g.T_base_grasp[:3, 3], [0.12, 0.20, 0.30], atol=1e-15)
+
+
+def test_reconstruct_eq1_tilted():
+    b = np.array([math.cos(math.radians(30)), 0.0, math.sin(math.radians(30))])
+    (g,) = reconstruct(np.zeros((1, 3)), b[None], [0.06], [1.0])
+    # centre = 0.03 * b; base = centre - 0.1 * (0.5, 0, -0.866)
+    np.testing.assert_allclose(g.center, [0.03 * 0.8660254037844386, 0, 0.015], atol=1e-12)
+    np.testing.assert_allclose(g.base_position(0.1),
+                               [0.025980762113533 - 0.05, 0.0, 0.015 + 0.0866025403784439], atol=1e-12)
+    # the base is above the centre: the gripper comes from above
+    assert g.base_position(0.1)[2] > g.center[2]
+
+
+def test_reconstruct_eq2_rotation_columns():
+    (g,) = reconstruct(np.zeros((1, 3)), [[1.0, 0.0, 0.0]], [0.05], [1.0])
+    # R = [b, a x b, a] with b = x, a = -z: a x b = -y
+    np.testing.assert_allclose(g.rotation, [[1, 0, 0], [0, -1, 0], [0, 0, -1]], atol=1e-15)
+    np.testing.assert_allclose(g.T_base_grasp[:3, :3], g.rotation)
+
+
+@settings(max_examples=100, deadline=None)
+@given(polar=st.floats(60.0, 120.0), azimuth=st.floats(-180.0, 180.0))
+def test_reconstruct_rotation_is_proper(polar, azimuth):
+    b = _baseline(polar, azimuth)
+    (g,) = reconstruct(np.ones((1, 3)), b[None], [0.03], [1.0])
+    R = g.rotation
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-12)
+    np.testing.assert_allclose(R[:, 0], b, atol=1e-12)
+    np.testing.assert_allclose(R[:, 2], approach_from_baseline(b), atol=1e-12)
+
+
+def test_reconstruct_skips_bad_rows_and_keeps_order():
+    P = np.arange(15, dtype=float).reshape(5, 3)
+    B = np.array([[1, 0, 0], [0, 0, 1], [0, 1, 0], [np.nan, 1, 0], [0, 0, 0]], dtype=float)
+    W = np.array([0.02, 0.02, 0.03, 0.02, 0.02])
+    S = np.array([0.1, 0.2, 0.3, 0.4, 0.5])
+    out = reconstruct(P, B, W, S, tile_index=[4, 5, 6, 7, 8])
+    assert [g.tile_index for g in out] == [4, 6]
+    np.testing.assert_allclose(out[1].contact, P[2])
+    # negative width and non-finite score are skipped too
+    out = reconstruct(P[:3], B[[0, 2, 2]], [-0.01, 0.02, 0.02], [1.0, np.inf, 1.0])
+    assert len(out) == 1 and out[0].contact[0] == 6.0
+
+
+def test_reconstruct_empty_and_shape_errors():
+    assert reconstruct(np.zeros((0, 3)), np.zeros((0, 3)), [], []) == ()
+    with pytest.raises(InputError):
+        reconstruct(np.zeros((2, 3)), np.zeros((3, 3)), [0, 0], [0, 0])
+    with pytest.raises(InputError):
+        reconstruct(np.zeros((2, 3)), np.ones((2, 3)), [0.0], [0.0, 0.0])

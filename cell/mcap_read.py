@@ -101,13 +101,15 @@ def read_log(path: Path | str, topics: Sequence[str] | None = None) -> LogConten
     try:
         f = open(path, "rb")  # noqa: SIM115
     except OSError as e:
-        raise CellError(f"cannot open MCAP file {path}: {e.strerror or e}. Fix: check the path and permissions") from e
+        raise CellError(
+            f"cannot open MCAP file {path}: {e.strerror or e}. Fix: check the path and its permissions"
+        ) from e
     with f:
         size = os.fstat(f.fileno()).st_size
         head = f.read(len(MAGIC))
         if head != MAGIC:
             if MAGIC.startswith(head):  # empty or torn inside the magic: a recorder killed at once
-                return LogContents([], truncated=True, summary_present=False, detail="file ends inside the MCAP magic")
+                return LogContents([], True, False, detail="file ends inside the MCAP magic")
             raise CellError(
                 f"{path} is not an MCAP file (its first bytes are {head[:8]!r}, not the MCAP magic). Fix: pass a "
                 f".mcap file written by cell.recorder"
@@ -153,10 +155,10 @@ def _walk(f: io.BufferedReader, size: int, path: Path, topics: set[str] | None) 
     while True:
         header = f.read(_RECORD_HEADER.size)
         if len(header) < _RECORD_HEADER.size:
-            stop = f"file ends at byte {pos} without a footer" if not header else f"torn record header at byte {pos}"
+            stop = f"torn record header at byte {pos}" if header else f"file ends at byte {pos} without a footer"
             break
         opcode, length = _RECORD_HEADER.unpack(header)
-        if False:
+        if length > size - pos - _RECORD_HEADER.size:
             stop = f"record (opcode 0x{opcode:02x}) at byte {pos} runs past the end of the file"
             break
         body = f.read(length)

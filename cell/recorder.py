@@ -503,7 +503,9 @@ class Recorder:
             return known[0]
         schema_id = self._schema_ids.get(schema_name)
         if schema_id is None:
-            schema_id = self._writer.register_schema(name=schema_name, encoding=schema_encoding, data=schema_data())
+            schema_id = self._writer.register_schema(
+                name=schema_name, encoding=schema_encoding, data=schema_data()
+            )
             self._schema_ids[schema_name] = schema_id
         channel_id = self._writer.register_channel(topic=topic, message_encoding=encoding, schema_id=schema_id)
         self._channels[topic] = (channel_id, schema_name)
@@ -764,7 +766,11 @@ class Recorder:
                 )
                 ann.points.append(
                     PointsAnnotation(
-                        timestamp=ts, type=PointsAnnotation.Type.POINTS, points=uv, outline_color=magenta, thickness=8.0
+                        timestamp=ts,
+                        type=PointsAnnotation.Type.POINTS,
+                        points=uv,
+                        outline_color=magenta,
+                        thickness=8.0,
                     )
                 )
         return ann
@@ -791,7 +797,7 @@ class Recorder:
             pose=at([0.0, 0.0, 0.0]),
             thickness=0.004,
             scale_invariant=False,
-            points=[Point3(x=0.0, y=0.0, z=-_FINGER_L - _PALM_H), Point3(x=0.0, y=0.0, z=-_FINGER_L - _PALM_H - _STEM_L)],
+            points=[Point3(z=-_FINGER_L - _PALM_H), Point3(z=-_FINGER_L - _PALM_H - _STEM_L)],
             color=colour,
         )
         return SceneEntity(
@@ -805,14 +811,18 @@ class Recorder:
         )
 
     def _scene(self, markers: list[Grasp], chosen: Grasp | None, cycle: int, t: int) -> SceneUpdate:
-        update = SceneUpdate(deletions=[SceneEntityDeletion(timestamp=_stamp(t), type=SceneEntityDeletion.Type.ALL)])
+        clear = SceneEntityDeletion(timestamp=_stamp(t), type=SceneEntityDeletion.Type.ALL)  # older than t
+        update = SceneUpdate(deletions=[clear])
         for rank, g in enumerate(markers):
             shade = 0.3 + 0.7 * float(np.clip(g.score, 0.0, 1.0)) if np.isfinite(g.score) else 0.3
             update.entities.append(
-                self._gripper_entity(g, f"grasp-{rank:03d}", _color(1.0, 0.55, 0.1, 0.25 + 0.4 * shade), rank, cycle, t)
+                self._gripper_entity(
+                    g, f"grasp-{rank:03d}", _color(1.0, 0.55, 0.1, 0.25 + 0.4 * shade), rank, cycle, t
+                )
             )
         if chosen is not None:
-            update.entities.append(self._gripper_entity(chosen, "chosen", _color(0.1, 0.9, 0.2, 1.0), -1, cycle, t))
+            green = _color(0.1, 0.9, 0.2, 1.0)
+            update.entities.append(self._gripper_entity(chosen, "chosen", green, -1, cycle, t))
         return update
 
     # -- robot, tree, events ---------------------------------------------------------------------------------
@@ -877,7 +887,8 @@ class Recorder:
         if not self._closed:
             fields = {k: v for k, v in event_dict.items() if k not in ("event", "level", "timestamp")}
             try:
-                self.log_event(str(event_dict.get("level", method_name)), str(event_dict.get("event", "")), **fields)
+                level = str(event_dict.get("level", method_name))
+                self.log_event(level, str(event_dict.get("event", "")), **fields)
             except CellError:
                 pass
         return event_dict

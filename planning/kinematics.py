@@ -76,7 +76,8 @@ _IK_CHECK_TOL = 1e-7
 def wrap_angle(q: np.ndarray | float) -> np.ndarray:
     """Wrap angles to (-pi, pi]."""
     q = np.asarray(q, dtype=float)
-    return np.pi - np.mod(np.pi - q, 2 * np.pi)
+    w = np.pi - np.mod(np.pi - q, 2 * np.pi)
+    return np.where(w <= -np.pi, w + 2 * np.pi, w)  # rounding can land exactly on -pi
 
 
 def dh_transform(theta: float, d: float, a: float, alpha: float) -> np.ndarray:

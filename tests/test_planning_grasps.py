@@ -38,9 +38,9 @@ def test_approach_hand_computed():
     # baseline 30 deg above horizontal in the x-z plane: a = (sin 30, 0, -cos 30)
     b = np.array([math.cos(math.radians(30)), 0.0, math.sin(math.radians(30))])
     np.testing.assert_allclose(approach_from_baseline(b), [0.5, 0.0, -math.sqrt(3) / 2], atol=1e-12)
-    # the same tilt below horizontal, along -y: a = (0, -sin 30, -cos 30)
+    # 30 deg below horizontal, along -y: a = -z - 0.5 b = (0, 0.433, -0.75) / 0.866 = (0, sin 30, -cos 30)
     b = np.array([0.0, -math.cos(math.radians(30)), -math.sin(math.radians(30))])
-    np.testing.assert_allclose(approach_from_baseline(b), [0.0, -0.5, -math.sqrt(3) / 2], atol=1e-12)
+    np.testing.assert_allclose(approach_from_baseline(b), [0.0, 0.5, -math.sqrt(3) / 2], atol=1e-12)
 
 
 @pytest.mark.parametrize("b", [[0, 0, 1], [0, 0, -1], [1e-4, 0, 1], [0, 0, 0], [np.nan, 0, 0], [1, 0]])

@@ -51,7 +51,8 @@ def make_frame(h: int = H, w: int = W, seed: int = 0, frame_id: int = 0) -> RGBD
     T = np.eye(4)
     T[:3, :3] = Rotation.from_euler("xyz", [170, 5, 30], degrees=True).as_matrix()
     T[:3, 3] = [0.61, -0.12, 1.35]
-    return RGBDFrame(color, depth, CameraIntrinsics(w, h, 60.0, 61.0, w / 2, h / 2), T, stamp_s=12.5, frame_id=frame_id)
+    intrinsics = CameraIntrinsics(w, h, 60.0, 61.0, w / 2, h / 2)
+    return RGBDFrame(color, depth, intrinsics, T, stamp_s=12.5, frame_id=frame_id)
 
 
 def make_grasp(x: float, score: float, tile: int = 0) -> Grasp:
@@ -93,7 +94,9 @@ def outcome(cycle: int, grasp: Grasp | None) -> PickOutcome:
         attempts=1 if grasp is not None else 0,
         grasp=grasp,
         collision=False if grasp is not None else None,
-        timings=CycleTimings(capture_s=0.1, plan=PlanTimings(0.01, 0.02, 0.03, 0.04), motion_s=2.5, cycle_s=3.0, sim_s=2.9),
+        timings=CycleTimings(
+            capture_s=0.1, plan=PlanTimings(0.01, 0.02, 0.03, 0.04), motion_s=2.5, cycle_s=3.0, sim_s=2.9
+        ),
     )
 
 
@@ -249,7 +252,8 @@ def test_json_records_round_trip(run):
     assert np.allclose(s1["grasp"]["baseline"], chosen.baseline) and s1["grasp"]["tile_index"] == 0
     assert s1["timings"]["cycle_s"] == 3.0 and s1["timings"]["plan"]["total_s"] == pytest.approx(0.1)
     plans = [m.data for m in by_topic(log.messages, "/planning/plan")]
-    assert plans[0]["counts"] == {"tiles": 6, "pga_tiles": 3, "selected_tiles": 2, "candidates": 4, "grasps": 3, "markers": 3}
+    counts = {"tiles": 6, "pga_tiles": 3, "selected_tiles": 2, "candidates": 4, "grasps": 3, "markers": 3}
+    assert plans[0]["counts"] == counts
     assert plans[0]["timings"]["pga_s"] == 0.02 and plans[0]["selected_tiles"] == [0, 4]
     assert np.allclose(plans[0]["chosen"]["approach"], chosen.approach) and plans[1]["chosen"] is None
     tiles = by_topic(log.messages, "/perception/pga_tiles")[0].data["tiles"]
@@ -466,7 +470,11 @@ def test_structlog_processor_copies_events(tmp_path):
     with Recorder(tmp_path / "s.mcap") as rec:
         logger = structlog.wrap_logger(
             structlog.PrintLogger(file=io.StringIO()),
-            processors=[structlog.processors.add_log_level, rec.structlog_processor, structlog.processors.KeyValueRenderer()],
+            processors=[
+                structlog.processors.add_log_level,
+                rec.structlog_processor,
+                structlog.processors.KeyValueRenderer(),
+            ],
         )
         logger.error("arm fault", device="arm")
     entry = read_messages(tmp_path / "s.mcap")[0].data

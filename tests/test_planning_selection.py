@@ -1,0 +1,119 @@
+"""Approach-region filter (eqs. 6-8) and selection order."""
+
+import math
+
+import numpy as np
+import pytest
+
+from cell.errors import InputError
+from cell.types import BinGeometry, Grasp
+from planning.selection import (approach_line_point, filter_approach_region, in_approach_region, rank_by_height,
+                                select_grasps)
+
+# bin floor centre (0.7, 0, 0), walls 0.15 m: top plane h = 0.15
+BIN = BinGeometry(center=(0.7, 0.0, 0.0), size_x=0.6, size_y=0.4, wall_height=0.15, x_limit=0.3, y_limit=0.2)
+
+
+def _grasp(center, approach, score=1.0, width=0.04):
+    a = np.asarray(approach, dtype=float)
+    a /= np.linalg.norm(a)
+    # any unit baseline perpendicular to a
+    h = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    b = h - (h @ a) * a
+    b /= np.linalg.norm(b)
+    contact = np.asarray(center, dtype=float) - 0.5 * width * b
+    return Grasp(contact=contact, width=width, approach=a, baseline=b, score=score)
+
+
+def test_eq8_vertical_approach_meets_plane_above_the_centre():
+    g = _grasp([0.65, 0.05, 0.04], [0, 0, -1])
+    assert approach_line_point(g, 0.15) == pytest.approx((0.65, 0.05), abs=1e-12)
+
+
+def test_eq8_tilted_approaches_by_hand():
+    # a = (1, 0, -1)/sqrt 2, centre z = 0.05: x = x_a (h - z)/z_a + x_g = -(0.10) + 0.7 = 0.6
+    g = _grasp([0.7, 0.0, 0.05], [1, 0, -1])
+    assert approach_line_point(g, 0.15) == pytest.approx((0.6, 0.0), abs=1e-12)
+    # a = (0, 1, -2)/sqrt 5: y = 1 * 0.10 / (-2) = -0.05
+    g = _grasp([0.7, 0.0, 0.05], [0, 1, -2])
+    assert approach_line_point(g, 0.15) == pytest.approx((0.7, -0.05), abs=1e-12)
+    # a = (-3, 4, -5)/sqrt 50, centre (0.5, 0.1, 0.0), h = 0.25: t = 0.25/(-5): x = 0.5 + 0.15, y = 0.1 - 0.2
+    g = _grasp([0.5, 0.1, 0.0], [-3, 4, -5])
+    assert approach_line_point(g, 0.25) == pytest.approx((0.65, -0.1), abs=1e-12)
+
+
+def test_eq8_horizontal_approach_raises():
+    with pytest.raises(InputError):
+        approach_line_point(_grasp([0.7, 0, 0.05], [1, 0, 0]), 0.15)
+
+
+def test_eq6_inside_and_outside_the_rectangle():
+    # crossing at x = 0.6: |0.6 - 0.7| = 0.1 <= 0.3 -> inside
+    g = _grasp([0.7, 0.0, 0.05], [1, 0, -1])
+    assert in_approach_region(g, BIN)
+    # same grasp, x_limit 0.05 < 0.1 -> outside
+    tight = BinGeometry(center=(0.7, 0.0, 0.0), size_x=0.6, size_y=0.4, wall_height=0.15, x_limit=0.05,
+                        y_limit=0.2)
+    assert not in_approach_region(g, tight)
+    # near the +x wall, approach tilted so the line leaves through the +x wall: centre x 0.95, a_x = -1 ->
+    # crossing x = 0.95 + 0.10 = 1.05 > 1.0 -> outside although the centre itself is inside
+    g = _grasp([0.95, 0.0, 0.05], [-1, 0, -1])
+    assert approach_line_point(g, BIN.top_z) == pytest.approx((1.05, 0.0))
+    assert not in_approach_region(g, BIN)
+    # tilted the other way, the same centre passes: crossing x = 0.85
+    assert in_approach_region(_grasp([0.95, 0.0, 0.05], [1, 0, -1]), BIN)
+    # y limit: crossing y = 0.15 + 0.10 = 0.25 > 0.2 -> outside
+    assert not in_approach_region(_grasp([0.7, 0.15, 0.05], [0, -1, -1]), BIN)
+    assert in_approach_region(_grasp([0.7, 0.15, 0.05], [0, 1, -1]), BIN)
+    # border counts as inside: crossing exactly at x = 0.4 (|dx| = 0.3)
+    assert in_approach_region(_grasp([0.5, 0.0, 0.05], [1, 0, -1]), BIN)
+
+
+def test_grasp_above_the_top_plane_uses_its_own_xy():
+    # centre above h: the line crossing (eq. 8, extended downward) would be outside, but the gripper never
+    # crosses the top plane; inside iff the centre's x, y are in the rectangle
+    g = _grasp([0.98, 0.0, 0.30], [1, 0, -0.2])
+    x, _ = approach_line_point(g, BIN.top_z)
+    assert abs(x - 0.7) > 0.3  # eq. (8) alone would reject it
+    assert in_approach_region(g, BIN)
+    assert not in_approach_region(_grasp([1.05, 0.0, 0.30], [0, 0, -1]), BIN)
+
+
+def test_non_downward_approach_below_the_rim_is_rejected():
+    assert not in_approach_region(_grasp([0.7, 0.0, 0.05], [1, 0, 0]), BIN)
+    assert not in_approach_region(_grasp([0.7, 0.0, 0.05], [0, 0, 1]), BIN)
+    assert in_approach_region(_grasp([0.7, 0.0, 0.05], [0, 0, -1]), BIN)
+
+
+def test_selection_filters_then_ranks_by_height_then_score():
+    low = _grasp([0.70, 0.00, 0.02], [0, 0, -1], score=0.9)
+    high = _grasp([0.70, 0.05, 0.08], [0, 0, -1], score=0.1)
+    mid_a = _grasp([0.60, 0.00, 0.05], [0, 0, -1], score=0.4)
+    mid_b = _grasp([0.65, 0.00, 0.05], [0, 0, -1], score=0.8)
+    mid_c = _grasp([0.75, 0.00, 0.05], [0, 0, -1], score=0.4)  # same height and score as mid_a
+    outside = _grasp([0.95, 0.0, 0.09], [-1, 0, -1], score=1.0)  # highest (crosses at x 1.01), but approaches through the wall
+    ranked = select_grasps([low, mid_a, outside, high, mid_c, mid_b], BIN)
+    assert ranked == (high, mid_b, mid_a, mid_c, low)
+    assert select_grasps([low, mid_c, mid_a, outside, high, mid_b], BIN) == (high, mid_b, mid_c, mid_a, low)
+    assert filter_approach_region([low, outside, high], BIN) == (low, high)
+    assert rank_by_height([low, outside, high]) == (outside, high, low)
+    assert select_grasps([], BIN) == ()
+
+
+def test_selection_never_returns_a_grasp_outside_the_region():
+    rng = np.random.default_rng(3)
+    gs = []
+    for _ in range(200):
+        c = [rng.uniform(0.3, 1.1), rng.uniform(-0.3, 0.3), rng.uniform(0.0, 0.2)]
+        a = rng.normal(size=3)
+        a[2] = -abs(a[2]) - 0.05
+        gs.append(_grasp(c, a, score=float(rng.uniform())))
+    ranked = select_grasps(gs, BIN)
+    assert 0 < len(ranked) < len(gs)
+    heights = [g.center[2] for g in ranked]
+    assert heights == sorted(heights, reverse=True)
+    for g in ranked:
+        if g.center[2] <= BIN.top_z:
+            x, y = approach_line_point(g, BIN.top_z)
+            assert abs(x - 0.7) <= 0.3 + 1e-12 and abs(y) <= 0.2 + 1e-12
+    assert math.isclose(sum(in_approach_region(g, BIN) for g in gs), len(ranked))

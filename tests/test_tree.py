@@ -1,0 +1,169 @@
+"""The pick-cycle tree, ticked one tick at a time on scripted devices (no physics)."""
+
+from __future__ import annotations
+
+import numpy as np
+import py_trees
+import pytest
+from py_trees.common import Status
+
+from behaviours.tree import build_tree, init_blackboard
+from cell.config import CellConfig
+from cell.types import OutcomeKind, SafetyStatus
+from tests.fakes import ScriptedPlanner, reachable_grasp, scripted_backend
+
+
+@pytest.fixture()
+def cfg():
+    return CellConfig()
+
+
+def make(cfg, planner=None, **gripper_kw):
+    py_trees.blackboard.Blackboard.clear()
+    init_blackboard()
+    backend = scripted_backend(**gripper_kw)
+    planner = planner or ScriptedPlanner()
+    root = build_tree(backend, planner, cfg)
+    tree = py_trees.trees.BehaviourTree(root)
+    bb = py_trees.blackboard.Client(name="test", namespace="/cell")
+    for k in ("failure", "attempts", "delivered", "ranked", "pick_plan"):
+        bb.register_key(k, access=py_trees.common.Access.READ)
+    return tree, root, backend, bb
+
+
+def statuses(root) -> dict[str, Status]:
+    return {b.name: b.status for b in root.iterate()}
+
+
+def run_to_end(tree, root, limit=500, on_tick=None) -> int:
+    for n in range(1, limit + 1):
+        tree.tick()
+        if on_tick:
+            on_tick(n, statuses(root))
+        if root.status != Status.RUNNING:
+            return n
+    raise AssertionError("tree did not finish")
+
+
+def test_first_ticks_follow_the_cycle_order(cfg):
+    tree, root, backend, bb = make(cfg)
+    tree.tick()
+    s = statuses(root)
+    assert s["Robot healthy"] == Status.SUCCESS
+    assert s["Reset cycle"] == Status.SUCCESS
+    assert s["Go home"] == Status.RUNNING
+    assert s["Capture"] == Status.INVALID  # not reached while the arm is still moving
+    assert backend.camera.captures == 0
+    tree.tick()
+    assert statuses(root)["Go home"] == Status.RUNNING
+    tree.tick()  # the scripted move takes 3 polls
+    s = statuses(root)
+    for name in ("Go home", "Capture", "Find PGAs", "Detect contacts", "Filter approach region",
+                 "Select highest", "Next candidate"):
+        assert s[name] == Status.SUCCESS, name
+    assert s["Open gripper"] == Status.RUNNING
+    assert s["Pre-grasp"] == Status.INVALID
+    assert backend.camera.captures == 1
+    assert root.status == Status.RUNNING
+
+
+def test_successful_cycle_commands_the_pick_motions_in_order(cfg):
+    tree, root, backend, bb = make(cfg)
+    run_to_end(tree, root)
+    assert root.status == Status.SUCCESS
+    assert bb.delivered is True
+    assert [k for k, _ in backend.arm.moves] == ["joints", "joints", "linear", "linear", "joints"]
+    plan = bb.pick_plan
+    np.testing.assert_allclose(backend.arm.moves[1][1], plan.q_pregrasp)
+    np.testing.assert_allclose(backend.arm.moves[2][1], plan.T_base_grasp)
+    np.testing.assert_allclose(backend.arm.moves[3][1], plan.T_base_lift)
+    np.testing.assert_allclose(backend.arm.moves[4][1], cfg.motion.place_joints)
+    assert len(bb.attempts) == 1 and bb.attempts[0].held is True
+    # The highest candidate (z = 0.05) goes first.
+    assert bb.ranked[0].center[2] == pytest.approx(0.05)
+
+
+def test_missed_grasp_backs_off_and_tries_the_next_candidate(cfg):
+    tree, root, backend, bb = make(cfg, holds=(2,))
+    run_to_end(tree, root)
+    assert root.status == Status.SUCCESS
+    assert len(bb.attempts) == 2
+    assert bb.attempts[0].held is False and bb.attempts[1].held is True
+    kinds = [k for k, _ in backend.arm.moves]
+    # home, (pregrasp, approach, lift, retreat), (pregrasp, approach, lift), place
+    assert kinds == ["joints", "joints", "linear", "linear", "linear", "joints", "linear", "linear", "joints"]
+    assert backend.gripper.closes == 2
+
+
+def test_all_candidates_missed_ends_the_cycle_as_missed(cfg):
+    tree, root, backend, bb = make(cfg, holds=())
+    run_to_end(tree, root)
+    assert root.status == Status.FAILURE
+    assert bb.failure.kind is OutcomeKind.MISSED
+    assert len(bb.attempts) == 2  # only two candidates exist although three tries are allowed
+    assert bb.delivered is False
+    assert backend.arm.moves[-1][0] == "linear"  # ended by backing off, not by going to the place bin
+
+
+def test_retry_count_bounds_the_attempts(cfg):
+    cfg1 = cfg.with_overrides(cycle={"retries_per_capture": 0})
+    tree, root, backend, bb = make(cfg1, holds=())
+    run_to_end(tree, root)
+    assert root.status == Status.FAILURE
+    assert len(bb.attempts) == 1
+
+
+def test_protective_stop_halts_motion_and_fails_the_cycle(cfg):
+    tree, root, backend, bb = make(cfg)
+    stopped_at = {}
+
+    def on_tick(n, s):
+        if s.get("Pre-grasp") == Status.RUNNING and not stopped_at:
+            backend.arm.safety = SafetyStatus.PROTECTIVE_STOP
+            stopped_at["tick"] = n
+            stopped_at["moves"] = len(backend.arm.moves)
+
+    run_to_end(tree, root, on_tick=on_tick)
+    assert root.status == Status.FAILURE
+    assert bb.failure.kind is OutcomeKind.FAULT
+    assert "protective_stop" in bb.failure.reason
+    assert backend.arm.stops >= 1  # the running pre-grasp move was stopped
+    assert len(backend.arm.moves) == stopped_at["moves"]  # and nothing new was commanded
+
+
+def test_camera_error_is_a_fault_not_a_crash(cfg):
+    tree, root, backend, bb = make(cfg)
+    backend.camera.fail_next = True
+    run_to_end(tree, root)
+    assert root.status == Status.FAILURE
+    assert bb.failure.kind is OutcomeKind.FAULT
+    assert "frame timeout" in bb.failure.reason
+    assert [k for k, _ in backend.arm.moves] == ["joints"]  # only the move home
+
+
+def test_empty_bin_ends_with_bin_empty(cfg):
+    tree, root, backend, bb = make(cfg, planner=ScriptedPlanner(empty=True))
+    run_to_end(tree, root)
+    assert bb.failure.kind is OutcomeKind.BIN_EMPTY
+
+
+def test_unreachable_candidates_are_skipped_without_motion(cfg):
+    far = [reachable_grasp(x=3.0), reachable_grasp(x=-3.0, y=2.0)]
+    tree, root, backend, bb = make(cfg, planner=ScriptedPlanner(candidates=far))
+    run_to_end(tree, root)
+    assert root.status == Status.FAILURE
+    # Filtered out by the approach region (outside the bin), or unreachable: no grasp motion either way.
+    assert bb.failure.kind in (OutcomeKind.UNREACHABLE, OutcomeKind.NO_GRASP)
+    assert [k for k, _ in backend.arm.moves] == ["joints"]
+
+
+def test_drop_during_transport_is_detected_before_release(cfg):
+    tree, root, backend, bb = make(cfg)
+
+    def on_tick(n, s):
+        if s.get("To place bin") == Status.RUNNING:
+            backend.gripper.holding = False
+
+    run_to_end(tree, root, on_tick=on_tick)
+    assert root.status == Status.FAILURE
+    assert bb.failure.kind is OutcomeKind.DROPPED

@@ -26,14 +26,17 @@ from perception.cloud import _project
 
 #: Contour pixels kept for pairing; above this they are subsampled with a fixed stride (deterministic).
 MAX_CONTOUR_POINTS = 3000
-#: Sobel aperture: 5x5 smooths enough that ~1 mm depth noise at 1 m stays well under the 0.25 m/m threshold.
+#: Gaussian pre-smoothing (pixels) and Sobel aperture of the gradient. Together they bring the gradient of
+#: 1 mm depth noise at 1 m (2.2 mm pixels) to ~0.07 m/m rms (a 3x3 Sobel alone: 0.28, above the threshold).
+GRADIENT_SIGMA_PX = 1.0
 SOBEL_KSIZE = 5
 _SOBEL_SCALE = 1.0 / 128.0  # a 5x5 Sobel of a unit ramp is 128: this gives depth change per pixel
-#: Pixels either side of a contour pixel compared by the object-side test (the 5x5 Sobel's half support).
-SIDE_STEP_PX = 2
-#: Where the finger probe looks, as fractions of a finger width out from the contour, and the least offset.
-PROBE_FRACTIONS = (0.5, 1.0)
+#: One-pixel depth rises compared by the object-side test, ahead of a contour pixel (>= MIN_PROBE_PX).
+SIDE_WINDOW_PX = 3
+#: The finger strip beside a contour pixel starts this many pixels out (past the edge's own pixels) and ends
+#: a finger width (``cfg.finger_clearance``) out; past holes, the ray reads up to PROBE_REACH finger widths.
 MIN_PROBE_PX = 3.0
+PROBE_REACH = 2.0
 #: Scale of the normalisation of ``tile_input``: (depth - median) / this, clipped to [-3, 3].
 TILE_INPUT_SCALE = 0.05
 
@@ -120,6 +123,22 @@ def _sample(img: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     return img[r, c]
 
 
+def _valid_ray(depth: np.ndarray, valid: np.ndarray, filled: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+               dr: np.ndarray, dc: np.ndarray, reach: int) -> np.ndarray:
+    """(n, reach) depths at 1..reach pixels along (dr, dc) from each pixel, invalid samples replaced by the
+    next valid sample farther along (the inpainted value where none is left within reach)."""
+    k = np.arange(1, reach + 1, dtype=np.float64)[None, :]
+    rr = rows[:, None] + k * dr[:, None]
+    cc = cols[:, None] + k * dc[:, None]
+    ok = _sample(valid, rr, cc)
+    out = np.where(ok, _sample(depth, rr, cc), _sample(filled, rr, cc)).astype(np.float64)
+    for j in range(reach - 2, -1, -1):
+        take = ~ok[:, j] & ok[:, j + 1]
+        out[take, j] = out[take, j + 1]
+        ok[:, j] |= ok[:, j + 1]
+    return out
+
+
 def _check_box(box, h: int, w: int) -> tuple[int, int, int, int]:
     if box is None:
         return 0, h, 0, w
@@ -134,14 +153,17 @@ def find_couples(depth: np.ndarray, intrinsics: CameraIntrinsics, cfg: Perceptio
     """Antipodal contour couples of a metric depth image (0/NaN = invalid), optionally only in ``box``
     (``row0, row1, col0, col1``, half-open; both points of a couple lie in it).
 
-    1. Invalid depth is inpainted (the filled values only serve the gradient and the probes; a contour pixel
-       must itself be valid).
-    2. Gradient: 5x5 Sobel of depth per pixel, times ``f / depth`` (the inverse pixel footprint): m/m.
-       Contour pixel: magnitude > ``cfg.gradient_threshold``, on the object side of the edge (its depth is
-       below the mean of the depths 2 px ahead and 2 px behind along the gradient).
-    3. Free for a finger: the depth at half and at one finger width (``cfg.finger_clearance`` m, converted to
-       pixels at the point's depth, at least 3 px) out along the gradient is at least
-       ``cfg.finger_clearance`` deeper than the contour pixel.
+    1. Invalid depth is inpainted for the gradient only. A contour pixel must itself be valid, and the
+       depths read along its gradient skip invalid pixels (each takes the next valid depth beyond it), so a
+       hole is neither an edge nor free space; an edge seen across a shadow band still counts.
+    2. Gradient: 5x5 Sobel of the depth (Gaussian-smoothed, sigma 1 px) per pixel, times ``f / depth`` (the
+       inverse pixel footprint): m/m.
+       Contour pixel: magnitude > ``cfg.gradient_threshold``, and the nearer pixel of the edge: the rise of
+       depth from it to the next pixel along the gradient is positive and the largest of the one-pixel rises
+       from one pixel behind to 3 pixels ahead (a one-pixel-thin contour on the object side).
+    3. Free for a finger: every depth from 3 px to one finger width (``cfg.finger_clearance`` m, converted to
+       pixels at the point's depth) out along the gradient is at least ``cfg.finger_clearance`` deeper than
+       the contour pixel.
     4. Couples (cKDTree pairs within the pixel radius of ``max_width``): gradients opposite within
        ``cfg.couple_angle_tol_deg``, the segment p1 -> p2 against g1 and along g2 within the same tolerance
        (angles in the metric image plane), 3-D distance below ``max_width``.
@@ -163,15 +185,17 @@ def find_couples(depth: np.ndarray, intrinsics: CameraIntrinsics, cfg: Perceptio
         return Couples.empty()
     z_min = float(inner[inner_valid].min())
     probe_px_max = cfg.finger_clearance * max(fx, fy) / z_min
-    m = int(math.ceil(max(probe_px_max, MIN_PROBE_PX))) + SOBEL_KSIZE
+    m = int(math.ceil(max(PROBE_REACH * probe_px_max, MIN_PROBE_PX, SIDE_WINDOW_PX + 1))) + SOBEL_KSIZE \
+        + int(math.ceil(3 * GRADIENT_SIGMA_PX))
     R0, R1, C0, C1 = max(r0 - m, 0), min(r1 + m, h), max(c0 - m, 0), min(c1 + m, w)
     crop = np.asarray(depth[R0:R1, C0:C1], dtype=np.float32)
     with np.errstate(invalid="ignore"):
         valid = np.isfinite(crop) & (crop > 0)
     filled = _fill_invalid(crop, valid)
     z_safe = np.maximum(filled, 1e-3)
-    gx = cv2.Sobel(filled, cv2.CV_32F, 1, 0, ksize=SOBEL_KSIZE, scale=_SOBEL_SCALE) * (fx / z_safe)
-    gy = cv2.Sobel(filled, cv2.CV_32F, 0, 1, ksize=SOBEL_KSIZE, scale=_SOBEL_SCALE) * (fy / z_safe)
+    smooth = cv2.GaussianBlur(filled, (0, 0), GRADIENT_SIGMA_PX)
+    gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=SOBEL_KSIZE, scale=_SOBEL_SCALE) * (fx / z_safe)
+    gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=SOBEL_KSIZE, scale=_SOBEL_SCALE) * (fy / z_safe)
     mag = np.hypot(gx, gy)
 
     cand = valid & (mag > cfg.gradient_threshold)
@@ -189,16 +213,26 @@ def find_couples(depth: np.ndarray, intrinsics: CameraIntrinsics, cfg: Perceptio
     pn = np.hypot(pu, pv)
     pu, pv = pu / pn, pv / pn
 
-    ahead = _sample(filled, rows + SIDE_STEP_PX * pv, cols + SIDE_STEP_PX * pu)
-    behind = _sample(filled, rows - SIDE_STEP_PX * pv, cols - SIDE_STEP_PX * pu)
-    keep = zp < 0.5 * (ahead + behind)
+    # Depth along the gradient ray, 1..reach pixels ahead, read from *valid* pixels only: an invalid sample
+    # takes the value of the next valid one beyond it (holes are unknown, not edges and not free space).
+    probe_px = cfg.finger_clearance * np.hypot(nx * fx, ny * fy) / zp  # a finger width in pixels, along g
+    reach = int(math.ceil(max(PROBE_REACH * float(probe_px.max()), MIN_PROBE_PX, SIDE_WINDOW_PX + 1)))
+    ray = _valid_ray(crop, valid, filled, rows, cols, pv, pu, reach)
 
-    probe_px = cfg.finger_clearance * np.hypot(nx * fx, ny * fy) / zp  # finger width in pixels, along g
-    probe_min = np.full(rows.size, np.inf)
-    for frac in PROBE_FRACTIONS:
-        off = np.maximum(frac * probe_px, MIN_PROBE_PX)
-        probe_min = np.minimum(probe_min, _sample(filled, rows + off * pv, cols + off * pu))
-    keep &= probe_min >= zp + cfg.finger_clearance
+    # Object side: the pixel just before the largest one-pixel rise of depth along the gradient, among the
+    # rises from one pixel behind to SIDE_WINDOW_PX ahead (one-pixel-thin, robust to noise beside a step).
+    behind = _sample(filled, rows - pv, cols - pu)
+    behind = np.where(_sample(valid, rows - pv, cols - pu), behind, zp)
+    rise = ray[:, 0] - zp
+    keep = (rise > 0) & (rise >= zp - behind)
+    for k in range(1, SIDE_WINDOW_PX + 1):
+        keep &= rise >= ray[:, k] - ray[:, k - 1]
+
+    # Free for a finger: everything from MIN_PROBE_PX to a finger width ahead is finger_clearance deeper.
+    offs = np.arange(1, reach + 1, dtype=np.float64)[None, :]
+    in_strip = (offs >= MIN_PROBE_PX) & (offs <= np.maximum(probe_px, MIN_PROBE_PX)[:, None] + 0.5)
+    strip_min = np.where(in_strip, ray, np.inf).min(axis=1)
+    keep &= strip_min >= zp + cfg.finger_clearance
 
     idx = np.flatnonzero(keep)
     if idx.size > MAX_CONTOUR_POINTS:
@@ -217,17 +251,18 @@ def find_couples(depth: np.ndarray, intrinsics: CameraIntrinsics, cfg: Perceptio
     if pairs.shape[0] == 0:
         return Couples.empty()
     a, b = pairs[:, 0], pairs[:, 1]
+    cos_tol = math.cos(math.radians(cfg.couple_angle_tol_deg))
+    ok = nx[a] * nx[b] + ny[a] * ny[b] <= -cos_tol  # opposite gradients (cheapest test first)
+    a, b = a[ok], b[ok]
     seg = P[b] - P[a]
-    width = np.linalg.norm(seg, axis=1)
+    width = np.sqrt(np.einsum("ij,ij->i", seg, seg))
     sxy = np.hypot(seg[:, 0], seg[:, 1])
     ok = (width < max_width) & (sxy > 0)
     a, b, seg, width, sxy = a[ok], b[ok], seg[ok], width[ok], sxy[ok]
-    cos_tol = math.cos(math.radians(cfg.couple_angle_tol_deg))
-    opposite = nx[a] * nx[b] + ny[a] * ny[b] <= -cos_tol
     along_a = (seg[:, 0] * nx[a] + seg[:, 1] * ny[a]) / sxy
     along_b = (seg[:, 0] * nx[b] + seg[:, 1] * ny[b]) / sxy
     # a -> b must point against a's gradient and along b's (the reverse order gives the same test).
-    ok = opposite & (along_a <= -cos_tol) & (along_b >= cos_tol)
+    ok = (along_a <= -cos_tol) & (along_b >= cos_tol)
     a, b, width = a[ok], b[ok], width[ok]
     order = np.lexsort((b, a))
     a, b, width = a[order], b[order], width[order]

@@ -44,6 +44,7 @@ __all__ = [
     "fk_all",
     "ik_all",
     "ik",
+    "ik_solutions",
     "T_flange_tcp",
     "wrap_angle",
 ]
@@ -208,6 +209,49 @@ def ik_all(T_base_flange: np.ndarray, dh: DHParams = UR10_DH, q6_singular: float
     return np.array(out).reshape(-1, 6)
 
 
+def ik_solutions(
+    T_base_flange: np.ndarray,
+    q_seed: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    weights: np.ndarray | None = None,
+    dh: DHParams = UR10_DH,
+    accept: Callable[[np.ndarray], bool] | None = None,
+) -> np.ndarray:
+    """Every IK branch of ``T_base_flange`` within ``[lower, upper]``, nearest ``q_seed`` first, as (n, 6).
+
+    Each solution of :func:`ik_all` has each joint shifted by the multiple of 2 pi, among those that keep it
+    within its limits, nearest the seed's joint (the cost is separable per joint); a solution with a joint that
+    no shift brings within its limits is dropped. The distance is ``sqrt(sum(w_i (q_i - seed_i)^2))`` with
+    ``weights`` (default :data:`DEFAULT_JOINT_WEIGHTS`). At a wrist singularity joint 6 is set to the seed's
+    joint 6. ``accept(q)``, when given, must return True for a solution to be kept (e.g. a check that no link
+    goes below the table).
+    """
+    seed = _check_q(q_seed)
+    lo = np.asarray(lower, dtype=float).reshape(6)
+    hi = np.asarray(upper, dtype=float).reshape(6)
+    if np.any(lo > hi):
+        raise InputError("joint lower limits must not exceed the upper limits")
+    w = np.asarray(DEFAULT_JOINT_WEIGHTS if weights is None else weights, dtype=float).reshape(6)
+    eps = 1e-9
+    found: list[tuple[float, np.ndarray]] = []
+    for q in ik_all(T_base_flange, dh, q6_singular=float(wrap_angle(seed[5]))):
+        k_min = np.ceil((lo - eps - q) / (2 * np.pi)).astype(int)
+        k_max = np.floor((hi + eps - q) / (2 * np.pi)).astype(int)
+        if np.any(k_min > k_max):
+            continue
+        cand = np.empty(6)
+        for jn in range(6):
+            options = q[jn] + 2 * np.pi * np.arange(k_min[jn], k_max[jn] + 1)
+            cand[jn] = options[np.argmin(np.abs(options - seed[jn]))]
+        cand = np.clip(cand, lo, hi)  # only moves a joint that sits within eps of its limit
+        if accept is not None and not accept(cand):
+            continue
+        found.append((float(np.sqrt(np.sum(w * (cand - seed) ** 2))), cand))
+    found.sort(key=lambda cq: cq[0])
+    return np.array([q for _, q in found]).reshape(-1, 6)
+
+
 def ik(
     T_base_flange: np.ndarray,
     q_seed: np.ndarray,
@@ -217,35 +261,7 @@ def ik(
     dh: DHParams = UR10_DH,
     accept: Callable[[np.ndarray], bool] | None = None,
 ) -> np.ndarray | None:
-    """The IK solution within ``[lower, upper]`` closest to ``q_seed``, or ``None`` if there is none.
-
-    Every solution of :func:`ik_all` is considered with each joint shifted by any multiple of 2 pi that keeps it
-    within its limits (per joint, the shift nearest the seed); the distance is
-    ``sqrt(sum(w_i (q_i - seed_i)^2))`` with ``weights`` (default :data:`DEFAULT_JOINT_WEIGHTS`). At a wrist
-    singularity joint 6 is set to the seed's joint 6. ``accept(q)``, when given, must return True for a
-    solution to be considered (e.g. a check that no link goes below the table).
-    """
-    seed = _check_q(q_seed)
-    lo = np.asarray(lower, dtype=float).reshape(6)
-    hi = np.asarray(upper, dtype=float).reshape(6)
-    if np.any(lo > hi):
-        raise InputError("joint lower limits must not exceed the upper limits")
-    w = np.asarray(DEFAULT_JOINT_WEIGHTS if weights is None else weights, dtype=float).reshape(6)
-    eps = 1e-9
-    best, best_cost = None, math.inf
-    for q in ik_all(T_base_flange, dh, q6_singular=float(wrap_angle(seed[5]))):
-        # Per joint (the cost is separable), the 2 pi shift nearest the seed among those within the limits.
-        k_min = np.ceil((lo - eps - q) / (2 * np.pi)).astype(int)
-        k_max = np.floor((hi + eps - q) / (2 * np.pi)).astype(int)
-        if np.any(k_min > k_max):
-            continue
-        cand = np.empty(6)
-        for jn in range(6):
-            options = q[jn] + 2 * np.pi * np.arange(k_min[jn], k_max[jn] + 1)
-            cand[jn] = options[np.argmin(np.abs(options - seed[jn]))]
-        if accept is not None and not accept(cand):
-            continue
-        cost = float(np.sqrt(np.sum(w * (cand - seed) ** 2)))
-        if cost < best_cost:
-            best, best_cost = cand, cost
-    return best
+    """The IK solution within ``[lower, upper]`` closest to ``q_seed`` (also considering the ±2 pi equivalents
+    of each joint), or ``None`` if there is none; see :func:`ik_solutions` for the distance and ``accept``."""
+    sols = ik_solutions(T_base_flange, q_seed, lower, upper, weights, dh, accept)
+    return sols[0].copy() if len(sols) else None

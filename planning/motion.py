@@ -117,6 +117,9 @@ class _Solver:
     def solve(self, T_base_tcp: np.ndarray, seed: np.ndarray) -> np.ndarray | None:
         return kin.ik(T_base_tcp @ self.T_tcp_flange, seed, self.lower, self.upper, accept=self.accept)
 
+    def branches(self, T_base_tcp: np.ndarray, seed: np.ndarray) -> np.ndarray:
+        return kin.ik_solutions(T_base_tcp @ self.T_tcp_flange, seed, self.lower, self.upper, accept=self.accept)
+
     def unreachable(self, what: str, T: np.ndarray) -> UnreachableError:
         p = np.round(T[:3, 3], 4).tolist()
         return UnreachableError(
@@ -148,18 +151,26 @@ def _plan_one(T_grasp: np.ndarray, seed: np.ndarray, motion: MotionConfig, bin: 
     T_lift = T_grasp.copy()
     T_lift[2, 3] = max(bin.top_z, float(T_grasp[2, 3])) + motion.lift_height
 
-    q_pre = solver.solve(T_pre, seed)
-    if q_pre is None:
+    pre_branches = solver.branches(T_pre, seed)
+    if len(pre_branches) == 0:
         raise solver.unreachable("pregrasp waypoint", T_pre)
-    q_g = solver.solve(T_grasp, q_pre)
-    if q_g is None:
+    if solver.solve(T_grasp, seed) is None:
         raise solver.unreachable("grasp waypoint", T_grasp)
-    if solver.solve(T_lift, q_g) is None:
+    if solver.solve(T_lift, seed) is None:
         raise solver.unreachable("lift waypoint", T_lift)
-    q_grasp = solver.walk(linear_path(T_pre, T_grasp, step), q_pre, "approach (pregrasp -> grasp)")
-    q_lift = solver.walk(linear_path(T_grasp, T_lift, step), q_grasp, "lift (grasp -> lift)")
-    return T_pre, T_lift, q_pre, q_grasp, q_lift
-
+    # The pregrasp branch nearest the seed whose straight approach and lift are continuous; a nearer branch
+    # can be one that would have to switch elbow or shoulder half-way (a joint jump), so try them in order.
+    first_error: UnreachableError | None = None
+    for q_pre in pre_branches:
+        try:
+            q_grasp = solver.walk(linear_path(T_pre, T_grasp, step), q_pre, "approach (pregrasp -> grasp)")
+            q_lift = solver.walk(linear_path(T_grasp, T_lift, step), q_grasp, "lift (grasp -> lift)")
+        except UnreachableError as err:
+            first_error = first_error or err
+            continue
+        return T_pre, T_lift, q_pre, q_grasp, q_lift
+    assert first_error is not None
+    raise UnreachableError(f"{first_error} (on every one of the {len(pre_branches)} IK branches of the pregrasp)")
 
 def plan_pick(
     grasp: Grasp,
@@ -180,9 +191,10 @@ def plan_pick(
       lift_height`` if the centre is above the bin's top plane), same orientation.
 
     Joints come from :func:`planning.kinematics.ik` on the flange target ``T_tcp @ inv(T_flange_tcp(d))``
-    within ``motion.joint_lower/upper``: the pregrasp closest to ``q_seed``, then every point of the straight
-    approach and lift lines (``step`` apart) seeded with the previous one, no joint moving more than
-    ``max_joint_step`` between neighbours. Solutions with the elbow or wrist (DH frames 2-4) below
+    within ``motion.joint_lower/upper``: the pregrasp branch closest to ``q_seed`` from which every point of
+    the straight approach and lift lines (``step`` apart, each solved from the previous one) is reachable with
+    no joint moving more than ``max_joint_step`` between neighbours (farther branches are tried in order when
+    a nearer one fails). Solutions with the elbow or wrist (DH frames 2-4) below
     ``min_link_z`` (default: ``bin.floor_z``) are not used. Both finger orderings (``b`` and ``-b``, i.e. tool
     turned by pi about ``a``) are planned; the one whose pregrasp joints are closer to ``q_seed`` (the same
     arm, so in effect the wrist-3 rotation closer to the seed) wins, the unflipped one on a tie.

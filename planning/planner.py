@@ -23,7 +23,7 @@ import numpy as np
 
 from cell.config import CellConfig
 from cell.errors import ConfigError, InputError
-from cell.types import BinGeometry, CameraIntrinsics, ContactStage, Grasp, PGAStage, PlanResult, PlanTimings, RGBDFrame
+from cell.types import BinGeometry, ContactStage, Grasp, PGAStage, PGATile, PlanResult, PlanTimings, RGBDFrame
 from planning.grasps import reconstruct
 from planning.selection import select_grasps
 
@@ -32,6 +32,7 @@ __all__ = [
     "StagedPlanner",
     "GeometricPlanner",
     "make_planner",
+    "as_staged",
     "register_planner",
     "planner_names",
     "MIN_VALID_FRACTION",
@@ -77,30 +78,6 @@ class StagedPlanner(Planner, Protocol):
     def detect_contacts(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage) -> ContactStage: ...
 
 
-def _bin_pixel_box(intr: CameraIntrinsics, T_base_camera: np.ndarray, bin: BinGeometry
-                   ) -> tuple[int, int, int, int] | None:
-    """Pixel box ``(row0, row1, col0, col1)`` (half-open, clipped to the image) that holds the projection of the
-    bin's floor and top rectangles; ``None`` when none of it is in front of the camera or in the image."""
-    cx, cy, _ = bin.center
-    xs = (cx - bin.size_x / 2, cx + bin.size_x / 2)
-    ys = (cy - bin.size_y / 2, cy + bin.size_y / 2)
-    P = np.array([[x, y, z] for x in xs for y in ys for z in (bin.floor_z, bin.top_z)])
-    R, t = T_base_camera[:3, :3], T_base_camera[:3, 3]
-    Pc = (P - t) @ R  # = R^T (p - t), points in the camera frame
-    Pc = Pc[Pc[:, 2] > 1e-6]
-    if len(Pc) == 0:
-        return None
-    u = intr.fx * Pc[:, 0] / Pc[:, 2] + intr.cx
-    v = intr.fy * Pc[:, 1] / Pc[:, 2] + intr.cy
-    c0 = int(np.clip(np.floor(u.min()), 0, intr.width))
-    c1 = int(np.clip(np.ceil(u.max()) + 1, 0, intr.width))
-    r0 = int(np.clip(np.floor(v.min()), 0, intr.height))
-    r1 = int(np.clip(np.ceil(v.max()) + 1, 0, intr.height))
-    if r1 <= r0 or c1 <= c0:
-        return None
-    return r0, r1, c0, c1
-
-
 def _perception():
     # Imported when used, so that planning/ imports (and its tests run) without perception's heavy deps.
     from perception import cloud, contacts_rule, pga_rule
@@ -116,10 +93,14 @@ class GeometricPlanner:
 
     def __init__(self, cfg: CellConfig):
         self.cfg = cfg
+        #: Wall time of the last grasp stage, s: reconstruction in :meth:`detect_contacts`, reconstruction and
+        #: selection in :meth:`plan` (``PlanTimings.grasps_s``; the tree does its own selection).
+        self.last_select_s = 0.0
 
     # -- step 1 ---------------------------------------------------------------------------------------------
     def find_pgas(self, frame: RGBDFrame, bin: BinGeometry) -> PGAStage:
-        """Check the frame, crop the bin's cloud, score the tiles and keep the top-k with a non-zero score."""
+        """Check the frame, crop the bin's cloud, score the tiles and keep the top-k (``top_tiles``: best score
+        first, only tiles with at least one couple)."""
         cloud, pga_rule, _ = _perception()
         pcfg = self.cfg.perception
         empty = np.zeros((0, 3), dtype=np.float32)
@@ -129,11 +110,13 @@ class GeometricPlanner:
             return PGAStage((), (), empty, cloud_s=time.perf_counter() - t0, reason=(
                 f"depth image has only {vf:.1%} valid pixels (need {MIN_VALID_FRACTION:.0%}): check the camera "
                 "(cover, exposure, range) before planning"))
-        box = _bin_pixel_box(frame.intrinsics, np.asarray(frame.T_base_camera), bin)
-        if box is None:
+        try:
+            r0, r1, c0, c1 = cloud.bin_pixel_box(frame.intrinsics, frame.T_base_camera, bin)
+        except InputError as err:  # part of the bin behind the camera
+            return PGAStage((), (), empty, cloud_s=time.perf_counter() - t0, reason=f"bin not in view: {err}")
+        if r1 <= r0 or c1 <= c0:
             return PGAStage((), (), empty, cloud_s=time.perf_counter() - t0, reason=(
-                "the bin is not in the camera's view: check camera.T_base_camera and bin.center"))
-        r0, r1, c0, c1 = box
+                "the bin is outside the camera's image: check camera.T_base_camera and bin.center"))
         sub = frame.depth[r0:r1, c0:c1]
         if not np.any(np.isfinite(sub) & (sub > 0)):
             return PGAStage((), (), empty, cloud_s=time.perf_counter() - t0, reason=(
@@ -151,7 +134,7 @@ class GeometricPlanner:
         t1 = time.perf_counter()
         tiles = pga_rule.make_tiles(frame.intrinsics, frame.T_base_camera, bin, pcfg)
         scored = tuple(pga_rule.score_tiles(frame.depth, frame.intrinsics, tiles, pcfg, self.cfg.gripper.max_width))
-        selected = tuple(t for t in pga_rule.top_tiles(scored, pcfg.top_k) if t.score > 0)
+        selected = tuple(pga_rule.top_tiles(scored, pcfg.top_k))  # best first, tiles with couples only
         pga_s = time.perf_counter() - t1
         reason = "" if selected else f"no potential grasp area: none of {len(scored)} tiles holds an antipodal couple"
         return PGAStage(scored, selected, bin_points, cloud_s=cloud_s, pga_s=pga_s, reason=reason)
@@ -175,13 +158,18 @@ class GeometricPlanner:
 
         t1 = time.perf_counter()
         candidates: list[Grasp] = []
+        seen: set[tuple[int, ...]] = set()
         n_wide = 0
         for index, cs in found:
             for g in reconstruct(cs.points, cs.baselines, cs.widths, cs.scores, tile_index=index):
-                if g.width <= gcfg.max_width:
-                    candidates.append(g)
-                else:
+                if g.width > gcfg.max_width:
                     n_wide += 1
+                    continue
+                # Overlapping tiles see the same contacts: keep a grasp once (from the better tile, first).
+                key = tuple(np.round(g.contact / 1e-4).astype(int)) + tuple(np.round(g.baseline / 1e-3).astype(int))
+                if key not in seen:
+                    seen.add(key)
+                    candidates.append(g)
         recon_s = time.perf_counter() - t1
 
         reason = ""
@@ -195,11 +183,13 @@ class GeometricPlanner:
         return tuple(candidates), contacts_s, recon_s, reason
 
     def detect_contacts(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage) -> ContactStage:
-        """Contacts in ``pgas.selected`` and the grasps they make (``contacts_s`` includes reconstruction)."""
+        """Contacts in ``pgas.selected`` and the grasps they make, before the approach-region filter
+        (``contacts_s`` is the contact search; reconstruction time goes to :attr:`last_select_s`)."""
         if not pgas.selected:
             return ContactStage((), reason=pgas.reason or "no potential grasp area selected")
         candidates, contacts_s, recon_s, reason = self._contacts(frame, bin, pgas)
-        return ContactStage(candidates, contacts_s=contacts_s + recon_s, reason=reason)
+        self.last_select_s = recon_s
+        return ContactStage(candidates, contacts_s=contacts_s, reason=reason)
 
     # -- the whole plan -------------------------------------------------------------------------------------
     def plan(self, frame: RGBDFrame, bin: BinGeometry) -> PlanResult:
@@ -213,10 +203,65 @@ class GeometricPlanner:
         t0 = time.perf_counter()
         grasps = select_grasps(candidates, bin)
         grasps_s = recon_s + time.perf_counter() - t0
+        self.last_select_s = grasps_s
         if candidates and not grasps:
             reason = f"all {len(candidates)} candidates approach from outside the bin's safe region (eqs. 6-8)"
         return PlanResult(grasps, tiles=pgas.tiles, selected_tiles=selected_idx, candidates=candidates,
                           timings=PlanTimings(pgas.cloud_s, pgas.pga_s, contacts_s, grasps_s), reason=reason)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Plan-only planners in the staged tree
+
+
+class _StagedAdapter:
+    """Runs a plan-only planner's :meth:`plan` once per frame and hands its result out as the two stages.
+
+    Step 1 reports the result's tiles and selected tiles; when the planner has no tiles but found candidates,
+    one whole-image tile (index -1) stands for "the whole image" so the tree goes on to step 2. Step 2
+    reports the result's candidates (its grasps when it gave no candidates). ``bin_points`` is empty.
+    """
+
+    def __init__(self, planner: Planner):
+        self.planner = planner
+        self.name = getattr(planner, "name", type(planner).__name__)
+        self.last_select_s = 0.0
+        self._frame: RGBDFrame | None = None
+        self._result: PlanResult | None = None
+
+    def plan(self, frame: RGBDFrame, bin: BinGeometry) -> PlanResult:
+        result = self.planner.plan(frame, bin)
+        self._frame, self._result = frame, result
+        self.last_select_s = result.timings.grasps_s
+        return result
+
+    def _for(self, frame: RGBDFrame, bin: BinGeometry) -> PlanResult:
+        if self._result is None or self._frame is not frame:
+            self.plan(frame, bin)
+        assert self._result is not None
+        return self._result
+
+    def find_pgas(self, frame: RGBDFrame, bin: BinGeometry) -> PGAStage:
+        r = self._for(frame, bin)
+        by_index = {t.index: t for t in r.tiles}
+        selected = tuple(by_index[i] for i in r.selected_tiles if i in by_index)
+        if not selected and (r.candidates or r.grasps) and not r.bin_empty:
+            h, w = frame.intrinsics.height, frame.intrinsics.width
+            selected = (PGATile(index=-1, row0=0, col0=0, row1=h, col1=w, score=1.0),)
+        return PGAStage(tuple(r.tiles), selected, np.zeros((0, 3), dtype=np.float32), cloud_s=r.timings.cloud_s,
+                        pga_s=r.timings.pga_s, bin_empty=r.bin_empty, reason=r.reason)
+
+    def detect_contacts(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage) -> ContactStage:
+        r = self._for(frame, bin)
+        return ContactStage(tuple(r.candidates or r.grasps), contacts_s=r.timings.contacts_s, reason=r.reason)
+
+
+def as_staged(planner: Planner) -> StagedPlanner:
+    """``planner`` itself when it has ``find_pgas`` and ``detect_contacts``; otherwise an adapter that runs its
+    ``plan`` once per frame and splits the result into the two stages (see :class:`_StagedAdapter`)."""
+    if callable(getattr(planner, "find_pgas", None)) and callable(getattr(planner, "detect_contacts", None)):
+        return planner  # type: ignore[return-value]
+    return _StagedAdapter(planner)
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -8,6 +8,7 @@ through the device interfaces.
 from __future__ import annotations
 
 import math
+import os
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -63,6 +64,10 @@ class SimWorld:
         self.cfg = cfg
         self.rng = rng
         self.gui = cfg.sim.gui if gui is None else gui
+        if self.gui and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            # pybullet's GUI calls exit() when it finds no X server: refuse before it takes the process down.
+            raise DeviceError("--gui needs a display (DISPLAY is not set); run headless without --gui, "
+                              "or under xvfb-run")
         self.client = pb.connect(pb.GUI if self.gui else pb.DIRECT)
         if self.client < 0:
             raise DeviceError("pybullet could not start (GUI needs a display; run without --gui)")

@@ -17,11 +17,11 @@ joint = st.floats(-math.pi, math.pi, allow_nan=False)
 qs = st.tuples(joint, joint, joint, joint, joint, joint).map(np.array)
 
 
-def _generic(q: np.ndarray) -> bool:
-    """Away from the three singularities, where IK has isolated solutions."""
+def _generic(q: np.ndarray, margin: float = 1e-2) -> bool:
+    """Away from the three singularities (by ``margin``), where IK has isolated solutions."""
     p5 = fk_all(q)[5][:3, 3]
-    return (abs(math.sin(q[4])) > 1e-2 and abs(math.sin(q[2])) > 1e-2
-            and math.hypot(p5[0], p5[1]) > UR10_DH.d[3] + 1e-3)
+    return (abs(math.sin(q[4])) > margin and abs(math.sin(q[2])) > margin
+            and math.hypot(p5[0], p5[1]) > UR10_DH.d[3] + margin / 10)
 
 
 def test_dh_constants():
@@ -112,7 +112,7 @@ def test_ik_at_wrist_singularity_keeps_the_pose():
 @settings(max_examples=150, deadline=None)
 @given(q=qs, dq=st.tuples(*[st.floats(-0.05, 0.05)] * 6).map(np.array))
 def test_ik_returns_the_solution_nearest_the_seed(q, dq):
-    assume(_generic(q))
+    assume(_generic(q, margin=0.2))  # other branches then lie farther than the seed's offset
     best = ik(fk(q), q + dq, LO, HI)
     assert best is not None
     np.testing.assert_allclose(best, q, atol=1e-6)

@@ -1,0 +1,159 @@
+"""The pybullet twin: kinematics match the DH model, the camera is metric, scenes are seeded, and a scripted
+grasp through the device interfaces picks an object."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cell.config import CellConfig
+from cell.errors import CellError
+from cell.types import Grasp, MotionStatus
+from perception.cloud import depth_to_points
+from planning import kinematics
+from planning.grasps import approach_from_baseline
+from planning.motion import plan_pick
+from sim_backend.backend import make_sim_backend, trapezoid
+
+pytestmark = pytest.mark.sim
+
+
+@pytest.fixture(scope="module")
+def backend():
+    cfg = CellConfig().with_overrides(sim={"objects": 1, "seed": 3}, camera={"depth_noise": False})
+    be = make_sim_backend(cfg)
+    yield be
+    be.world.close()
+
+
+def run(dev, limit=2000):
+    for _ in range(limit):
+        p = dev.poll()
+        if p.status is not MotionStatus.RUNNING:
+            return p
+    raise AssertionError("motion did not finish")
+
+
+def test_trapezoid_profile_reaches_the_goal_within_limits():
+    T, s = trapezoid(1.0, v=0.5, a=1.0)
+    assert T == pytest.approx(1.0 / 0.5 + 0.5 / 1.0)
+    ts = np.linspace(0, T, 2001)
+    x = np.array([s(t) for t in ts])
+    assert x[0] == 0 and x[-1] == pytest.approx(1.0)
+    v = np.diff(x) / np.diff(ts)
+    assert v.max() <= 0.5 * 1.001 and np.all(v >= -1e-9)
+    Ttri, _ = trapezoid(0.1, v=1.0, a=1.0)  # too short to reach v: triangular
+    assert Ttri == pytest.approx(2 * np.sqrt(0.1))
+
+
+def test_urdf_forward_kinematics_equals_the_dh_model(backend):
+    w = backend.world
+    home = np.array(w.cfg.motion.home_joints)
+    for q in (np.zeros(6), np.array([0.4, -1.2, 1.4, -2.0, -1.3, 0.8]), np.array([-2.5, -0.5, 2.2, 1.0, 2.0, -3.0])):
+        w.set_joints(q)
+        np.testing.assert_allclose(w.tool_pose(), kinematics.fk(q), atol=1e-6)
+    w.set_joints(home)
+
+
+def test_camera_depth_is_metric_and_posed(backend):
+    frame = backend.camera.capture()
+    w = backend.world
+    assert frame.depth.shape == (480, 640) and frame.color.shape == (480, 640, 3)
+    pts, _ = depth_to_points(frame.depth, frame.intrinsics, frame.T_base_camera)
+    b = w.cfg.bin
+    floor = pts[(np.abs(pts[:, 0] - b.center[0]) < 0.25) & (np.abs(pts[:, 1] - b.center[1]) < 0.15)]
+    # Most of the bin region is floor: its height must come back as the floor's (no noise here).
+    assert np.median(floor[:, 2]) == pytest.approx(b.center[2], abs=1e-3)
+    # The single object's top is seen where the physics says it is.
+    obj = w.objects[0]
+    lo, hi = w.pb.getAABB(obj.body, physicsClientId=w.client)
+    near = pts[(np.abs(pts[:, 0] - (lo[0] + hi[0]) / 2) < 0.01) & (np.abs(pts[:, 1] - (lo[1] + hi[1]) / 2) < 0.01)]
+    assert near[:, 2].max() == pytest.approx(hi[2], abs=0.01)
+
+
+def test_scenes_are_reproducible_by_seed():
+    cfg = CellConfig().with_overrides(sim={"objects": 4, "seed": 11})
+    a, b = make_sim_backend(cfg), make_sim_backend(cfg)
+    try:
+        pa = np.array([a.world.body_position(o.body) for o in a.world.objects])
+        pb = np.array([b.world.body_position(o.body) for o in b.world.objects])
+        assert len(pa) >= 3
+        np.testing.assert_allclose(pa, pb, atol=1e-9)
+        c = make_sim_backend(cfg.with_overrides(sim={"seed": 12}))
+        pc = np.array([c.world.body_position(o.body) for o in c.world.objects])
+        assert pc.shape != pa.shape or not np.allclose(pa, pc)
+        c.world.close()
+    finally:
+        a.world.close()
+        b.world.close()
+
+
+def test_spawned_objects_fit_the_gripper():
+    cfg = CellConfig().with_overrides(sim={"objects": 8, "seed": 5})
+    be = make_sim_backend(cfg)
+    try:
+        w = be.world
+        assert be.oracle.objects_in_bin() == len(w.objects) >= 6
+        for o in w.objects:
+            assert o.urdf_index != 168
+            lo, hi = w.pb.getAABB(o.body, physicsClientId=w.client)
+            dims = np.sort(np.asarray(hi) - np.asarray(lo))
+            assert dims[1] <= 0.8 * cfg.gripper.max_width + 0.03  # settled pose may differ a little
+    finally:
+        be.world.close()
+
+
+def test_joint_target_outside_limits_is_refused(backend):
+    backend.arm.move_joints(np.array([0, 0, 4.0, 0, 0, 0]), 1.0, 1.0)
+    p = backend.arm.poll()
+    assert p.status is MotionStatus.FAILED and "joint limits" in p.message
+    backend.arm.move_linear(np.full((4, 4), np.nan), 0.1, 0.1)
+    assert backend.arm.poll().status is MotionStatus.FAILED
+
+
+def test_scripted_top_down_grasp_picks_and_places_the_object(backend):
+    """Interfaces end to end without the planner: a grasp across the object's narrow side from its AABB."""
+    w, cfg, m = backend.world, backend.world.cfg, backend.world.cfg.motion
+    obj = w.objects[0]
+    lo, hi = (np.asarray(v) for v in w.pb.getAABB(obj.body, physicsClientId=w.client))
+    ext = hi - lo
+    b = np.array([1.0, 0, 0]) if ext[0] < ext[1] else np.array([0, 1.0, 0])
+    width = float(ext @ b)
+    centre = (lo + hi) / 2
+    g = Grasp(contact=centre - b * width / 2, width=width, approach=approach_from_baseline(b), baseline=b)
+    plan = plan_pick(g, np.array(m.home_joints), m, cfg.gripper, cfg.bin.geometry())
+    backend.gripper.open()
+    assert run(backend.gripper).status is MotionStatus.SUCCEEDED
+    backend.arm.move_joints(plan.q_pregrasp, m.joint_speed, m.joint_accel)
+    assert run(backend.arm).status is MotionStatus.SUCCEEDED
+    backend.oracle.begin_attempt(g.contact)
+    backend.arm.move_linear(plan.T_base_grasp, m.approach_speed, m.linear_accel)
+    assert run(backend.arm).status is MotionStatus.SUCCEEDED
+    np.testing.assert_allclose(backend.arm.state().T_base_tcp[:3, 3], plan.T_base_grasp[:3, 3], atol=0.005)
+    backend.oracle.mark_closing()
+    backend.gripper.close()
+    run(backend.gripper)
+    backend.arm.move_linear(plan.T_base_lift, m.linear_speed, m.linear_accel)
+    assert run(backend.arm).status is MotionStatus.SUCCEEDED
+    st = backend.gripper.state()
+    truth = backend.oracle.attempt_truth()
+    assert st.object_detected and truth.held_object == obj.body
+    assert w.body_position(obj.body)[2] > cfg.bin.center[2] + cfg.bin.wall_height  # lifted out
+    backend.arm.move_joints(np.array(m.place_joints), m.joint_speed, m.joint_accel)
+    run(backend.arm)
+    backend.gripper.open()
+    run(backend.gripper)
+    w.step(120)
+    assert backend.oracle.objects_placed() == 1
+    assert backend.oracle.objects_in_bin() == 0
+
+
+def test_gui_without_display_is_a_clear_error():
+    """``--gui`` on a headless machine must not hang or crash with a traceback."""
+    import os
+
+    if os.environ.get("DISPLAY"):
+        pytest.skip("a display exists here; the headless failure path cannot be exercised")
+    cfg = CellConfig().with_overrides(sim={"objects": 0, "gui": True})
+    with pytest.raises(CellError):
+        make_sim_backend(cfg)

@@ -307,6 +307,8 @@ def main(argv: list[str] | None = None) -> int:
 
     runner = None
     rec = None
+    summary = None
+    code = 0
     try:
         if args.backend is not None and args.backend not in ("sim", "real"):
             raise ConfigError(f"unknown backend {args.backend!r}; choose 'sim' or 'real'")
@@ -324,27 +326,25 @@ def main(argv: list[str] | None = None) -> int:
         reason = runner.run()
         summary = runner.stats.summary(str(rec.path), reason)
     except KeyboardInterrupt:
-        reason = "interrupted (Ctrl-C)"
-        summary = runner.stats.summary(str(rec.path), reason) if runner and rec else None
         print("\ninterrupted: closing the log cleanly", file=sys.stderr)
+        if runner is not None and rec is not None:
+            summary = runner.stats.summary(str(rec.path), "interrupted (Ctrl-C)")
+        code = 130
     except CellError as err:
         print(f"error: {err}", file=sys.stderr)
+        code = 2
+    finally:
+        # Whatever happened, the log is finished (summary and index) and the devices are released.
         if rec is not None:
-            rec.close({"error": str(err)})
+            rec.close(summary)
         if runner is not None:
             runner.close()
-        return 2
-    if rec is not None:
-        rec.close(summary)
-    if runner is not None:
-        runner.close()
-    if summary is None:
-        return 130
-    print(format_summary(summary))
-    if args.summary is not None:
-        args.summary.parent.mkdir(parents=True, exist_ok=True)
-        args.summary.write_text(json.dumps(summary, indent=2, sort_keys=True))
-    return 0
+    if summary is not None:
+        print(format_summary(summary))
+        if args.summary is not None:
+            args.summary.parent.mkdir(parents=True, exist_ok=True)
+            args.summary.write_text(json.dumps(summary, indent=2, sort_keys=True, default=float))
+    return code
 
 
 if __name__ == "__main__":

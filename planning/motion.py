@@ -109,8 +109,8 @@ class _Solver:
     max_joint_step: float
 
     def accept(self, q: np.ndarray) -> bool:
-        # Shoulder-end of the upper arm onward (frames 2..4: elbow, wrist 1, wrist 2) must stay above min_link_z,
-        # which rules out the "reach under the table" branches the closest-solution rule would otherwise pick.
+        # The elbow, wrist 1 and wrist 2 (origins of DH frames 2-4) must stay above min_link_z: this rules out
+        # the "reach under the table" branches that the closest-solution rule would otherwise pick.
         frames = kin.fk_all(q)
         return all(frames[i][2, 3] >= self.min_link_z for i in (2, 3, 4))
 

@@ -276,11 +276,11 @@ class SimOracleImpl(SimOracle):
         world.step_hooks.hooks.append(self._on_step)
 
     def objects_in_bin(self) -> int:
-        return sum(self.world.in_bin(o.body, self.world.cfg.bin) for o in self.world.objects)
+        return int(sum(bool(self.world.in_bin(o.body, self.world.cfg.bin)) for o in self.world.objects))
 
     def objects_placed(self) -> int:
-        here = sum(self.world.in_bin(o.body, self.world.cfg.place_bin, column=True) for o in self.world.objects)
-        return self.placed_total + here
+        here = sum(bool(self.world.in_bin(o.body, self.world.cfg.place_bin, column=True)) for o in self.world.objects)
+        return int(self.placed_total + here)
 
     def begin_attempt(self, target_point: np.ndarray | None = None) -> None:
         self._hits = set()

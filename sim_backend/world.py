@@ -272,8 +272,8 @@ class SimWorld:
         """Inside the bin's walls; ``column``: anywhere above its floor too (an object falling into it)."""
         p = self.body_position(body)
         top = 2.0 if column else b.center[2] + b.wall_height + 0.05
-        return (abs(p[0] - b.center[0]) <= b.size_x / 2 and abs(p[1] - b.center[1]) <= b.size_y / 2
-                and b.center[2] - 0.02 <= p[2] <= top)
+        return bool(abs(p[0] - b.center[0]) <= b.size_x / 2 and abs(p[1] - b.center[1]) <= b.size_y / 2
+                    and b.center[2] - 0.02 <= p[2] <= top)
 
     def remove_object(self, body: int) -> None:
         self.pb.removeBody(body, physicsClientId=self.client)

@@ -91,7 +91,7 @@ def test_selection_filters_then_ranks_by_height_then_score():
     mid_a = _grasp([0.60, 0.00, 0.05], [0, 0, -1], score=0.4)
     mid_b = _grasp([0.65, 0.00, 0.05], [0, 0, -1], score=0.8)
     mid_c = _grasp([0.75, 0.00, 0.05], [0, 0, -1], score=0.4)  # same height and score as mid_a
-    outside = _grasp([0.95, 0.0, 0.09], [-1, 0, -1], score=1.0)  # highest (crosses at x 1.01), but approaches through the wall
+    outside = _grasp([0.95, 0.0, 0.09], [-1, 0, -1], score=1.0)  # highest, but crosses h at x 1.01: wall
     ranked = select_grasps([low, mid_a, outside, high, mid_c, mid_b], BIN)
     assert ranked == (high, mid_b, mid_a, mid_c, low)
     assert select_grasps([low, mid_c, mid_a, outside, high, mid_b], BIN) == (high, mid_b, mid_c, mid_a, low)

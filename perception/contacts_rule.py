@@ -104,35 +104,51 @@ def _blocked_pads(pads: np.ndarray, scene: np.ndarray, radius: float) -> np.ndar
 
 
 def _pair_search(P: np.ndarray, Nrm: np.ndarray, I: np.ndarray, J: np.ndarray, wmin: float, wmax: float,
-                 cos_a: float, dz_lo: float, dz_hi: float) -> tuple[np.ndarray, np.ndarray]:
-    """All pairs (p in I, q in J) passing the width, both-cone and baseline-angle tests, vectorised with
-    matrix products in float32 (coordinates centred first), chunked over I. Returns cloud indices."""
+                 cos_a: float, dz_lo: float, dz_hi: float, per_point: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (p in I, q in J) passing the width, both-cone and baseline-angle tests, at most ``per_point``
+    per p (the best aligned with b = -n_p). Width and p's cone (the most selective test) run on whole
+    I-chunk x J matrices from float32 matrix products (coordinates centred first); the rest on the
+    survivors. Returns cloud indices, grouped by p in increasing order."""
     c0 = P.mean(axis=0)
     Pf = (P - c0).astype(np.float32)
     Nf = Nrm.astype(np.float32)
     PJ, NJ = Pf[J], Nf[J]
     sqJ = (PJ * PJ).sum(axis=1)
-    nqJ = (NJ * PJ).sum(axis=1)  # n_q . q
-    lo2, hi2 = np.float32(wmin * wmin), np.float32(wmax * wmax)
-    ca = np.float32(cos_a)
+    # A little slack against float32 rounding; the caller re-checks the survivors exactly in float64.
+    lo2, hi2 = np.float32(wmin * wmin * (1 - 1e-4)), np.float32(wmax * wmax * (1 + 1e-4))
+    ca = np.float32(cos_a - 1e-5)
+    ca2 = ca * ca
+    dz_lo, dz_hi = np.float32(dz_lo - 1e-5), np.float32(dz_hi + 1e-5)
     pi_l, pj_l = [], []
     step = max(1, _CHUNK_ENTRIES // J.size)
     for s0 in range(0, I.size, step):
         Ic = I[s0:s0 + step]
         Pc, Nc = Pf[Ic], Nf[Ic]
         dist2 = (Pc * Pc).sum(axis=1)[:, None] + sqJ[None, :] - 2.0 * (Pc @ PJ.T)
-        ok = (dist2 >= lo2) & (dist2 <= hi2)
-        dist = np.sqrt(np.maximum(dist2, 0.0))
-        # (q - p) . b_p with b_p = -n_p, and (q - p) . n_q, against cos(alpha) * |q - p|
+        # (q - p) . b_p with b_p = -n_p, against cos(alpha) * |q - p| (squared: no square root here)
         along_b = (Nc * Pc).sum(axis=1)[:, None] - Nc @ PJ.T
-        ok &= along_b >= ca * dist
-        along_nq = nqJ[None, :] - Pc @ NJ.T
-        ok &= along_nq >= ca * dist
-        dz = PJ[None, :, 2] - Pc[:, 2:3]
-        ok &= (dz >= dz_lo * dist) & (dz <= dz_hi * dist)
+        ok = (dist2 >= lo2) & (dist2 <= hi2) & (along_b > 0) & (along_b * along_b >= ca2 * dist2)
         ii, jj = np.nonzero(ok)
-        pi_l.append(Ic[ii])
-        pj_l.append(J[jj])
+        if ii.size == 0:
+            continue
+        dvec = PJ[jj] - Pc[ii]
+        dist = np.sqrt((dvec * dvec).sum(axis=1))
+        align = along_b[ii, jj] / dist
+        cq = (dvec * NJ[jj]).sum(axis=1) / dist
+        dz = dvec[:, 2] / dist
+        keep = (cq >= ca) & (dz >= dz_lo) & (dz <= dz_hi)
+        ii, jj, align = ii[keep], jj[keep], align[keep]
+        if ii.size == 0:
+            continue
+        order = np.lexsort((jj, -align, ii))  # by p, best aligned first, ties: lower partner index
+        ii, jj = ii[order], jj[order]
+        starts = np.flatnonzero(np.r_[True, ii[1:] != ii[:-1]])
+        rank = np.arange(ii.size) - np.repeat(starts, np.diff(np.r_[starts, ii.size]))
+        top = rank < per_point
+        pi_l.append(Ic[ii[top]])
+        pj_l.append(J[jj[top]])
+    if not pi_l:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
     return np.concatenate(pi_l), np.concatenate(pj_l)
 
 
@@ -169,26 +185,24 @@ def find_contacts(cloud: TileCloud, scene_points: np.ndarray, bin: BinGeometry, 
     if I.size == 0 or J.size == 0:
         return ContactSet.empty()
 
-    pi, pj = _pair_search(P, Nrm, I, J, wmin, wmax, cos_a, dz_lo, dz_hi)
+    pi, pj = _pair_search(P, Nrm, I, J, wmin, wmax, cos_a, dz_lo, dz_hi, PARTNERS_PER_POINT)
     if pi.size == 0:
         return ContactSet.empty()
     # Exact values of the surviving pairs, float64.
     dvec = P[pj] - P[pi]
-    dvec /= np.linalg.norm(dvec, axis=1, keepdims=True)
+    dist = np.linalg.norm(dvec, axis=1)
+    dvec /= dist[:, None]
     cp = -(dvec * Nrm[pi]).sum(axis=1)  # cos angle(d, b_p)
     cq = (dvec * Nrm[pj]).sum(axis=1)  # cos angle(d, n_q)
-    ok = (cp >= cos_a) & (cq >= cos_a) & (dvec[:, 2] >= dz_lo) & (dvec[:, 2] <= dz_hi)  # exact re-check
+    ok = ((dist >= wmin) & (dist <= wmax) & (cp >= cos_a) & (cq >= cos_a)  # exact re-check
+          & (dvec[:, 2] >= dz_lo) & (dvec[:, 2] <= dz_hi))
     pi, pj, cp, cq = pi[ok], pj[ok], cp[ok], cq[ok]
     if pi.size == 0:
         return ContactSet.empty()
 
-    # Per point, the PARTNERS_PER_POINT best aligned with b (ties: lower partner index).
+    # Grouped by point, best aligned first (ties: lower partner index), exactly in float64.
     order = np.lexsort((pj, -cp, pi))
     pi, pj, cp, cq = pi[order], pj[order], cp[order], cq[order]
-    starts = np.flatnonzero(np.r_[True, pi[1:] != pi[:-1]])
-    rank = np.arange(pi.size) - np.repeat(starts, np.diff(np.r_[starts, pi.size]))
-    k = rank < PARTNERS_PER_POINT
-    pi, pj, cp, cq = pi[k], pj[k], cp[k], cq[k]
 
     p, q = P[pi], P[pj]
     width = np.linalg.norm(q - p, axis=1)

@@ -147,7 +147,12 @@ class GeometricPlanner:
         pcfg, gcfg = self.cfg.perception, self.cfg.gripper
         t0 = time.perf_counter()
         found, sparse = [], []
+        from perception.edge_contacts import find_edge_contacts
+
         for tile in pgas.selected:
+            # Two rules: antipodal pairs on the cloud's own normals (sides the camera sees), and pairs on the
+            # sides below object rims inferred from the 2.5D view (sides it does not see).
+            found.append((tile.index, find_edge_contacts(frame, tile, pgas.bin_points, bin, pcfg, gcfg)))
             try:
                 tc = cloud.tile_cloud(frame, tile, bin, pcfg)
             except InputError:

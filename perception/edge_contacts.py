@@ -1,0 +1,172 @@
+"""Step 2 without a network, for what a top-down view shows best: contacts on the sides below object rims.
+
+A camera above the bin sees the tops of objects and hardly any of their sides, so the cloud-normal rule of
+:mod:`perception.contacts_rule` finds few antipodal pairs on flat or box-like objects. Yet the fingers of a
+parallel gripper close on exactly those sides. This rule infers them from the 2.5D view:
+
+1. **Rim points**: a valid pixel whose neighbours within ``EDGE_RADIUS`` include points lower by more than
+   ``MIN_DROP`` (the surface drops away beside it). Its outward direction ``o`` (horizontal, unit) is the mean
+   horizontal offset toward the lower neighbours; the side below the rim is taken as vertical, so ``o`` is the
+   side's outward normal. The contact sits on that side, ``depth`` below the rim:
+   ``depth = clip(min(drop / 2, drop - FINGER_TIP_CLEARANCE), 0, MAX_DEPTH)``; rims with a drop too small
+   for a finger tip to pass below the contact are dropped.
+2. **Antipodal couples** ``(p, q)``: ``d = (q - p) / |q - p|``; width in the gripper's stroke; ``d``'s
+   horizontal part inside p's friction cone around ``-o_p`` and q's around ``o_q`` (half angle ``atan(mu)``);
+   angle of ``d`` to world z in ``[min, max]`` (60-120 deg by default).
+3. **Solid between**: at 25, 50 and 75 % of the way from p to q the scene's surface (nearest bin-cloud point in
+   xy) stands at least as high as the lower contact: the fingers close on one object, not across a gap.
+4. **Room for the fingers**: the same vertical-column test as the cloud rule (no scene point above a finger pad
+   less 1 cm), pads inside the bin walls.
+
+Score: with ``c`` the cosine of the worse cone angle, ``(c - cos(atan mu)) / (1 - cos(atan mu))``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from cell.config import GripperConfig, PerceptionConfig
+from cell.types import BinGeometry, PGATile, RGBDFrame
+from perception.cloud import depth_to_points
+from perception.contacts_rule import COLUMN_TOL, PAD_CLEARANCE, WIDTH_MARGIN, ContactSet, _blocked_pads
+
+#: Neighbourhood (m) in which a rim pixel looks for the drop beside it.
+EDGE_RADIUS = 0.008
+#: Smallest height step (m) that makes a rim.
+MIN_DROP = 0.008
+#: Free height (m) a finger tip needs below the contact (pad centre to tip, plus margin).
+FINGER_TIP_CLEARANCE = 0.013
+#: Deepest contact below the rim (m).
+MAX_DEPTH = 0.02
+#: Smallest useful contact depth below the rim (m).
+MIN_DEPTH = 0.003
+#: Rim pixels kept per tile (deterministic stride) to bound the pair search.
+MAX_RIM_POINTS = 800
+
+
+def _grid_points(frame: RGBDFrame, box: tuple[int, int, int, int]) -> np.ndarray:
+    """(h, w, 3) base-frame points of the image box, NaN where the depth is invalid."""
+    r0, r1, c0, c1 = box
+    K = frame.intrinsics
+    mask = np.zeros((K.height, K.width), dtype=bool)
+    mask[r0:r1, c0:c1] = True
+    pts, pix = depth_to_points(frame.depth, K, frame.T_base_camera, mask)
+    grid = np.full((K.height * K.width, 3), np.nan, dtype=np.float64)
+    grid[pix] = pts
+    return grid.reshape(K.height, K.width, 3)[r0:r1, c0:c1]
+
+
+def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rim pixels of the tile: (points (M,3), outward directions (M,3) horizontal unit, drop heights (M,))."""
+    K = frame.intrinsics
+    depth_c = float(np.nanmedian(np.where(frame.depth > 0, frame.depth, np.nan))) if np.any(frame.depth > 0) else 1.0
+    k = max(1, int(round(EDGE_RADIUS * K.fx / max(depth_c, 1e-3))))
+    r0 = max(tile.row0 - k, 0)
+    c0 = max(tile.col0 - k, 0)
+    r1 = min(tile.row1 + k, K.height)
+    c1 = min(tile.col1 + k, K.width)
+    P = _grid_points(frame, (r0, r1, c0, c1))
+    h, w = P.shape[:2]
+    z = P[..., 2]
+    acc = np.zeros((h, w, 2))
+    drop = np.zeros((h, w))
+    pad = np.full((h + 2 * k, w + 2 * k, 3), np.nan)
+    pad[k:k + h, k:k + w] = P
+    with np.errstate(invalid="ignore"):
+        for dv in range(-k, k + 1):
+            for du in range(-k, k + 1):
+                if (dv == 0 and du == 0) or dv * dv + du * du > k * k:
+                    continue
+                nb = pad[k + dv:k + dv + h, k + du:k + du + w]
+                dz = nb[..., 2] - z
+                lower = dz < -MIN_DROP
+                acc += np.where(lower[..., None], nb[..., :2] - P[..., :2], 0.0)
+                drop = np.where(lower, np.maximum(drop, -dz), drop)
+    # Only rims inside the tile itself (the margin was there to see the drops).
+    inside = np.zeros((h, w), dtype=bool)
+    inside[tile.row0 - r0:tile.row1 - r0, tile.col0 - c0:tile.col1 - c0] = True
+    norm = np.linalg.norm(acc, axis=-1)
+    with np.errstate(invalid="ignore"):
+        rim = inside & (drop > 0) & np.isfinite(z) & (norm > 1e-6) & (z > bin.floor_z + MIN_DROP)
+    if not np.any(rim):
+        z3 = np.zeros((0, 3))
+        return z3, z3.copy(), np.zeros(0)
+    pts = P[rim]
+    out = np.zeros_like(pts)
+    out[:, :2] = acc[rim] / norm[rim][:, None]
+    return pts, out, drop[rim]
+
+
+def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray, bin: BinGeometry,
+                       cfg: PerceptionConfig, gripper: GripperConfig) -> ContactSet:
+    """Antipodal contacts on the sides below the rims in ``tile`` (module doc), best first, at most
+    ``cfg.max_candidates``. ``scene_points``: the bin's cloud (floor cropped), what the fingers must avoid."""
+    pts, out, drop = rim_points(frame, tile, bin)
+    depth = np.minimum(np.minimum(drop / 2, drop - FINGER_TIP_CLEARANCE), MAX_DEPTH)
+    keep = depth >= MIN_DEPTH
+    pts, out, depth = pts[keep], out[keep], depth[keep]
+    if len(pts) > MAX_RIM_POINTS:
+        sel = np.linspace(0, len(pts) - 1, MAX_RIM_POINTS).round().astype(int)
+        pts, out, depth = pts[sel], out[sel], depth[sel]
+    n = len(pts)
+    wmin, wmax = gripper.min_width + WIDTH_MARGIN, gripper.max_width - WIDTH_MARGIN
+    if n < 2:
+        return ContactSet.empty()
+    c = pts.copy()
+    c[:, 2] -= depth
+    pairs = cKDTree(c[:, :2]).query_pairs(wmax, output_type="ndarray")
+    if len(pairs) == 0:
+        return ContactSet.empty()
+    # Both orientations: either point may be the first contact.
+    I = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    J = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    d = c[J] - c[I]
+    dist = np.linalg.norm(d, axis=1)
+    d /= np.maximum(dist, 1e-12)[:, None]
+    dh = d[:, :2] / np.maximum(np.linalg.norm(d[:, :2], axis=1), 1e-12)[:, None]
+    cos_a = math.cos(math.atan(cfg.friction))
+    cp = -(dh * out[I, :2]).sum(axis=1)
+    cq = (dh * out[J, :2]).sum(axis=1)
+    dz_lo = math.cos(math.radians(cfg.baseline_angle_max_deg))
+    dz_hi = math.cos(math.radians(cfg.baseline_angle_min_deg))
+    ok = (dist >= wmin) & (dist <= wmax) & (cp >= cos_a) & (cq >= cos_a) & (d[:, 2] >= dz_lo) & (d[:, 2] <= dz_hi)
+    I, J, d, dist, cp, cq = I[ok], J[ok], d[ok], dist[ok], cp[ok], cq[ok]
+    if I.size == 0:
+        return ContactSet.empty()
+    scene = np.asarray(scene_points, dtype=np.float64).reshape(-1, 3)
+    if scene.shape[0] == 0:
+        return ContactSet.empty()
+    tree = cKDTree(scene[:, :2])
+    solid = np.ones(I.size, dtype=bool)
+    zmin = np.minimum(c[I, 2], c[J, 2])
+    for f in (0.25, 0.5, 0.75):
+        xy = c[I, :2] + f * (c[J, :2] - c[I, :2])
+        dd, idx = tree.query(xy, distance_upper_bound=0.004)
+        found = np.isfinite(dd)
+        zs = np.where(found, scene[np.minimum(idx, len(scene) - 1), 2], -np.inf)
+        solid &= zs >= zmin
+    I, J, d, dist, cp, cq = I[solid], J[solid], d[solid], dist[solid], cp[solid], cq[solid]
+    if I.size == 0:
+        return ContactSet.empty()
+    off = gripper.finger_thickness / 2 + PAD_CLEARANCE
+    pad_p = c[I] - d * off
+    pad_q = c[J] + d * off
+    radius = gripper.finger_width / 2 - COLUMN_TOL
+    free = ~_blocked_pads(pad_p, scene, radius) & ~_blocked_pads(pad_q, scene, radius)
+    free &= bin.contains_xy(pad_p[:, :2], gripper.finger_thickness)
+    free &= bin.contains_xy(pad_q[:, :2], gripper.finger_thickness)
+    I, J, d, dist, cp, cq = I[free], J[free], d[free], dist[free], cp[free], cq[free]
+    if I.size == 0:
+        return ContactSet.empty()
+    worst = np.minimum(cp, cq)
+    score = np.clip((worst - cos_a) / (1 - cos_a), 0.0, 1.0)
+    # Best partner per first contact, then the best first contacts overall (deterministic ties).
+    order = np.lexsort((J, -score, I))
+    first = np.r_[True, I[order][1:] != I[order][:-1]]
+    best = order[first]
+    best = best[np.lexsort((I[best], -score[best]))][: cfg.max_candidates]
+    return ContactSet(points=c[I[best]], baselines=d[best], widths=dist[best], scores=score[best],
+                      partners=c[J[best]], indices=np.full(best.size, -1, dtype=np.int64))

@@ -43,12 +43,12 @@ class RobotHealthy(py_trees.behaviour.Behaviour):
 class _Motion(py_trees.behaviour.Behaviour):
     """Base of arm motions: subclasses start the move in ``_start``."""
 
-    failure_kind = OutcomeKind.FAULT
-
-    def __init__(self, name: str, arm: Arm, reads: tuple[str, ...] = ()):
+    def __init__(self, name: str, arm: Arm, reads: tuple[str, ...] = (),
+                 failure_kind: OutcomeKind = OutcomeKind.FAULT):
         super().__init__(name)
         self.arm = arm
-        self.bb = client(self, reads=("failure", "timing", *reads), writes=("failure",))
+        self.failure_kind = failure_kind
+        self.bb = client(self, reads=("failure", "timing", "attempts", *reads), writes=("failure", "attempts"))
         self._t0 = 0.0
 
     def _start(self) -> None:
@@ -66,7 +66,12 @@ class _Motion(py_trees.behaviour.Behaviour):
         self._t0 = time.perf_counter()
         if p.status is MotionStatus.SUCCEEDED:
             return Status.SUCCESS
-        return fail(self, self.bb, self.failure_kind, f"{self.name}: {p.message or 'motion failed'}")
+        reason = f"{self.name}: {p.message or 'motion failed'}"
+        if self.failure_kind is not OutcomeKind.FAULT:
+            # A motion inside a grasp attempt: the attempt failed, the retry loop decides what comes next.
+            update_last_attempt(self.bb, reason=reason)
+            self.bb.failure = None
+        return fail(self, self.bb, self.failure_kind, reason)
 
     def terminate(self, new_status: Status) -> None:
         if new_status == Status.INVALID:
@@ -75,8 +80,8 @@ class _Motion(py_trees.behaviour.Behaviour):
 
 class MoveJoints(_Motion):
     def __init__(self, name: str, arm: Arm, target: Callable[[object], np.ndarray], speed: float, accel: float,
-                 reads: tuple[str, ...] = ()):
-        super().__init__(name, arm, reads)
+                 reads: tuple[str, ...] = (), failure_kind: OutcomeKind = OutcomeKind.FAULT):
+        super().__init__(name, arm, reads, failure_kind)
         self.target, self.speed, self.accel = target, speed, accel
 
     def _start(self) -> None:
@@ -85,8 +90,8 @@ class MoveJoints(_Motion):
 
 class MoveLinear(_Motion):
     def __init__(self, name: str, arm: Arm, target: Callable[[object], np.ndarray], speed: float, accel: float,
-                 reads: tuple[str, ...] = ()):
-        super().__init__(name, arm, reads)
+                 reads: tuple[str, ...] = (), failure_kind: OutcomeKind = OutcomeKind.FAULT):
+        super().__init__(name, arm, reads, failure_kind)
         self.target, self.speed, self.accel = target, speed, accel
 
     def _start(self) -> None:

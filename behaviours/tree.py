@@ -97,12 +97,12 @@ def build_tree(backend: Backend, planner: StagedPlanner, cfg: CellConfig) -> py_
         NextCandidate(arm, cfg, bin_geom, oracle),
         GripperAction("Open gripper", gripper, close=False),
         MoveJoints("Pre-grasp", arm, lambda bb: bb.pick_plan.q_pregrasp, m.joint_speed, m.joint_accel,
-                   reads=("pick_plan",)),
+                   reads=("pick_plan",), failure_kind=OutcomeKind.COLLISION),
         MoveLinear("Approach", arm, lambda bb: bb.pick_plan.T_base_grasp, m.approach_speed, m.linear_accel,
-                   reads=("pick_plan",)),
+                   reads=("pick_plan",), failure_kind=OutcomeKind.COLLISION),
         GripperAction("Close gripper", gripper, close=True, oracle=oracle),
         MoveLinear("Lift", arm, lambda bb: bb.pick_plan.T_base_lift, m.linear_speed, m.linear_accel,
-                   reads=("pick_plan",)),
+                   reads=("pick_plan",), failure_kind=OutcomeKind.COLLISION),
         VerifyHeld(gripper, oracle, "after lift", OutcomeKind.MISSED),
     ])
     back_off = py_trees.composites.Sequence("Back off", memory=True, children=[

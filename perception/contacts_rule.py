@@ -12,7 +12,8 @@ tile's cloud closes an antipodal grasp with it:
   the vertical column of radius ``finger_width / 2`` (less a 2 mm tolerance, see ``COLUMN_TOL``) around
   each pad centre, higher than 10 mm below it (a finger must be able to come straight down there).
 
-Of a point's valid partners the one best aligned with ``b`` wins. Score: with ``c`` the cosine of the worse of
+Of a point's valid partners the free one best aligned with ``b`` wins (only its 8 best aligned
+partners go on to the free-space test). Score: with ``c`` the cosine of the worse of
 the two cone angles, ``score = (c - cos(atan(mu))) / (1 - cos(atan(mu)))``: 1 for an exactly antipodal pair,
 0 on the cone's rim.
 
@@ -124,10 +125,20 @@ def _pair_search(P: np.ndarray, Nrm: np.ndarray, I: np.ndarray, J: np.ndarray, w
     for s0 in range(0, I.size, step):
         Ic = I[s0:s0 + step]
         Pc, Nc = Pf[Ic], Nf[Ic]
-        dist2 = (Pc * Pc).sum(axis=1)[:, None] + sqJ[None, :] - 2.0 * (Pc @ PJ.T)
+        # In-place arithmetic on the (chunk x J) matrices: this loop is memory-bound.
+        dist2 = Pc @ PJ.T
+        dist2 *= -2.0
+        dist2 += (Pc * Pc).sum(axis=1)[:, None]
+        dist2 += sqJ[None, :]
         # (q - p) . b_p with b_p = -n_p, against cos(alpha) * |q - p| (squared: no square root here)
-        along_b = (Nc * Pc).sum(axis=1)[:, None] - Nc @ PJ.T
-        ok = (dist2 >= lo2) & (dist2 <= hi2) & (along_b > 0) & (along_b * along_b >= ca2 * dist2)
+        along_b = Nc @ PJ.T
+        np.subtract((Nc * Pc).sum(axis=1)[:, None], along_b, out=along_b)
+        ok = along_b > 0
+        ok &= dist2 >= lo2
+        ok &= dist2 <= hi2
+        sq = np.square(along_b)
+        sq -= ca2 * dist2
+        ok &= sq >= 0
         ii, jj = np.nonzero(ok)
         if ii.size == 0:
             continue

@@ -38,7 +38,7 @@ EDGE_RADIUS = 0.008
 #: Smallest height step (m) that makes a rim.
 MIN_DROP = 0.008
 #: Free height (m) a finger tip needs below the contact (pad centre to tip, plus margin).
-FINGER_TIP_CLEARANCE = 0.013
+FINGER_TIP_CLEARANCE = 0.010
 #: Deepest contact below the rim (m).
 MAX_DEPTH = 0.02
 #: Smallest useful contact depth below the rim (m).

@@ -23,6 +23,8 @@ from planning import kinematics
 from sim_backend.world import SimWorld
 
 _FORCES = [330.0, 330.0, 150.0, 56.0, 56.0, 56.0]
+#: Finger speed (m/s each): an RG2 closes its 110 mm in about half a second.
+FINGER_SPEED = 0.11
 
 
 def trapezoid(distance: float, v: float, a: float) -> tuple[float, callable]:
@@ -118,23 +120,28 @@ class SimArm(Arm):
         # Rotation rides on the path parameter; 1 rad of rotation counts as 0.25 m of travel.
         length = max(dist, 0.25 * ang)
         T, s = trapezoid(length, speed, accel)
-        n = max(2, int(max(length / 0.005, T / 0.01)) + 1)
-        times = np.linspace(0.0, max(T, 1e-3), n)
+        # IK on a 1 cm grid of the path parameter (the straight line), joints interpolated in between.
+        m = max(2, int(math.ceil(length / 0.01)) + 1)
+        u_grid = np.linspace(0.0, 1.0, m)
         slerp = Slerp([0.0, 1.0], rots)
-        Q = np.empty((n, 6))
+        R_grid = slerp(u_grid).as_matrix()
+        Q_u = np.empty((m, 6))
         q_prev = q0
         inv_tcp = np.linalg.inv(self.T_flange_tcp)
-        for i, t in enumerate(times):
-            u = s(t)
+        for i, u in enumerate(u_grid):
             Ti = np.eye(4)
-            Ti[:3, :3] = slerp([u]).as_matrix()[0]
+            Ti[:3, :3] = R_grid[i]
             Ti[:3, 3] = p0 + u * (p1 - p0)
             qi = kinematics.ik(Ti @ inv_tcp, q_prev, self.lower, self.upper)
             if qi is None or np.max(np.abs(qi - q_prev)) > 0.5:
                 return self._refuse(f"linear move not feasible: no continuous IK at {u:.0%} of the path "
                                     f"(target {np.round(p1, 3).tolist()})")
-            Q[i] = qi
+            Q_u[i] = qi
             q_prev = qi
+        n = max(2, int(T / 0.01) + 1)
+        times = np.linspace(0.0, max(T, 1e-3), n)
+        u_t = np.array([s(t) for t in times])
+        Q = np.column_stack([np.interp(u_t, u_grid, Q_u[:, j]) for j in range(6)])
         self._start(times, Q, "linear")
 
     def _start(self, times: np.ndarray, Q: np.ndarray, kind: str) -> None:
@@ -197,9 +204,9 @@ class SimGripper(Gripper):
 
     def _command(self, half: float, force: float) -> None:
         pb = self.world.pb
-        pb.setJointMotorControlArray(self.world.robot, self.world.finger_joints, pb.POSITION_CONTROL,
-                                     targetPositions=[half, half], forces=[force, force],
-                                     positionGains=[0.2, 0.2], physicsClientId=self.world.client)
+        for j in self.world.finger_joints:
+            pb.setJointMotorControl2(self.world.robot, j, pb.POSITION_CONTROL, targetPosition=half, force=force,
+                                     positionGain=0.2, maxVelocity=FINGER_SPEED, physicsClientId=self.world.client)
         self._busy_until = self.world.sim_time + 1.5
         self._status = MotionProgress(MotionStatus.RUNNING)
         self._still = 0

@@ -85,7 +85,7 @@ def ur10_gripper_urdf(gripper: GripperConfig, lower: tuple[float, ...], upper: t
                  f'<origin xyz="{ox:.6f} 0 {oz:.6f}" rpy="{_rpy_of_rx(oal)}"/></joint>')
     # Fingers: each finger's frame sits on the closing axis at the palm's underside; joint value s is the
     # distance of its inner face from the centre line, so the opening is s_left + s_right.
-    tip_extra = 0.012  # finger tip below the pad centre
+    tip_extra = 0.006  # finger tip below the pad centre
     f_len = fl + tip_extra
     t = gripper.finger_thickness
     for side, sign in (("left", 1.0), ("right", -1.0)):

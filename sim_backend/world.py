@@ -20,10 +20,9 @@ import numpy as np
 from cell.config import BinConfig, CellConfig, default_intrinsics
 from cell.errors import DeviceError
 from cell.types import CameraIntrinsics
+from sim_backend.objects import fits_gripper, urdf_path
 from sim_backend.robot_urdf import write_urdf
 
-#: random_urdfs whose meshes are broken (NaN vertices) and are never loaded.
-BROKEN_OBJECTS = frozenset({168})
 
 
 def camera_pose_above(bin_cfg: BinConfig, height: float) -> np.ndarray:
@@ -146,21 +145,20 @@ class SimWorld:
             if len(placed) >= n:
                 break
             idx = int(rng.integers(0, 1000))
-            if idx in BROKEN_OBJECTS:
-                continue
             scale = float(rng.uniform(lo, hi))
             x = b.center[0] + rng.uniform(-1, 1) * (b.size_x / 2 - 0.07)
             y = b.center[1] + rng.uniform(-1, 1) * (b.size_y / 2 - 0.07)
             z = b.center[2] + 0.10 + 0.06 * len(placed)
             orn = pb.getQuaternionFromEuler(rng.uniform(-math.pi, math.pi, 3).tolist())
-            path = self.data_path / "random_urdfs" / f"{idx:03d}" / f"{idx:03d}.urdf"
+            if not fits_gripper(self.data_path, idx, scale, gmax):
+                continue
             try:
-                body = pb.loadURDF(str(path), [x, y, z], orn, globalScaling=scale, physicsClientId=c)
+                body = pb.loadURDF(str(urdf_path(self.data_path, idx)), [x, y, z], orn, globalScaling=scale,
+                                   physicsClientId=c)
             except pb.error:
                 continue
             lo_aabb, hi_aabb = pb.getAABB(body, physicsClientId=c)
-            dims = np.sort(np.asarray(hi_aabb) - np.asarray(lo_aabb))
-            if not np.all(np.isfinite(dims)) or dims[0] < 0.015 or dims[1] > 0.8 * gmax or dims[2] > 0.16:
+            if not np.all(np.isfinite(np.asarray(hi_aabb) - np.asarray(lo_aabb))):
                 pb.removeBody(body, physicsClientId=c)
                 continue
             pb.changeDynamics(body, -1, mass=self.cfg.sim.object_mass,

@@ -80,9 +80,9 @@ class StagedPlanner(Planner, Protocol):
 
 def _perception():
     # Imported when used, so that planning/ imports (and its tests run) without perception's heavy deps.
-    from perception import cloud, contacts_rule, pga_rule
+    from perception import cloud, contacts_rule, edge_contacts, pga_rule
 
-    return cloud, pga_rule, contacts_rule
+    return cloud, pga_rule, contacts_rule, edge_contacts
 
 
 class GeometricPlanner:
@@ -101,7 +101,7 @@ class GeometricPlanner:
     def find_pgas(self, frame: RGBDFrame, bin: BinGeometry) -> PGAStage:
         """Check the frame, crop the bin's cloud, score the tiles and keep the top-k (``top_tiles``: best score
         first, only tiles with at least one couple)."""
-        cloud, pga_rule, _ = _perception()
+        cloud, pga_rule, _, _ = _perception()
         pcfg = self.cfg.perception
         empty = np.zeros((0, 3), dtype=np.float32)
         t0 = time.perf_counter()
@@ -143,16 +143,14 @@ class GeometricPlanner:
     def _contacts(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage
                   ) -> tuple[tuple[Grasp, ...], float, float, str]:
         """(candidates, contacts_s, reconstruct_s, reason) for the selected tiles."""
-        cloud, _, contacts_rule = _perception()
+        cloud, _, contacts_rule, edge_contacts = _perception()
         pcfg, gcfg = self.cfg.perception, self.cfg.gripper
         t0 = time.perf_counter()
         found, sparse = [], []
-        from perception.edge_contacts import find_edge_contacts
-
         for tile in pgas.selected:
             # Two rules: antipodal pairs on the cloud's own normals (sides the camera sees), and pairs on the
             # sides below object rims inferred from the 2.5D view (sides it does not see).
-            found.append((tile.index, find_edge_contacts(frame, tile, pgas.bin_points, bin, pcfg, gcfg)))
+            found.append((tile.index, edge_contacts.find_edge_contacts(frame, tile, pgas.bin_points, bin, pcfg, gcfg)))
             try:
                 tc = cloud.tile_cloud(frame, tile, bin, pcfg)
             except InputError:

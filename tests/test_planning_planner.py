@@ -59,6 +59,12 @@ class FakePerception:
         cloud = types.ModuleType("perception.cloud")
         pga = types.ModuleType("perception.pga_rule")
         contacts = types.ModuleType("perception.contacts_rule")
+        edge = types.ModuleType("perception.edge_contacts")
+
+        def find_edge_contacts(frame, tile, scene_points, bin, cfg, gripper):
+            fp.calls.append(("find_edge_contacts", tile.index))
+            z3 = np.zeros((0, 3))
+            return SimpleNamespace(points=z3, baselines=z3, widths=np.zeros(0), scores=np.zeros(0), partners=z3)
 
         def depth_to_points(depth, intrinsics, T_base_camera, mask=None):
             fp.calls.append("depth_to_points")
@@ -107,7 +113,8 @@ class FakePerception:
         for name, fn in dict(make_tiles=make_tiles, score_tiles=score_tiles, top_tiles=top_tiles).items():
             setattr(pga, name, fn)
         contacts.find_contacts = find_contacts
-        for name, mod in (("cloud", cloud), ("pga_rule", pga), ("contacts_rule", contacts)):
+        edge.find_edge_contacts = find_edge_contacts
+        for name, mod in (("cloud", cloud), ("pga_rule", pga), ("contacts_rule", contacts), ("edge_contacts", edge)):
             monkeypatch.setitem(sys.modules, f"perception.{name}", mod)
             monkeypatch.setattr(perception, name, mod, raising=False)
         return self

@@ -89,16 +89,25 @@ def test_scenes_are_reproducible_by_seed():
 
 
 def test_spawned_objects_fit_the_gripper():
+    from sim_backend.objects import fits_gripper, unit_extents
+
     cfg = CellConfig().with_overrides(sim={"objects": 8, "seed": 5})
     be = make_sim_backend(cfg)
     try:
         w = be.world
         assert be.oracle.objects_in_bin() == len(w.objects) >= 6
+        gmax = cfg.gripper.max_width
         for o in w.objects:
             assert o.urdf_index != 168
+            e = unit_extents(w.data_path, o.urdf_index) * o.scale
+            assert e[0] >= 0.02 and e[1] <= 0.8 * gmax and e[2] <= 0.16
             lo, hi = w.pb.getAABB(o.body, physicsClientId=w.client)
-            dims = np.sort(np.asarray(hi) - np.asarray(lo))
-            assert dims[1] <= 0.8 * cfg.gripper.max_width + 0.03  # settled pose may differ a little
+            # Settled, an object stands at least about its thinnest extent tall (a finger pad fits beside it).
+            assert hi[2] - lo[2] >= 0.8 * e[0]
+        assert not fits_gripper(w.data_path, 168, 0.6, gmax)  # broken mesh
+        big = next(i for i in range(1000) if unit_extents(w.data_path, i) is not None
+                   and unit_extents(w.data_path, i)[1] * 1.0 > 0.8 * gmax)
+        assert not fits_gripper(w.data_path, big, 1.0, gmax)
     finally:
         be.world.close()
 

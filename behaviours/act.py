@@ -101,10 +101,11 @@ class MoveLinear(_Motion):
 class GripperAction(py_trees.behaviour.Behaviour):
     """Open or close the gripper; closing tells the sim oracle that contacts from now on are the grasp."""
 
-    def __init__(self, name: str, gripper: Gripper, close: bool, oracle: SimOracle | None = None):
+    def __init__(self, name: str, gripper: Gripper, close: bool, oracle: SimOracle | None = None,
+                 width: Callable[[object], float] | None = None, reads: tuple[str, ...] = ()):
         super().__init__(name)
-        self.gripper, self.closing, self.oracle = gripper, close, oracle
-        self.bb = client(self, reads=("failure",), writes=("failure",))
+        self.gripper, self.closing, self.oracle, self.width = gripper, close, oracle, width
+        self.bb = client(self, reads=("failure", *reads), writes=("failure",))
 
     def initialise(self) -> None:
         if self.closing:
@@ -112,7 +113,7 @@ class GripperAction(py_trees.behaviour.Behaviour):
                 self.oracle.mark_closing()
             self.gripper.close()
         else:
-            self.gripper.open()
+            self.gripper.open(self.width(self.bb) if self.width is not None else None)
 
     def update(self) -> Status:
         p = self.gripper.poll()

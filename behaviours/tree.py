@@ -95,7 +95,9 @@ def build_tree(backend: Backend, planner: StagedPlanner, cfg: CellConfig) -> py_
 
     attempt = py_trees.composites.Sequence("Attempt", memory=True, children=[
         NextCandidate(arm, cfg, bin_geom, oracle),
-        GripperAction("Open gripper", gripper, close=False),
+        # Open only as wide as the grasp needs: the free-space checks assumed the pads right beside the contacts.
+        GripperAction("Open gripper", gripper, close=False, reads=("pick_plan",),
+                      width=lambda bb: cfg.gripper.pregrasp_opening(bb.pick_plan.grasp.width)),
         MoveJoints("Pre-grasp", arm, lambda bb: bb.pick_plan.q_pregrasp, m.joint_speed, m.joint_accel,
                    reads=("pick_plan",), failure_kind=OutcomeKind.COLLISION),
         MoveLinear("Approach", arm, lambda bb: bb.pick_plan.T_base_grasp, m.approach_speed, m.linear_accel,

@@ -38,7 +38,15 @@ class GripperConfig(_Section):
     finger_width: float = Field(0.020, gt=0.002, le=0.06, description="pad size along the closing axis' normal, m")
     finger_thickness: float = Field(0.012, gt=0.002, le=0.04, description="pad size along the closing axis, m")
     palm_depth: float = Field(0.05, gt=0.0, le=0.2, description="gripper body height above the fingers, m")
+    palm_width: float = Field(0.09, gt=0.01, le=0.3, description="gripper body size along the closing axis, m")
+    palm_thickness: float = Field(0.05, gt=0.01, le=0.2, description="gripper body size across it, m")
     object_detect_width: float = Field(0.004, ge=0.0, description="stalled wider than this = object held, m")
+    approach_clearance: float = Field(0.008, ge=0.0, le=0.05,
+                                      description="gap between each contact and its open pad on approach, m")
+
+    def pregrasp_opening(self, width: float) -> float:
+        """Opening for the approach to a grasp of ``width``: the contacts plus the clearance on each side."""
+        return float(min(self.max_width, width + 2 * self.approach_clearance))
 
     @property
     def d(self) -> float:
@@ -137,6 +145,8 @@ class MotionConfig(_Section):
     linear_accel: float = Field(1.5, gt=0.0, le=10.0, description="m/s^2")
     approach_speed: float = Field(0.2, gt=0.0, le=1.0, description="last straight segment to the grasp, m/s")
     pregrasp_distance: float = Field(0.10, gt=0.0, le=0.5, description="back-off along -a before the grasp, m")
+    pregrasp_above_rim: float = Field(0.03, ge=0.0, le=0.5,
+                                      description="the pre-grasp is at least this far above the bin's top plane, m")
     lift_height: float = Field(0.20, gt=0.0, le=0.8, description="lift above the bin's top plane, m")
     # Home is where the camera captures from: out of its view, above the place bin (so placing ends at home).
     home_joints: tuple[float, float, float, float, float, float] = (

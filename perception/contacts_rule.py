@@ -36,8 +36,6 @@ from perception.cloud import TileCloud
 
 #: Width margin inside the gripper's stroke, each end (m).
 WIDTH_MARGIN = 0.005
-#: Gap between a contact and the inner face of its open finger pad (m).
-PAD_CLEARANCE = 0.004
 #: A scene point this far below a pad centre, or lower, does not block the finger (m).
 COLUMN_BELOW = 0.01
 #: The finger column's radius is ``finger_width / 2 - COLUMN_TOL``: with the defaults the full radius
@@ -218,7 +216,7 @@ def find_contacts(cloud: TileCloud, scene_points: np.ndarray, bin: BinGeometry, 
     p, q = P[pi], P[pj]
     width = np.linalg.norm(q - p, axis=1)
     d = (q - p) / width[:, None]
-    off = gripper.finger_thickness / 2 + PAD_CLEARANCE
+    off = gripper.finger_thickness / 2 + gripper.approach_clearance
     pad_p = p - d * off
     pad_q = q + d * off
     free = bin.contains_xy(pad_p[:, :2], gripper.finger_thickness) & bin.contains_xy(pad_q[:, :2],

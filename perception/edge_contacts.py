@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 from cell.config import GripperConfig, PerceptionConfig
 from cell.types import BinGeometry, PGATile, RGBDFrame
 from perception.cloud import depth_to_points
-from perception.contacts_rule import COLUMN_TOL, PAD_CLEARANCE, WIDTH_MARGIN, ContactSet, _blocked_pads
+from perception.contacts_rule import COLUMN_TOL, WIDTH_MARGIN, ContactSet, _blocked_pads
 
 #: Neighbourhood (m) in which a rim pixel looks for the drop beside it.
 EDGE_RADIUS = 0.008
@@ -151,7 +151,7 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
     I, J, d, dist, cp, cq = I[solid], J[solid], d[solid], dist[solid], cp[solid], cq[solid]
     if I.size == 0:
         return ContactSet.empty()
-    off = gripper.finger_thickness / 2 + PAD_CLEARANCE
+    off = gripper.finger_thickness / 2 + gripper.approach_clearance
     pad_p = c[I] - d * off
     pad_q = c[J] + d * off
     radius = gripper.finger_width / 2 - COLUMN_TOL

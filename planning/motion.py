@@ -147,7 +147,12 @@ def _plan_one(T_grasp: np.ndarray, seed: np.ndarray, motion: MotionConfig, bin: 
               solver: _Solver, step: float) -> tuple[np.ndarray, ...]:
     a = T_grasp[:3, 2]
     T_pre = T_grasp.copy()
-    T_pre[:3, 3] = T_grasp[:3, 3] - motion.pregrasp_distance * a
+    # Back off along -a by pregrasp_distance, and farther if that is not yet above the bin's rim: the fingers
+    # then enter the bin only along the approach line the region filter (6)-(8) checked.
+    back = motion.pregrasp_distance
+    if a[2] < -1e-6:
+        back = max(back, (bin.top_z + motion.pregrasp_above_rim - float(T_grasp[2, 3])) / -a[2])
+    T_pre[:3, 3] = T_grasp[:3, 3] - back * a
     T_lift = T_grasp.copy()
     T_lift[2, 3] = max(bin.top_z, float(T_grasp[2, 3])) + motion.lift_height
 

@@ -24,6 +24,7 @@ import numpy as np
 from cell.config import CellConfig
 from cell.errors import ConfigError, InputError
 from cell.types import BinGeometry, ContactStage, Grasp, PGAStage, PGATile, PlanResult, PlanTimings, RGBDFrame
+from planning.collision import sweep_collisions
 from planning.grasps import reconstruct
 from planning.selection import select_grasps
 
@@ -173,6 +174,11 @@ class GeometricPlanner:
                 if key not in seen:
                     seen.add(key)
                     candidates.append(g)
+        n_blocked = 0
+        if candidates:
+            blocked = sweep_collisions(candidates, pgas.bin_points, bin, gcfg)
+            n_blocked = int(blocked.sum())
+            candidates = [g for g, b in zip(candidates, blocked) if not b]
         recon_s = time.perf_counter() - t1
 
         reason = ""
@@ -183,6 +189,8 @@ class GeometricPlanner:
                 reason += f" (tiles {sparse} had too few points)"
             if n_wide:
                 reason += f" ({n_wide} wider than the gripper's {gcfg.max_width * 1000:.0f} mm opening)"
+            if n_blocked:
+                reason += f" ({n_blocked} blocked for the gripper's approach)"
         return tuple(candidates), contacts_s, recon_s, reason
 
     def detect_contacts(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage) -> ContactStage:

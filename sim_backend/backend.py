@@ -23,6 +23,10 @@ from planning import kinematics
 from sim_backend.world import SimWorld
 
 _FORCES = [330.0, 330.0, 150.0, 56.0, 56.0, 56.0]
+#: A motion has arrived when every joint is this close to its target (rad)...
+SETTLED_RAD = 0.01
+#: ...and is blocked when it has not arrived this long after its trajectory ended (s).
+SETTLE_TIMEOUT_S = 0.5
 #: Finger speed (m/s each): an RG2 closes its 110 mm in about half a second.
 FINGER_SPEED = 0.11
 
@@ -166,13 +170,17 @@ class SimArm(Arm):
         remaining = self._traj.end - self.world.sim_time
         steps = max(1, int(math.ceil(min(self.cfg.sim.poll_dt, remaining + 0.03) / self.world.dt)))
         self.world.step(steps)
-        if self.world.sim_time >= self._traj.end + 0.02:
-            err = float(np.max(np.abs(self.world.joint_positions() - self._commanded)))
-            self._traj = None
-            if err > 0.05:
-                self._status = MotionProgress(MotionStatus.FAILED, f"tracking error {err:.3f} rad: arm blocked")
-            else:
+        if self.world.sim_time >= self._traj.end:
+            err = np.abs(self.world.joint_positions() - self._commanded)
+            if float(err.max()) <= SETTLED_RAD:
+                self._traj = None
                 self._status = MotionProgress(MotionStatus.SUCCEEDED)
+            elif self.world.sim_time >= self._traj.end + SETTLE_TIMEOUT_S:
+                j = int(np.argmax(err))
+                self._traj = None
+                self._status = MotionProgress(
+                    MotionStatus.FAILED, f"joint {j + 1} still {err[j]:.3f} rad from its target "
+                    f"{SETTLE_TIMEOUT_S:.1f} s after the trajectory ended: arm blocked")
         return self._status
 
     def stop(self) -> None:

@@ -14,6 +14,7 @@ import math
 from pathlib import Path
 
 from cell.config import GripperConfig
+from planning.collision import FINGER_TIP
 from planning.kinematics import UR10_DH
 
 # Published UR10 link masses (kg), shoulder .. wrist 3.
@@ -78,14 +79,13 @@ def ur10_gripper_urdf(gripper: GripperConfig, lower: tuple[float, ...], upper: t
     # The flange (tool0) is DH frame 6.
     oz, ox, oal = origin[0], origin[1], origin[2]
     pd, fl = gripper.palm_depth, gripper.finger_length
-    palm_x = gripper.max_width + 2 * gripper.finger_thickness + 0.02
     parts.append(f'<link name="tool0">{_inertial(0.8, 0.04, pd)}'
-                 f'{_box((palm_x, 0.05, pd), (0, 0, pd / 2), "0.2 0.2 0.2 1")}</link>')
+                 f'{_box((gripper.palm_width, gripper.palm_thickness, pd), (0, 0, pd / 2), "0.2 0.2 0.2 1")}</link>')
     parts.append(f'<joint name="flange" type="fixed"><parent link="link6"/><child link="tool0"/>'
                  f'<origin xyz="{ox:.6f} 0 {oz:.6f}" rpy="{_rpy_of_rx(oal)}"/></joint>')
     # Fingers: each finger's frame sits on the closing axis at the palm's underside; joint value s is the
     # distance of its inner face from the centre line, so the opening is s_left + s_right.
-    tip_extra = 0.006  # finger tip below the pad centre
+    tip_extra = FINGER_TIP  # finger tip below the pad centre
     f_len = fl + tip_extra
     t = gripper.finger_thickness
     for side, sign in (("left", 1.0), ("right", -1.0)):

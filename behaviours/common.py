@@ -54,6 +54,7 @@ class StageClock:
     start: float = field(default_factory=time.perf_counter)
     sim_start: float = 0.0
     capture_s: float = 0.0
+    select_s: float = 0.0
     motion_s: float = 0.0
 
 

@@ -2,17 +2,29 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import py_trees
 from py_trees.common import Status
 
 from behaviours.common import client, fail
+from cell.config import GripperConfig
 from cell.errors import CellError
 from cell.interfaces import Camera
 from cell.types import BinGeometry, OutcomeKind
-from planning import selection
+from planning import collision, selection
 from planning.planner import StagedPlanner
+
+
+@contextlib.contextmanager
+def _timed(bb):
+    """Adds the block's wall time to the cycle's selection time (reported as the planner's grasps stage)."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        bb.timing.select_s += time.perf_counter() - t0
 
 
 class Capture(py_trees.behaviour.Behaviour):
@@ -83,10 +95,11 @@ class FilterApproachRegion(py_trees.behaviour.Behaviour):
     def __init__(self, bin: BinGeometry, name: str = "Filter approach region"):
         super().__init__(name)
         self.bin = bin
-        self.bb = client(self, reads=("contacts", "failure"), writes=("filtered", "failure"))
+        self.bb = client(self, reads=("contacts", "failure", "timing"), writes=("filtered", "failure"))
 
     def update(self) -> Status:
-        kept = selection.filter_approach_region(self.bb.contacts.candidates, self.bin)
+        with _timed(self.bb):
+            kept = selection.filter_approach_region(self.bb.contacts.candidates, self.bin)
         self.bb.filtered = kept
         if not kept:
             return fail(self, self.bb, OutcomeKind.NO_GRASP,
@@ -100,11 +113,32 @@ class SelectHighest(py_trees.behaviour.Behaviour):
 
     def __init__(self, name: str = "Select highest"):
         super().__init__(name)
-        self.bb = client(self, reads=("filtered",), writes=("ranked", "candidate_index"))
+        self.bb = client(self, reads=("filtered", "timing"), writes=("ranked", "candidate_index"))
 
     def update(self) -> Status:
-        self.bb.ranked = selection.rank_by_height(self.bb.filtered)
+        with _timed(self.bb):
+            self.bb.ranked = selection.rank_by_height(self.bb.filtered)
         self.bb.candidate_index = 0
         best = self.bb.ranked[0]
         self.feedback_message = f"best at z={best.center[2]:.3f} m, width {best.width * 1000:.0f} mm"
+        return Status.SUCCESS
+
+
+class CheckClearance(py_trees.behaviour.Behaviour):
+    """Keep, in rank order, the grasps the open gripper can reach without sweeping through anything."""
+
+    def __init__(self, bin: BinGeometry, gripper: GripperConfig, keep: int, name: str = "Check clearance"):
+        super().__init__(name)
+        self.bin, self.gripper, self.keep = bin, gripper, keep
+        self.bb = client(self, reads=("ranked", "pgas", "failure", "timing"), writes=("ranked", "failure"))
+
+    def update(self) -> Status:
+        ranked = self.bb.ranked
+        with _timed(self.bb):
+            clear = collision.first_clear(ranked, self.bb.pgas.bin_points, self.bin, self.gripper, self.keep)
+        self.bb.ranked = clear
+        if not clear:
+            return fail(self, self.bb, OutcomeKind.NO_GRASP,
+                        f"all {len(ranked)} candidates are blocked for the gripper's approach")
+        self.feedback_message = f"{len(clear)} clear"
         return Status.SUCCESS

@@ -11,6 +11,7 @@ Cell (sequence, no memory: the guard is ticked every tick)
     ├── Detect contacts                step 2, grasp candidates
     ├── Filter approach region         eqs. (6)-(8)
     ├── Select highest
+    ├── Check clearance                the open gripper's swept volume is free (planning/collision.py)
     ├── Try candidates (retry: 1 + cycle.retries_per_capture)
     │   └── Attempt or back off (selector, memory)
     │       ├── Attempt (sequence, memory)
@@ -45,7 +46,8 @@ from py_trees.common import Status
 from behaviours.act import (AttemptStarted, Delivered, GripperAction, MoveJoints, MoveLinear, NextCandidate,
                             RobotHealthy, VerifyHeld)
 from behaviours.common import StageClock, client
-from behaviours.perceive import Capture, DetectContacts, FilterApproachRegion, FindPGAs, SelectHighest
+from behaviours.perceive import (CheckClearance, Capture, DetectContacts, FilterApproachRegion, FindPGAs,
+                                 SelectHighest)
 from cell.config import CellConfig
 from cell.interfaces import Backend
 from cell.types import OutcomeKind
@@ -127,6 +129,7 @@ def build_tree(backend: Backend, planner: StagedPlanner, cfg: CellConfig) -> py_
         DetectContacts(planner, bin_geom),
         FilterApproachRegion(bin_geom),
         SelectHighest(),
+        CheckClearance(bin_geom, cfg.gripper, keep=1 + cfg.cycle.retries_per_capture),
         tries,
         MoveJoints("To place bin", arm, lambda bb: place, m.joint_speed, m.joint_accel),
         VerifyHeld(gripper, None, "before release", OutcomeKind.DROPPED),

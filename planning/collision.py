@@ -14,7 +14,6 @@ from __future__ import annotations
 import functools
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from cell.config import GripperConfig
 from cell.types import BinGeometry, Grasp
@@ -23,6 +22,8 @@ from cell.types import BinGeometry, Grasp
 FINGER_TIP = 0.006
 #: How far back along the approach the sweep is checked (m): beyond it the arm is above the bin.
 SWEEP_BACK = 0.30
+#: Largest tilt of an approach from the vertical (deg): the 60-120 deg baseline rule allows 30.
+MAX_TILT_DEG = 35.0
 #: Sampling step of the wall and floor obstacle points (m).
 WALL_STEP = 0.008
 
@@ -65,27 +66,64 @@ def gripper_boxes(gripper: GripperConfig, width: float) -> np.ndarray:
     return np.array(fingers + [palm], dtype=float)
 
 
+def _voxel_thin(points: np.ndarray, voxel: float) -> np.ndarray:
+    """One point per ``voxel`` cube (the first), for a lighter obstacle set."""
+    if len(points) == 0:
+        return points
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return points[np.sort(first)]
+
+
 def sweep_collisions(grasps: tuple[Grasp, ...] | list[Grasp], scene_points: np.ndarray, bin: BinGeometry,
-                     gripper: GripperConfig, tolerance: float = 0.002) -> np.ndarray:
+                     gripper: GripperConfig, tolerance: float = 0.002, voxel: float = 0.005) -> np.ndarray:
     """(K,) bool: True where the gripper, swept along grasp k's approach to it, meets an obstacle point.
 
-    ``tolerance`` shrinks the boxes a little (m) so sensor noise on the contact surface itself does not count.
+    ``tolerance`` shrinks the boxes a little (m) so sensor noise on the contact surface itself does not count;
+    the scene is thinned to one point per ``voxel`` (m) first. Vectorised over grasps in chunks (float32).
     """
     K = len(grasps)
     hit = np.zeros(K, dtype=bool)
     if K == 0:
         return hit
-    obstacles = np.concatenate([np.asarray(scene_points, dtype=float).reshape(-1, 3), bin_obstacle_points(bin)])
-    tree = cKDTree(obstacles[:, :2])
-    reach = gripper.d + SWEEP_BACK + max(gripper.palm_width, gripper.max_width) + 0.05
-    for k, g in enumerate(grasps):
-        idx = tree.query_ball_point(g.center[:2], reach)
-        if not idx:
+    scene = np.asarray(scene_points, dtype=np.float64).reshape(-1, 3)
+    # Above the rim the gripper is out of the bin (objects taller than the walls are caught below it anyway).
+    scene = _voxel_thin(scene[scene[:, 2] <= bin.top_z + 0.05], voxel)
+    obstacles = np.concatenate([scene, bin_obstacle_points(bin)]).astype(np.float32)
+    centres = np.array([g.center for g in grasps], dtype=np.float32)
+    rots = np.array([g.rotation for g in grasps], dtype=np.float32)  # (K, 3, 3), columns b, a x b, a
+    boxes = np.array([gripper_boxes(gripper, g.width) for g in grasps], dtype=np.float32)  # (K, 3, 2, 3)
+    boxes[:, :, 0] += tolerance
+    boxes[:, :, 1] -= tolerance
+    # Only obstacles near the approach column of the grasp can be inside a box: prefilter on xy distance.
+    reach = np.float32(np.tan(np.radians(MAX_TILT_DEG)) * (bin.wall_height + 0.05) + np.hypot(max(gripper.palm_width, gripper.max_width) / 2
+                                                                  + gripper.finger_thickness, gripper.palm_thickness))
+    chunk = max(1, 2_000_000 // max(len(obstacles), 1))
+    for s0 in range(0, K, chunk):
+        sl = slice(s0, min(K, s0 + chunk))
+        c = centres[sl]
+        near = (np.abs(obstacles[None, :, :2] - c[:, None, :2]).max(axis=2) <= reach).any(axis=0)
+        obs = obstacles[near]
+        if len(obs) == 0:
             continue
-        local = (obstacles[idx] - g.center) @ g.rotation  # rows: R^T (p - c)
-        for lo, hi in gripper_boxes(gripper, g.width):
-            inside = np.all((local >= lo + tolerance) & (local <= hi - tolerance), axis=1)
-            if np.any(inside):
-                hit[k] = True
-                break
+        local = np.einsum("knj,kji->kni", obs[None, :, :] - c[:, None, :], rots[sl])  # R^T (p - c)
+        for b in range(3):
+            lo = boxes[sl, b, 0][:, None, :]
+            hi = boxes[sl, b, 1][:, None, :]
+            inside = np.all((local >= lo) & (local <= hi), axis=2)
+            hit[sl] |= inside.any(axis=1)
     return hit
+
+
+def first_clear(ranked: tuple[Grasp, ...] | list[Grasp], scene_points: np.ndarray, bin: BinGeometry,
+                gripper: GripperConfig, n: int, chunk: int = 24) -> tuple[Grasp, ...]:
+    """The first ``n`` grasps of ``ranked`` (in order) whose swept gripper is free, checking ``chunk`` at a time
+    so that a long candidate list costs only as much as the grasps that will actually be tried."""
+    out: list[Grasp] = []
+    for s0 in range(0, len(ranked), chunk):
+        part = list(ranked[s0:s0 + chunk])
+        blocked = sweep_collisions(part, scene_points, bin, gripper)
+        out.extend(g for g, b in zip(part, blocked) if not b)
+        if len(out) >= n:
+            break
+    return tuple(out[:n])

@@ -24,7 +24,7 @@ import numpy as np
 from cell.config import CellConfig
 from cell.errors import ConfigError, InputError
 from cell.types import BinGeometry, ContactStage, Grasp, PGAStage, PGATile, PlanResult, PlanTimings, RGBDFrame
-from planning.collision import sweep_collisions
+from planning.collision import first_clear
 from planning.grasps import reconstruct
 from planning.selection import select_grasps
 
@@ -41,11 +41,15 @@ __all__ = [
     "OBJECT_HEIGHT",
 ]
 
+#: Grasps that ``plan`` returns (clear of collisions, best first); the tree takes as many as it may try.
+CLEAR_GRASPS = 8
 #: A frame with a smaller fraction of valid depth pixels is not planned on.
 MIN_VALID_FRACTION = 0.05
 #: The bin counts as empty when fewer bin-cloud points than this stand more than OBJECT_HEIGHT above its floor.
 MIN_OBJECT_POINTS = 50
 OBJECT_HEIGHT = 0.01
+#: Points this close to a wall (m) do not count for "the bin is not empty".
+WALL_MARGIN = 0.01
 
 
 @runtime_checkable
@@ -125,7 +129,9 @@ class GeometricPlanner:
                 "view of the bin and its depth range"))
         points, _ = cloud.depth_to_points(frame.depth, frame.intrinsics, frame.T_base_camera)
         bin_points = np.asarray(points)[np.asarray(cloud.crop_to_bin(points, bin), dtype=bool)]
-        n_obj = int(np.count_nonzero(bin_points[:, 2] > bin.floor_z + OBJECT_HEIGHT))
+        # Away from the walls: their inner faces, seen obliquely, stand above the floor too.
+        n_obj = int(np.count_nonzero((bin_points[:, 2] > bin.floor_z + OBJECT_HEIGHT)
+                                     & bin.contains_xy(bin_points[:, :2], WALL_MARGIN)))
         cloud_s = time.perf_counter() - t0
         if n_obj < MIN_OBJECT_POINTS:
             return PGAStage((), (), bin_points, cloud_s=cloud_s, bin_empty=True, reason=(
@@ -174,11 +180,6 @@ class GeometricPlanner:
                 if key not in seen:
                     seen.add(key)
                     candidates.append(g)
-        n_blocked = 0
-        if candidates:
-            blocked = sweep_collisions(candidates, pgas.bin_points, bin, gcfg)
-            n_blocked = int(blocked.sum())
-            candidates = [g for g, b in zip(candidates, blocked) if not b]
         recon_s = time.perf_counter() - t1
 
         reason = ""
@@ -189,8 +190,7 @@ class GeometricPlanner:
                 reason += f" (tiles {sparse} had too few points)"
             if n_wide:
                 reason += f" ({n_wide} wider than the gripper's {gcfg.max_width * 1000:.0f} mm opening)"
-            if n_blocked:
-                reason += f" ({n_blocked} blocked for the gripper's approach)"
+
         return tuple(candidates), contacts_s, recon_s, reason
 
     def detect_contacts(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage) -> ContactStage:
@@ -212,11 +212,14 @@ class GeometricPlanner:
                               reason=pgas.reason or "no potential grasp area", bin_empty=pgas.bin_empty)
         candidates, contacts_s, recon_s, reason = self._contacts(frame, bin, pgas)
         t0 = time.perf_counter()
-        grasps = select_grasps(candidates, bin)
+        ranked = select_grasps(candidates, bin)
+        grasps = first_clear(ranked, pgas.bin_points, bin, self.cfg.gripper, CLEAR_GRASPS)
         grasps_s = recon_s + time.perf_counter() - t0
         self.last_select_s = grasps_s
-        if candidates and not grasps:
+        if candidates and not ranked:
             reason = f"all {len(candidates)} candidates approach from outside the bin's safe region (eqs. 6-8)"
+        elif ranked and not grasps:
+            reason = f"all {len(ranked)} candidates are blocked for the gripper's approach"
         return PlanResult(grasps, tiles=pgas.tiles, selected_tiles=selected_idx, candidates=candidates,
                           timings=PlanTimings(pgas.cloud_s, pgas.pga_s, contacts_s, grasps_s), reason=reason)
 

@@ -44,7 +44,10 @@ def test_pick_in_the_bin_is_reachable_and_fk_matches(seed):
     np.testing.assert_allclose(_tcp(plan.q_grasp)[:3, 2], g.approach, atol=1e-6)
     assert abs(_tcp(plan.q_grasp)[:3, 0] @ g.baseline) == pytest.approx(1.0, abs=1e-6)
     # pregrasp 0.10 m back along -a (a = -z: 0.10 m above); lift to the top plane + 0.20 m, same rotation
-    np.testing.assert_allclose(plan.T_base_pregrasp[:3, 3], g.center - 0.10 * g.approach, atol=1e-12)
+    # Backed off along -a by 0.10 m, or farther so that the pre-grasp is 3 cm above the rim (here: vertical a).
+    back = max(0.10, (BIN.top_z + 0.03 - g.center[2]) / -g.approach[2])
+    assert back == pytest.approx(0.15)
+    np.testing.assert_allclose(plan.T_base_pregrasp[:3, 3], g.center - back * g.approach, atol=1e-12)
     np.testing.assert_allclose(plan.T_base_lift[:3, 3], [g.center[0], g.center[1], 0.15 + 0.20], atol=1e-12)
     np.testing.assert_allclose(plan.T_base_lift[:3, :3], plan.T_base_grasp[:3, :3], atol=1e-12)
     np.testing.assert_allclose(plan.T_base_pregrasp[:3, :3], plan.T_base_grasp[:3, :3], atol=1e-12)
@@ -90,12 +93,13 @@ def test_out_of_reach_raises_naming_the_waypoint():
 
 
 def test_unreachable_lift_is_named():
-    # grasp at the edge of reach, in a bin whose top is 0.7 m up: the lift goes to z = 0.9 m out of reach
-    tall = BinGeometry(center=(0.7, 0.0, 0.0), size_x=0.6, size_y=0.4, wall_height=0.7, x_limit=0.3, y_limit=0.2)
+    # grasp at the edge of reach; lifting 0.7 m above the rim (z = 0.85 m) takes it out of reach, while the
+    # pre-grasp (3 cm above the rim) is still reachable
     g = _grasp([1.18, 0.0, 0.03])
-    plan_pick(g, HOME, CFG.motion, CFG.gripper, BIN)  # fine with the normal bin
+    plan_pick(g, HOME, CFG.motion, CFG.gripper, BIN)  # fine with the normal lift
+    high = CFG.motion.model_copy(update={"lift_height": 0.7})
     with pytest.raises(UnreachableError, match="^lift waypoint"):
-        plan_pick(g, HOME, CFG.motion, CFG.gripper, tall)
+        plan_pick(g, HOME, high, CFG.gripper, BIN)
 
 
 def test_unreachable_grasp_with_reachable_pregrasp_is_named():
@@ -113,7 +117,7 @@ def test_joint_jump_on_a_segment_is_reported(monkeypatch):
     def jumpy_ik(T, seed, lower, upper, **kw):
         q = real_ik(T, seed, lower, upper, **kw)
         tcp_z = (T @ T_flange_tcp(D))[2, 3]
-        if q is not None and abs(tcp_z - 0.07) < 1e-9:  # an interior point of the approach segment
+        if q is not None and abs(tcp_z - 0.105) < 0.003:  # an interior point of the approach segment
             q = q.copy()
             q[3] += 1.0
         return q
@@ -136,10 +140,12 @@ def test_segment_points_are_checked_every_2cm(monkeypatch):
     plan_pick(g, HOME, CFG.motion, CFG.gripper, BIN)
     pts = np.array(seen)
     np.testing.assert_allclose(pts[:, :2], np.broadcast_to(g.center[:2], (len(pts), 2)), atol=1e-12)
-    # approach 0.13 -> 0.03 (5 steps) and lift 0.03 -> 0.35 (16 steps), all on the same 2 cm grid
+    # approach 0.18 -> 0.03 (pre-grasp 3 cm above the 0.15 m rim) and lift 0.03 -> 0.35, no gap over 2 cm
     zs = np.unique(np.round(pts[:, 2], 9))
     assert zs[0] == pytest.approx(0.03) and zs[-1] == pytest.approx(0.35)
-    np.testing.assert_allclose(np.diff(zs), 0.02, atol=1e-9)
+    assert np.diff(zs).max() <= 0.02 + 1e-9
+    assert np.any(np.isclose(zs, 0.18))
+    assert len(zs) >= int(np.ceil(0.15 / 0.02)) + int(np.ceil(0.32 / 0.02))
 
 
 def test_bad_seed_raises_input_error():
@@ -185,3 +191,9 @@ def test_grasp_above_the_top_plane_still_lifts():
 
 def test_motion_module_constants():
     assert motion.PATH_STEP == 0.02 and motion.MAX_JOINT_STEP == 0.5
+
+
+def test_pregrasp_of_a_grasp_above_the_rim_backs_off_the_configured_distance():
+    g = _grasp([0.68, 0.02, BIN.top_z + 0.05])
+    plan = plan_pick(g, np.asarray(CFG.motion.home_joints), CFG.motion, CFG.gripper, BIN)
+    np.testing.assert_allclose(plan.T_base_pregrasp[:3, 3], g.center - 0.10 * g.approach, atol=1e-12)

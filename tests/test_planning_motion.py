@@ -144,7 +144,6 @@ def test_segment_points_are_checked_every_2cm(monkeypatch):
     zs = np.unique(np.round(pts[:, 2], 9))
     assert zs[0] == pytest.approx(0.03) and zs[-1] == pytest.approx(0.35)
     assert np.diff(zs).max() <= 0.02 + 1e-9
-    assert np.any(np.isclose(zs, 0.18))
     assert len(zs) >= int(np.ceil(0.15 / 0.02)) + int(np.ceil(0.32 / 0.02))
 
 

@@ -15,6 +15,7 @@ from cell.config import CellConfig
 from cell.errors import CellError
 from cell.interfaces import Arm, Gripper, SimOracle
 from cell.types import BinGeometry, MotionStatus, OutcomeKind
+from planning import selection
 from planning.motion import plan_pick
 
 
@@ -140,9 +141,12 @@ class NextCandidate(py_trees.behaviour.Behaviour):
         q_seed = np.asarray(self.cfg.motion.home_joints)
         skipped = 0
         last_err = ""
+        tried = [a.grasp for a in self.bb.attempts]
         while i < len(ranked):
             g = ranked[i]
             i += 1
+            if not selection.distinct_from(g, tried):
+                continue  # (almost) the grasp that just failed
             try:
                 plan = plan_pick(g, q_seed, self.cfg.motion, self.cfg.gripper, self.bin)
             except CellError as err:

@@ -53,6 +53,8 @@ from cell.interfaces import Backend
 from cell.types import OutcomeKind
 from planning.planner import StagedPlanner
 
+#: Clear grasps kept for the attempts (more than the retries: near-duplicates of a failed one are skipped).
+CLEAR_KEEP = 12
 CYCLE_KEYS = ("frame", "pgas", "contacts", "filtered", "ranked", "candidate_index", "pick_plan", "attempts",
               "failure", "delivered", "timing")
 
@@ -129,7 +131,7 @@ def build_tree(backend: Backend, planner: StagedPlanner, cfg: CellConfig) -> py_
         DetectContacts(planner, bin_geom),
         FilterApproachRegion(bin_geom),
         SelectHighest(),
-        CheckClearance(bin_geom, cfg.gripper, keep=1 + cfg.cycle.retries_per_capture),
+        CheckClearance(bin_geom, cfg.gripper, keep=CLEAR_KEEP),
         tries,
         MoveJoints("To place bin", arm, lambda bb: place, m.joint_speed, m.joint_accel),
         VerifyHeld(gripper, None, "before release", OutcomeKind.DROPPED),

@@ -9,10 +9,12 @@ import argparse
 import json
 import sys
 import time
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import structlog
 
 from cell.config import CellConfig, load_config
 from cell.errors import CellError, ConfigError
@@ -189,8 +191,16 @@ class CellRunner:
         t0 = time.perf_counter()
         ticks = 0
         hung = False
+        crashed = ""
         while True:
-            self.tree.tick()
+            try:
+                self.tree.tick()
+            except Exception as err:  # noqa: BLE001 - a bug must stop the cell safely, not kill it mid-motion
+                crashed = f"internal error in the tree: {type(err).__name__}: {err}"
+                log = structlog.get_logger("binpick")
+                log.error("tree_crashed", error=crashed, traceback=traceback.format_exc())
+                self._safe_stop()
+                break
             self.tick_count += 1
             ticks += 1
             self._after_tick(cycle)
@@ -206,7 +216,9 @@ class CellRunner:
         sim_s = (self.backend.oracle.sim_time_s() - timing.sim_start) if (self.backend.oracle and timing) else 0.0
         attempts = bb.attempts or ()
         grasp = attempts[-1].grasp if attempts else (bb.ranked[0] if bb.ranked else None)
-        if hung:
+        if crashed:
+            kind, reason = OutcomeKind.FAULT, crashed
+        elif hung:
             kind, reason = OutcomeKind.FAULT, f"cycle did not finish in {MAX_TICKS_PER_CYCLE} ticks"
         elif self.root.status == Status.SUCCESS and bb.delivered:
             kind, reason = OutcomeKind.PICKED, "delivered to the place bin"
@@ -228,6 +240,13 @@ class CellRunner:
         if self.recorder is not None:
             self.recorder.log_outcome(outcome)
         return outcome
+
+    def _safe_stop(self) -> None:
+        """Stop the arm; never raises (used on the way out of an error)."""
+        try:
+            self.backend.arm.stop()
+        except Exception:  # noqa: BLE001
+            pass
 
     def run(self) -> str:
         """Cycles until a termination rule fires; returns the reason."""

@@ -24,8 +24,11 @@ FINGER_TIP = 0.006
 SWEEP_BACK = 0.30
 #: Largest tilt of an approach from the vertical (deg): the 60-120 deg baseline rule allows 30.
 MAX_TILT_DEG = 35.0
-#: Sampling step of the wall and floor obstacle points (m).
+#: Sampling step of the wall and floor obstacle points (m); the floor finer, finger tips come close to it.
 WALL_STEP = 0.008
+FLOOR_STEP = 0.004
+#: The bin is exact, not measured: boxes grow by this much (m) against its walls and floor.
+BIN_MARGIN = 0.003
 
 
 @functools.lru_cache(maxsize=8)
@@ -43,7 +46,9 @@ def bin_obstacle_points(bin: BinGeometry) -> np.ndarray:
     for y in (cy - hy, cy + hy):
         X, Z = np.meshgrid(xs, zs)
         parts.append(np.column_stack([X.ravel(), np.full(X.size, y), Z.ravel()]))
-    X, Y = np.meshgrid(xs, ys)
+    fx = np.arange(cx - hx, cx + hx + 1e-9, FLOOR_STEP)
+    fy = np.arange(cy - hy, cy + hy + 1e-9, FLOOR_STEP)
+    X, Y = np.meshgrid(fx, fy)
     parts.append(np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, cz)]))
     pts = np.concatenate(parts)
     pts.setflags(write=False)
@@ -89,15 +94,28 @@ def sweep_collisions(grasps: tuple[Grasp, ...] | list[Grasp], scene_points: np.n
     scene = np.asarray(scene_points, dtype=np.float64).reshape(-1, 3)
     # Above the rim the gripper is out of the bin (objects taller than the walls are caught below it anyway).
     scene = _voxel_thin(scene[scene[:, 2] <= bin.top_z + 0.05], voxel)
-    obstacles = np.concatenate([scene, bin_obstacle_points(bin)]).astype(np.float32)
+    walls = bin_obstacle_points(bin)
     centres = np.array([g.center for g in grasps], dtype=np.float32)
     rots = np.array([g.rotation for g in grasps], dtype=np.float32)  # (K, 3, 3), columns b, a x b, a
     boxes = np.array([gripper_boxes(gripper, g.width) for g in grasps], dtype=np.float32)  # (K, 3, 2, 3)
-    boxes[:, :, 0] += tolerance
-    boxes[:, :, 1] -= tolerance
+    for obstacles, grow in ((scene.astype(np.float32), -tolerance), (walls.astype(np.float32), BIN_MARGIN)):
+        grown = boxes.copy()
+        grown[:, :, 0] -= grow
+        grown[:, :, 1] += grow
+        hit |= _any_inside(obstacles, centres, rots, grown, gripper, bin)
+    return hit
+
+
+def _any_inside(obstacles: np.ndarray, centres: np.ndarray, rots: np.ndarray, boxes: np.ndarray,
+                gripper: GripperConfig, bin: BinGeometry) -> np.ndarray:
+    K = len(centres)
+    hit = np.zeros(K, dtype=bool)
+    if len(obstacles) == 0:
+        return hit
     # Only obstacles near the approach column of the grasp can be inside a box: prefilter on xy distance.
-    reach = np.float32(np.tan(np.radians(MAX_TILT_DEG)) * (bin.wall_height + 0.05) + np.hypot(max(gripper.palm_width, gripper.max_width) / 2
-                                                                  + gripper.finger_thickness, gripper.palm_thickness))
+    half_span = max(gripper.palm_width, gripper.max_width) / 2 + gripper.finger_thickness
+    reach = np.float32(np.tan(np.radians(MAX_TILT_DEG)) * (bin.wall_height + 0.05)
+                       + np.hypot(half_span, gripper.palm_thickness))
     chunk = max(1, 2_000_000 // max(len(obstacles), 1))
     for s0 in range(0, K, chunk):
         sl = slice(s0, min(K, s0 + chunk))

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
+import numpy as np
+
 from cell.errors import InputError
 from cell.types import BinGeometry, Grasp
 
@@ -79,3 +81,9 @@ def rank_by_height(grasps: Iterable[Grasp]) -> tuple[Grasp, ...]:
 def select_grasps(grasps: Iterable[Grasp], bin: BinGeometry) -> tuple[Grasp, ...]:
     """The paper's selection: :func:`filter_approach_region`, then :func:`rank_by_height` (best first)."""
     return rank_by_height(filter_approach_region(grasps, bin))
+
+
+def distinct_from(grasp: Grasp, tried: Iterable[Grasp], min_distance: float = 0.015) -> bool:
+    """True when ``grasp``'s centre is at least ``min_distance`` (m) from every grasp in ``tried``: a retry
+    after a failed attempt should not repeat (almost) the same grasp."""
+    return all(float(np.linalg.norm(grasp.center - t.center)) >= min_distance for t in tried)

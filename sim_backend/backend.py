@@ -327,11 +327,12 @@ class SimOracleImpl(SimOracle):
         if not pts:
             return
         names = self._names()
+        links = self.world.link_names
         for c in pts:
             other = c[2]
             if other == self.world.robot or other == self._target:
                 continue
-            self._hits.add(names.get(other, f"body{other}"))
+            self._hits.add(f"{names.get(other, f'body{other}')}:{links.get(c[3], c[3])}")
 
     def attempt_truth(self) -> AttemptTruth:
         pb, w = self.world.pb, self.world

@@ -120,10 +120,12 @@ class SimWorld:
     def _index_robot(self) -> None:
         pb, c = self.pb, self.client
         names = {}
+        self.link_names: dict[int, str] = {-1: "base_link"}
         for j in range(pb.getNumJoints(self.robot, physicsClientId=c)):
             info = pb.getJointInfo(self.robot, j, physicsClientId=c)
             names[info[1].decode()] = j
             names["link:" + info[12].decode()] = j
+            self.link_names[j] = info[12].decode()
         self.arm_joints = [names[f"joint{i}"] for i in range(1, 7)]
         self.finger_joints = [names["finger_left_joint"], names["finger_right_joint"]]
         self.tool_link = names["link:tool0"]

@@ -92,6 +92,9 @@ def build_config(args: argparse.Namespace) -> CellConfig:
         overrides.setdefault("camera", {})["depth_noise"] = False
     top = overrides.pop("top", {})
     data = cfg.model_dump()
+    # Paths in a config file are relative to that file, not to wherever the command was started.
+    if args.config is not None and args.log_dir is None and not Path(cfg.logging.directory).is_absolute():
+        data["logging"]["directory"] = str((Path(args.config).resolve().parent / cfg.logging.directory))
     data.update(top)
     for sec, vals in overrides.items():
         data[sec].update(vals)
@@ -103,7 +106,8 @@ def build_config(args: argparse.Namespace) -> CellConfig:
 class CellRunner:
     """Owns the backend, planner, tree and recorder of one run; ticks the tree cycle by cycle."""
 
-    def __init__(self, cfg: CellConfig, planner_name: str = "geometric", echo=print, recorder=None):
+    def __init__(self, cfg: CellConfig, planner_name: str = "geometric", echo=print, recorder=None,
+                 backend=None):
         import py_trees
 
         from behaviours.tree import build_tree, init_blackboard
@@ -111,7 +115,7 @@ class CellRunner:
         from planning.planner import as_staged, make_planner
 
         self.cfg, self.echo = cfg, echo
-        self.backend = make_backend(cfg, np.random.default_rng(cfg.sim.seed))
+        self.backend = backend if backend is not None else make_backend(cfg, np.random.default_rng(cfg.sim.seed))
         self.planner = as_staged(make_planner(planner_name, cfg))
         py_trees.blackboard.Blackboard.clear()
         init_blackboard()

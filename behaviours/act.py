@@ -42,22 +42,23 @@ class RobotHealthy(py_trees.behaviour.Behaviour):
 
 
 class _Motion(py_trees.behaviour.Behaviour):
-    """Base of arm motions: subclasses start the move in ``_start``."""
+    """An arm motion to a target read from the blackboard when the behaviour starts; subclasses say which kind
+    of move (``_send``)."""
 
-    def __init__(self, name: str, arm: Arm, reads: tuple[str, ...] = (),
-                 failure_kind: OutcomeKind = OutcomeKind.FAULT):
+    def __init__(self, name: str, arm: Arm, target: Callable[[object], np.ndarray], speed: float, accel: float,
+                 reads: tuple[str, ...] = (), failure_kind: OutcomeKind = OutcomeKind.FAULT):
         super().__init__(name)
-        self.arm = arm
+        self.arm, self.target, self.speed, self.accel = arm, target, speed, accel
         self.failure_kind = failure_kind
         self.bb = client(self, reads=("failure", "timing", "attempts", *reads), writes=("failure", "attempts"))
         self._t0 = 0.0
 
-    def _start(self) -> None:
+    def _send(self, target: np.ndarray) -> None:
         raise NotImplementedError
 
     def initialise(self) -> None:
         self._t0 = time.perf_counter()
-        self._start()
+        self._send(self.target(self.bb))
 
     def update(self) -> Status:
         p = self.arm.poll()
@@ -80,23 +81,17 @@ class _Motion(py_trees.behaviour.Behaviour):
 
 
 class MoveJoints(_Motion):
-    def __init__(self, name: str, arm: Arm, target: Callable[[object], np.ndarray], speed: float, accel: float,
-                 reads: tuple[str, ...] = (), failure_kind: OutcomeKind = OutcomeKind.FAULT):
-        super().__init__(name, arm, reads, failure_kind)
-        self.target, self.speed, self.accel = target, speed, accel
+    """Joint-space move to the joints ``target(bb)`` returns."""
 
-    def _start(self) -> None:
-        self.arm.move_joints(self.target(self.bb), self.speed, self.accel)
+    def _send(self, target: np.ndarray) -> None:
+        self.arm.move_joints(target, self.speed, self.accel)
 
 
 class MoveLinear(_Motion):
-    def __init__(self, name: str, arm: Arm, target: Callable[[object], np.ndarray], speed: float, accel: float,
-                 reads: tuple[str, ...] = (), failure_kind: OutcomeKind = OutcomeKind.FAULT):
-        super().__init__(name, arm, reads, failure_kind)
-        self.target, self.speed, self.accel = target, speed, accel
+    """Straight-line TCP move to the pose ``target(bb)`` returns."""
 
-    def _start(self) -> None:
-        self.arm.move_linear(self.target(self.bb), self.speed, self.accel)
+    def _send(self, target: np.ndarray) -> None:
+        self.arm.move_linear(target, self.speed, self.accel)
 
 
 class GripperAction(py_trees.behaviour.Behaviour):

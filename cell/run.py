@@ -260,6 +260,9 @@ class CellRunner:
         for cycle in range(1, cfg.max_cycles + 1):
             o = self.run_cycle(cycle)
             t = o.timings
+            structlog.get_logger("binpick").debug(
+                "cycle_end", cycle=cycle, outcome=o.kind.value, reason=o.reason, attempts=o.attempts,
+                cycle_s=round(t.cycle_s, 3), plan_s=round(t.plan.total_s, 3))
             self.echo(f"cycle {cycle:3d}  {o.kind.value:<11s} attempts={o.attempts}  "
                       f"wall={t.cycle_s:5.2f}s sim={t.sim_s:5.2f}s  capture={t.capture_s:.3f}s "
                       f"plan={t.plan.total_s:.3f}s (cloud {t.plan.cloud_s:.3f} pga {t.plan.pga_s:.3f} "
@@ -337,18 +340,20 @@ def main(argv: list[str] | None = None) -> int:
         if args.backend is not None and args.backend not in ("sim", "real"):
             raise ConfigError(f"unknown backend {args.backend!r}; choose 'sim' or 'real'")
         cfg = build_config(args)
-        log = configure_logging(cfg.logging.level)
+        configure_logging(cfg.logging.level)
         from cell.recorder import Recorder
 
         rec = Recorder.open_run(Path(cfg.logging.directory), metadata={
             "backend": cfg.backend, "planner": args.planner, "seed": str(cfg.sim.seed),
             "objects": str(cfg.sim.objects), "config": cfg.model_dump_json()},
             record_images=cfg.logging.record_images)
+        log = configure_logging(cfg.logging.level, rec)
         echo = (lambda *_: None) if args.quiet else print
         runner = CellRunner(cfg, args.planner, echo=echo, recorder=rec)
         log.info("run_start", backend=cfg.backend, objects=runner.stats.objects, mcap=str(rec.path))
         reason = runner.run()
         summary = runner.stats.summary(str(rec.path), reason)
+        log.info("run_end", reason=reason, picked=summary["picked"], attempts=summary["attempts"])
     except KeyboardInterrupt:
         print("\ninterrupted: closing the log cleanly", file=sys.stderr)
         if runner is not None and rec is not None:

@@ -283,7 +283,13 @@ def as_staged(planner: Planner) -> StagedPlanner:
 
 PlannerFactory = Callable[[CellConfig], Planner]
 
-_REGISTRY: dict[str, PlannerFactory] = {"geometric": GeometricPlanner}
+def _topdown(cfg: CellConfig) -> Planner:
+    from planning.topdown import TopDownPlanner
+
+    return TopDownPlanner(cfg)
+
+
+_REGISTRY: dict[str, PlannerFactory] = {"geometric": GeometricPlanner, "topdown": _topdown}
 
 
 def register_planner(name: str, factory: PlannerFactory) -> None:

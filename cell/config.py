@@ -186,8 +186,20 @@ class SimConfig(_Section):
     time_scale: float = Field(0.0, ge=0.0, le=10.0, description="0: as fast as possible; 1: real time")
     poll_dt: float = Field(0.05, gt=0.0, le=1.0, description="sim seconds advanced per motion poll")
     gui: bool = False
-    object_mass: float = Field(0.1, gt=0.0, le=5.0, description="kg")
-    object_friction: float = Field(1.0, gt=0.0, le=3.0)
+    object_split: Literal["all", "train", "val", "test"] = Field(
+        "all", description="which objects scenes draw from (sim_backend/splits.py); all: every random_urdfs object")
+    object_density: tuple[float, float] | None = Field(
+        (300.0, 1200.0), description="kg/m^3 range; mass = density x convex-hull volume. None: object_mass")
+    object_mass: float = Field(0.1, gt=0.0, le=5.0, description="kg, when object_density is None")
+    object_friction: tuple[float, float] = Field(
+        (0.4, 0.8), description="range of each object's friction coefficient (pads are rubber, mu = 1)")
+
+    @field_validator("object_density", "object_friction", "object_scale")
+    @classmethod
+    def _range(cls, v):
+        if v is not None and not (0 < v[0] <= v[1]):
+            raise ValueError(f"range {v} must satisfy 0 < low <= high")
+        return v
 
 
 class RobotConfig(_Section):

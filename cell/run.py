@@ -107,16 +107,19 @@ class CellRunner:
     """Owns the backend, planner, tree and recorder of one run; ticks the tree cycle by cycle."""
 
     def __init__(self, cfg: CellConfig, planner_name: str = "geometric", echo=print, recorder=None,
-                 backend=None):
+                 backend=None, planner_timeout_s: float = 30.0):
         import py_trees
 
         from behaviours.tree import build_tree, init_blackboard
         from cell.factory import make_backend
-        from planning.planner import as_staged, make_planner
+        from planning.planner import GuardedPlanner, as_staged, make_planner
 
         self.cfg, self.echo = cfg, echo
         self.backend = backend if backend is not None else make_backend(cfg, np.random.default_rng(cfg.sim.seed))
-        self.planner = as_staged(make_planner(planner_name, cfg))
+        planner = make_planner(planner_name, cfg)
+        if not (callable(getattr(planner, "find_pgas", None)) and callable(getattr(planner, "detect_contacts", None))):
+            planner = GuardedPlanner(planner, planner_timeout_s)  # a plan-only (e.g. external) planner
+        self.planner = as_staged(planner)
         py_trees.blackboard.Blackboard.clear()
         init_blackboard()
         self.root = build_tree(self.backend, self.planner, cfg)

@@ -267,3 +267,32 @@ def tile_cloud(frame: RGBDFrame, tile: PGATile, bin: BinGeometry, cfg: Perceptio
     for a in (points, normals, pixel):
         a.setflags(write=False)
     return TileCloud(points=points.astype(np.float32, copy=False), normals=normals, pixel=pixel)
+
+
+def bin_only_depth(depth: np.ndarray, intrinsics: CameraIntrinsics, T_base_camera: np.ndarray, bin: BinGeometry,
+                   margin: float = 0.005) -> np.ndarray:
+    """The depth image with everything that is not inside the bin (its walls, their rims, the world around it)
+    replaced by the depth of the bin's floor plane along the same pixel ray.
+
+    Step 1's contour rule looks for depth edges: without this, a wall's rim (1 cm thick, 15 cm above the floor)
+    is a perfect "antipodal couple". Invalid pixels stay invalid. Pixels whose point lies outside the inner
+    rectangle shrunk by ``margin``, or below the floor, are replaced.
+    """
+    depth = np.asarray(depth, dtype=np.float32)
+    h, w = intrinsics.height, intrinsics.width
+    if depth.shape != (h, w):
+        raise InputError(f"depth image is {depth.shape}, intrinsics say {(h, w)}")
+    T = _check_pose(T_base_camera)
+    rx, ry = _pixel_rays(intrinsics)
+    R, o = T[:3, :3], T[:3, 3]
+    # Base-frame z of the ray (x, y, 1) per unit of camera depth, and the camera depth of the floor plane.
+    dz = R[2, 0] * rx + R[2, 1] * ry + R[2, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        floor_depth = ((bin.floor_z - o[2]) / dz).astype(np.float32).reshape(h, w)
+    pts, pix = depth_to_points(depth, intrinsics, T)
+    outside = ~bin.contains_xy(pts[:, :2], margin) | (pts[:, 2] < bin.floor_z - 0.01)
+    out = depth.copy().reshape(-1)
+    repl = pix[outside]
+    fd = floor_depth.reshape(-1)[repl]
+    out[repl] = np.where(np.isfinite(fd) & (fd > 0), fd, 0.0)
+    return out.reshape(h, w)

@@ -15,6 +15,8 @@ node; :meth:`plan` runs both and the selection in one call (benchmark, post-mort
 from __future__ import annotations
 
 import importlib
+from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 import time
 from collections.abc import Callable
 from typing import Protocol, runtime_checkable
@@ -140,7 +142,8 @@ class GeometricPlanner:
 
         t1 = time.perf_counter()
         tiles = pga_rule.make_tiles(frame.intrinsics, frame.T_base_camera, bin, pcfg)
-        scored = tuple(pga_rule.score_tiles(frame.depth, frame.intrinsics, tiles, pcfg, self.cfg.gripper.max_width))
+        depth = cloud.bin_only_depth(frame.depth, frame.intrinsics, frame.T_base_camera, bin)
+        scored = tuple(pga_rule.score_tiles(depth, frame.intrinsics, tiles, pcfg, self.cfg.gripper.max_width))
         selected = tuple(pga_rule.top_tiles(scored, pcfg.top_k))  # best first, tiles with couples only
         pga_s = time.perf_counter() - t1
         reason = "" if selected else f"no potential grasp area: none of {len(scored)} tiles holds an antipodal couple"
@@ -268,6 +271,44 @@ class _StagedAdapter:
     def detect_contacts(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage) -> ContactStage:
         r = self._for(frame, bin)
         return ContactStage(tuple(r.candidates or r.grasps), contacts_s=r.timings.contacts_s, reason=r.reason)
+
+
+#: How a PlanResult's reason starts when the planner itself failed (raised, timed out, returned garbage).
+PLANNER_FAILED = "planner failed"
+
+
+class GuardedPlanner:
+    """Runs another planner's ``plan`` in a worker thread with a timeout and checks what it returns, so that a
+    planner that raises, hangs or answers garbage gives an empty result whose reason starts with
+    :data:`PLANNER_FAILED` instead of stopping the cell. A plain sequence of :class:`Grasp` is accepted as the
+    ranked grasps. (A timed-out call cannot be killed: its thread is abandoned and a new one serves the next.)"""
+
+    def __init__(self, planner: Planner, timeout_s: float = 30.0):
+        self.planner, self.timeout_s = planner, float(timeout_s)
+        self.name = getattr(planner, "name", type(planner).__name__)
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner")
+
+    def plan(self, frame: RGBDFrame, bin: BinGeometry) -> PlanResult:
+        t0 = time.perf_counter()
+        fut = self._pool.submit(self.planner.plan, frame, bin)
+        try:
+            result = fut.result(timeout=self.timeout_s)
+        except FutureTimeout:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner")
+            return self._failed(f"no answer within {self.timeout_s:g} s", t0)
+        except Exception as err:  # noqa: BLE001 - any error of a foreign planner is its failure, not ours
+            return self._failed(f"raised {type(err).__name__}: {err}", t0)
+        if isinstance(result, (list, tuple)) and all(isinstance(g, Grasp) for g in result):
+            result = PlanResult(tuple(result), candidates=tuple(result),
+                                timings=PlanTimings(grasps_s=time.perf_counter() - t0))
+        if not isinstance(result, PlanResult) or not all(isinstance(g, Grasp) for g in result.grasps):
+            return self._failed(f"returned {type(result).__name__}, not a PlanResult of Grasps", t0)
+        return result
+
+    def _failed(self, why: str, t0: float) -> PlanResult:
+        return PlanResult((), timings=PlanTimings(grasps_s=time.perf_counter() - t0),
+                          reason=f"{PLANNER_FAILED}: {self.name} {why}")
 
 
 def as_staged(planner: Planner) -> StagedPlanner:

@@ -43,6 +43,24 @@ def unit_extents(data_path: Path, index: int) -> np.ndarray | None:
     return ext if np.all(np.isfinite(ext)) else None
 
 
+@functools.lru_cache(maxsize=1024)
+def unit_volume(data_path: Path, index: int) -> float | None:
+    """Volume (m^3) of the object's collision mesh (its convex hull) at globalScaling 1; None if unreadable."""
+    import trimesh
+
+    urdf = urdf_path(data_path, index)
+    try:
+        text = urdf.read_text()
+        fn = re.search(r"<collision>.*?filename=\"([^\"]+)\"", text, re.S).group(1)
+        m = re.search(r"<collision>.*?scale=\"([^\"]+)\"", text, re.S)
+        scale = np.array([float(v) for v in m.group(1).split()]) if m else np.ones(3)
+        mesh = trimesh.load(urdf.parent / fn, force="mesh")
+        vol = float(trimesh.Trimesh(np.asarray(mesh.vertices) * scale, mesh.faces).convex_hull.volume)
+    except (OSError, AttributeError, ValueError, IndexError):
+        return None
+    return vol if np.isfinite(vol) and vol > 0 else None
+
+
 def fits_gripper(data_path: Path, index: int, scale: float, max_width: float) -> bool:
     """Thick enough to close on, narrow enough across its middle extent, short enough for a tile."""
     if index in BROKEN_OBJECTS:

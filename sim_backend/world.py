@@ -20,7 +20,7 @@ import numpy as np
 from cell.config import BinConfig, CellConfig, default_intrinsics
 from cell.errors import DeviceError
 from cell.types import CameraIntrinsics
-from sim_backend.objects import fits_gripper, urdf_path
+from sim_backend.objects import fits_gripper, unit_volume, urdf_path
 from sim_backend.robot_urdf import write_urdf
 
 
@@ -90,6 +90,7 @@ class SimWorld:
                                  flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=self.client)
         self._index_robot()
         self.objects: list[SceneObject] = []
+        self._split_specs = None
         self.intrinsics: CameraIntrinsics = default_intrinsics(cfg.camera)
         self.T_base_camera = camera_pose_above(cfg.bin, cfg.camera.height_above_bin)
         self._setup_camera_matrices()
@@ -135,37 +136,59 @@ class SimWorld:
                               jointLowerLimit=0.0, jointUpperLimit=self.cfg.gripper.max_width / 2,
                               physicsClientId=c)
 
+    def _draw_model(self, rng: np.random.Generator) -> tuple[str, int, str, tuple[float, float]]:
+        """(urdf path, random_urdfs index or -1, name, scale range) of one model of the configured split."""
+        split = self.cfg.sim.object_split
+        if split == "all":
+            idx = int(rng.integers(0, 1000))
+            return str(urdf_path(self.data_path, idx)), idx, f"obj{idx:03d}", tuple(self.cfg.sim.object_scale)
+        if self._split_specs is None:
+            from sim_backend.splits import object_split
+
+            self._split_specs = object_split(self.data_path, self.cfg.sim.object_scale).objects(split)
+        spec = self._split_specs[int(rng.integers(0, len(self._split_specs)))]
+        idx = spec.random_index if spec.random_index is not None else -1
+        return str(self.data_path / spec.urdf), idx, spec.name.replace(":", ""), spec.scale
+
     def spawn_objects(self, n: int, max_tries: int | None = None) -> list[SceneObject]:
-        """Drop ``n`` random_urdfs objects that fit the gripper into the pick bin and let them settle."""
+        """Drop ``n`` objects that fit the gripper into the pick bin and let them settle. Each gets a mass from
+        the configured density range (times its convex-hull volume) and a friction coefficient from the
+        configured range."""
         pb, c, rng = self.pb, self.client, self.rng
         b = self.cfg.bin
-        lo, hi = self.cfg.sim.object_scale
+        sim = self.cfg.sim
         gmax = self.cfg.gripper.max_width
         tries = max_tries if max_tries is not None else 20 * max(n, 1)
         placed: list[SceneObject] = []
         for k in range(tries):
             if len(placed) >= n:
                 break
-            idx = int(rng.integers(0, 1000))
+            path, idx, name, (lo, hi) = self._draw_model(rng)
             scale = float(rng.uniform(lo, hi))
             x = b.center[0] + rng.uniform(-1, 1) * (b.size_x / 2 - 0.07)
             y = b.center[1] + rng.uniform(-1, 1) * (b.size_y / 2 - 0.07)
             z = b.center[2] + 0.10 + 0.06 * len(placed)
             orn = pb.getQuaternionFromEuler(rng.uniform(-math.pi, math.pi, 3).tolist())
-            if not fits_gripper(self.data_path, idx, scale, gmax):
+            if idx >= 0 and not fits_gripper(self.data_path, idx, scale, gmax):
                 continue
             try:
-                body = pb.loadURDF(str(urdf_path(self.data_path, idx)), [x, y, z], orn, globalScaling=scale,
-                                   physicsClientId=c)
+                body = pb.loadURDF(path, [x, y, z], orn, globalScaling=scale, physicsClientId=c)
             except pb.error:
                 continue
             lo_aabb, hi_aabb = pb.getAABB(body, physicsClientId=c)
-            if not np.all(np.isfinite(np.asarray(hi_aabb) - np.asarray(lo_aabb))):
+            ext = np.asarray(hi_aabb) - np.asarray(lo_aabb)
+            if not np.all(np.isfinite(ext)):
                 pb.removeBody(body, physicsClientId=c)
                 continue
-            pb.changeDynamics(body, -1, mass=self.cfg.sim.object_mass,
-                              lateralFriction=self.cfg.sim.object_friction, physicsClientId=c)
-            placed.append(SceneObject(body, idx, scale, f"obj{idx:03d}"))
+            if sim.object_density is not None:
+                vol = unit_volume(self.data_path, idx) if idx >= 0 else None
+                vol = vol * scale ** 3 if vol is not None else 0.5 * float(np.prod(ext))
+                mass = float(rng.uniform(*sim.object_density)) * vol
+            else:
+                mass = sim.object_mass
+            pb.changeDynamics(body, -1, mass=mass, lateralFriction=float(rng.uniform(*sim.object_friction)),
+                              physicsClientId=c)
+            placed.append(SceneObject(body, idx, scale, name))
             self._settle(0.15)
         self._settle(1.5, until_still=True)
         self.objects.extend(placed)

@@ -80,6 +80,9 @@ class FakePerception:
         def bin_pixel_box(intrinsics, T_base_camera, bin, margin=0.0):
             return fp.box
 
+        def bin_only_depth(depth, intrinsics, T_base_camera, bin, margin=0.005):
+            return depth
+
         def tile_cloud(frame, tile, bin, cfg):
             fp.calls.append(("tile_cloud", tile.index))
             if tile.index in fp.sparse_tiles:
@@ -108,6 +111,7 @@ class FakePerception:
                                    scores=arr(3, 1).ravel(), partners=arr(0, 3))
 
         for name, fn in dict(depth_to_points=depth_to_points, crop_to_bin=crop_to_bin, bin_pixel_box=bin_pixel_box,
+                             bin_only_depth=bin_only_depth,
                              tile_cloud=tile_cloud).items():
             setattr(cloud, name, fn)
         for name, fn in dict(make_tiles=make_tiles, score_tiles=score_tiles, top_tiles=top_tiles).items():

@@ -1,0 +1,402 @@
+"""``python -m sim_backend.bench``: the clutter-removal benchmark in sim, for any planner.
+
+A **round** is one seeded scene of ``--objects`` objects in the bin (``--no-bin``: on a flat tray of the same
+floor, no walls). The cell's own tree plans from the camera frame and executes each grasp with the sim UR10
+and gripper (one attempt per cycle: no in-cycle retries); a held object is carried to the place bin. The
+round ends when the bin is empty, when the planner returns no grasp, after 2 consecutive failed attempts (the
+VGN/GIGA rule), or at ``--max-attempts``. A planner that raises, hangs past ``--planner-timeout`` or returns
+garbage is recorded as a failed attempt with the reason, and the benchmark goes on.
+
+Metrics (per planner and setting): success rate (held after lift and transport / attempts), collision-free
+rate (attempts whose gripper and arm touched neither the bin nor a non-target object before closing /
+attempts), completion (objects removed / objects placed), first-grasp success (success of each round's first
+attempt, Fig. 7 left), planning time per stage (p50/p95, wall) and sim picks per hour.
+
+Results go to a timestamped folder under ``--out``: ``attempts.csv``, ``rounds.csv``, ``summary.json`` (stable
+keys ``success_rate, collision_free_rate, completion, first_grasp_success, plan_time_p50_s, rounds,
+attempts``), ``table.md`` (laid out like the paper's Table I) and PNG plots. Finished rounds are kept in
+``rounds/`` as they finish, so an interrupted run resumes with ``--resume DIR``. ``--compare DIR ...`` prints
+planners side by side from existing result folders.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import multiprocessing as mp
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from cell.errors import CellError, ConfigError
+from planning.planner import PLANNER_FAILED
+
+#: Failed attempts in a row that end a round (the VGN/GIGA rule).
+CONSECUTIVE_FAILURES = 2
+SUMMARY_KEYS = ("success_rate", "collision_free_rate", "completion", "first_grasp_success", "plan_time_p50_s",
+                "rounds", "attempts")
+STAGES = ("cloud_s", "pga_s", "contacts_s", "grasps_s", "total_s")
+
+
+@dataclass(frozen=True)
+class BenchSetting:
+    planner: str = "geometric"
+    objects: int = 10
+    rounds: int = 100
+    seed: int = 0
+    with_bin: bool = True
+    noise: bool = True
+    objects_split: str = "all"
+    max_attempts: int | None = None
+    planner_timeout_s: float = 30.0
+    first_only: bool = False
+    config: str | None = None
+
+    @property
+    def attempt_cap(self) -> int:
+        return self.max_attempts if self.max_attempts is not None else 2 * self.objects + 5
+
+
+@dataclass(frozen=True)
+class AttemptRow:
+    round: int
+    attempt: int
+    seed: int
+    objects_left: int
+    outcome: str
+    success: bool
+    collision: bool | None
+    reason: str
+    cycle_wall_s: float
+    cycle_sim_s: float
+    cloud_s: float
+    pga_s: float
+    contacts_s: float
+    grasps_s: float
+    total_s: float
+
+
+@dataclass(frozen=True)
+class RoundRow:
+    round: int
+    seed: int
+    objects: int
+    removed: int
+    attempts: int
+    successes: int
+    completion: float
+    end_reason: str
+    wall_s: float
+    sim_s: float
+    attempt_rows: tuple[AttemptRow, ...] = field(default=(), repr=False)
+
+
+def round_config(setting: BenchSetting, seed: int):
+    """The cell configuration of one round: the setting's scene, one attempt per cycle."""
+    from cell.config import load_config
+
+    base = load_config(setting.config)
+    bin_over = {} if setting.with_bin else {"wall_height": 0.001}
+    return base.with_overrides(
+        sim={"objects": setting.objects, "seed": seed, "object_split": setting.objects_split},
+        camera={"depth_noise": setting.noise},
+        cycle={"retries_per_capture": 0, "max_cycles": setting.attempt_cap + 5,
+               "max_consecutive_failures": 100, "no_grasp_limit": 1},
+        **({"bin": bin_over} if bin_over else {}))
+
+
+def run_round(setting: BenchSetting, index: int) -> RoundRow:
+    """One round of the benchmark (runs in a worker process)."""
+    from cell.run import CellRunner
+    from cell.types import OutcomeKind
+
+    seed = setting.seed * 100_003 + index
+    cfg = round_config(setting, seed)
+    t0 = time.perf_counter()
+    runner = CellRunner(cfg, setting.planner, echo=lambda *_: None, planner_timeout_s=setting.planner_timeout_s)
+    oracle = runner.backend.oracle
+    placed = oracle.objects_in_bin()
+    rows: list[AttemptRow] = []
+    failures = 0
+    end = "attempt cap"
+    sim0 = oracle.sim_time_s()
+    try:
+        cycle = 0
+        while len(rows) < setting.attempt_cap:
+            cycle += 1
+            o = runner.run_cycle(cycle)
+            planner_failed = o.kind is OutcomeKind.NO_GRASP and o.reason.startswith(PLANNER_FAILED)
+            if o.kind is OutcomeKind.BIN_EMPTY:
+                end = "bin empty"
+                break
+            if o.kind is OutcomeKind.NO_GRASP and not planner_failed:
+                end = "no grasp"
+                break
+            counted = o.attempts > 0 or planner_failed or o.kind is OutcomeKind.UNREACHABLE
+            if counted:
+                success = o.kind is OutcomeKind.PICKED
+                t = o.timings
+                rows.append(AttemptRow(
+                    round=index, attempt=len(rows) + 1, seed=seed, objects_left=oracle.objects_in_bin(),
+                    outcome=o.kind.value, success=success, collision=o.collision, reason=o.reason,
+                    cycle_wall_s=t.cycle_s, cycle_sim_s=t.sim_s, cloud_s=t.plan.cloud_s, pga_s=t.plan.pga_s,
+                    contacts_s=t.plan.contacts_s, grasps_s=t.plan.grasps_s, total_s=t.plan.total_s))
+                failures = 0 if success else failures + 1
+                if setting.first_only:
+                    end = "first grasp only"
+                    break
+                if failures >= CONSECUTIVE_FAILURES:
+                    end = f"{CONSECUTIVE_FAILURES} consecutive failures"
+                    break
+            if o.kind is OutcomeKind.FAULT:
+                end = f"fault: {o.reason}"
+                break
+        removed = oracle.objects_placed()
+        sim_s = oracle.sim_time_s() - sim0
+    finally:
+        runner.close()
+    return RoundRow(round=index, seed=seed, objects=placed, removed=removed, attempts=len(rows),
+                    successes=sum(r.success for r in rows), completion=removed / placed if placed else 0.0,
+                    end_reason=end, wall_s=time.perf_counter() - t0, sim_s=sim_s, attempt_rows=tuple(rows))
+
+
+def summarize(rounds: list[RoundRow]) -> dict:
+    """The benchmark's metrics from round records (pure arithmetic, tested on hand-made records)."""
+    attempts = [a for r in rounds for a in r.attempt_rows]
+    n = len(attempts)
+    successes = sum(a.success for a in attempts)
+    known = [a for a in attempts if a.collision is not None]
+    firsts = [r.attempt_rows[0].success for r in rounds if r.attempt_rows]
+    placed = sum(r.objects for r in rounds)
+    planned = [a for a in attempts if a.total_s > 0]
+    stages = {}
+    for st in STAGES:
+        vals = [getattr(a, st) for a in planned]
+        stages[st] = {"p50": float(np.percentile(vals, 50)) if vals else None,
+                      "p95": float(np.percentile(vals, 95)) if vals else None}
+    sim_s = sum(r.sim_s for r in rounds)
+    wall_s = sum(r.wall_s for r in rounds)
+    return {
+        "rounds": len(rounds),
+        "attempts": n,
+        "success_rate": successes / n if n else None,
+        "collision_free_rate": (sum(not a.collision for a in known) / len(known)) if known else None,
+        "completion": sum(r.removed for r in rounds) / placed if placed else None,
+        "first_grasp_success": float(np.mean(firsts)) if firsts else None,
+        "plan_time_p50_s": stages["total_s"]["p50"],
+        "plan_time_p95_s": stages["total_s"]["p95"],
+        "plan_stages_s": stages,
+        "picks_per_hour_sim": successes / sim_s * 3600 if sim_s > 0 else None,
+        "picks_per_hour_wall": successes / wall_s * 3600 if wall_s > 0 else None,
+        "objects_placed": placed,
+        "objects_removed": sum(r.removed for r in rounds),
+        "end_reasons": _count(r.end_reason.split(":")[0] for r in rounds),
+        "outcomes": _count(a.outcome for a in attempts),
+    }
+
+
+def _count(items) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for i in items:
+        out[i] = out.get(i, 0) + 1
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------- results
+def _round_path(folder: Path, index: int) -> Path:
+    return folder / "rounds" / f"round-{index:05d}.json"
+
+
+def _save_round(folder: Path, row: RoundRow) -> None:
+    p = _round_path(folder, row.round)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    data = asdict(row)
+    tmp = p.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data))
+    tmp.replace(p)
+
+
+def _load_round(path: Path) -> RoundRow | None:
+    try:
+        d = json.loads(path.read_text())
+        atts = tuple(AttemptRow(**a) for a in d.pop("attempt_rows"))
+        return RoundRow(**d, attempt_rows=atts)
+    except (OSError, ValueError, TypeError, KeyError):
+        return None  # half-written or foreign: redone
+
+
+def _pct(v) -> str:
+    return "n/a" if v is None else f"{100 * v:.2f} %"
+
+
+def table_md(setting: BenchSetting, s: dict) -> str:
+    col = "with Bin" if setting.with_bin else "without Bin"
+    return "\n".join([
+        f"| planner | {col}: Success rate | Collision-free | Completion | First grasp | Computing time p50 (s) |",
+        "|---|---|---|---|---|---|",
+        f"| {setting.planner} | {_pct(s['success_rate'])} | {_pct(s['collision_free_rate'])} | "
+        f"{_pct(s['completion'])} | {_pct(s['first_grasp_success'])} | "
+        f"{s['plan_time_p50_s']:.3f} |" if s["plan_time_p50_s"] is not None else
+        f"| {setting.planner} | n/a | n/a | n/a | n/a | n/a |",
+        "",
+        f"{s['rounds']} rounds of {setting.objects} objects, {s['attempts']} attempts, noise "
+        f"{'on' if setting.noise else 'off'}, objects: {setting.objects_split}, seed {setting.seed}.",
+    ])
+
+
+def write_results(folder: Path, setting: BenchSetting, rounds: list[RoundRow]) -> dict:
+    rounds = sorted(rounds, key=lambda r: r.round)
+    s = summarize(rounds)
+    s["setting"] = asdict(setting)
+    attempts = [a for r in rounds for a in r.attempt_rows]
+    with open(folder / "attempts.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(AttemptRow.__dataclass_fields__))
+        w.writeheader()
+        w.writerows(asdict(a) for a in attempts)
+    with open(folder / "rounds.csv", "w", newline="") as f:
+        fields = [k for k in RoundRow.__dataclass_fields__ if k != "attempt_rows"]
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows({k: v for k, v in asdict(r).items() if k != "attempt_rows"} for r in rounds)
+    (folder / "summary.json").write_text(json.dumps(s, indent=2, sort_keys=True))
+    (folder / "table.md").write_text(table_md(setting, s) + "\n")
+    _plots(folder, rounds)
+    return s
+
+
+def _plots(folder: Path, rounds: list[RoundRow]) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # pragma: no cover - matplotlib is a dependency
+        return
+    attempts = [a for r in rounds for a in r.attempt_rows]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    for st in ("pga_s", "contacts_s", "grasps_s", "total_s"):
+        vals = [getattr(a, st) for a in attempts if a.total_s > 0]
+        if vals:
+            ax[0].hist(vals, bins=30, histtype="step", label=st[:-2])
+    ax[0].set_xlabel("planning time (s)")
+    ax[0].set_ylabel("attempts")
+    ax[0].legend()
+    by_left: dict[int, list[bool]] = {}
+    for a in attempts:
+        by_left.setdefault(a.objects_left + (1 if a.success else 0), []).append(a.success)
+    ks = sorted(by_left)
+    ax[1].plot(ks, [np.mean(by_left[k]) for k in ks], "o-")
+    ax[1].set_xlabel("objects in the bin before the attempt")
+    ax[1].set_ylabel("success rate")
+    ax[1].set_ylim(0, 1.05)
+    fig.tight_layout()
+    fig.savefig(folder / "plots.png", dpi=100)
+    plt.close(fig)
+
+
+def run_bench(setting: BenchSetting, out: Path, workers: int = 1, resume: Path | None = None,
+              progress=print) -> tuple[Path, dict]:
+    if resume is not None:
+        folder = resume
+        saved = json.loads((folder / "setting.json").read_text())
+        if saved != asdict(setting):
+            raise ConfigError(f"{folder} was started with another setting ({saved}); resume with the same options")
+    else:
+        stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+        folder = out / f"{stamp}-{setting.planner.replace(':', '_').replace('/', '_')}-{setting.objects}obj" \
+                       f"{'' if setting.with_bin else '-nobin'}"
+        folder.mkdir(parents=True, exist_ok=False)
+        (folder / "setting.json").write_text(json.dumps(asdict(setting)))
+    done: dict[int, RoundRow] = {}
+    for i in range(setting.rounds):
+        r = _load_round(_round_path(folder, i)) if _round_path(folder, i).exists() else None
+        if r is not None:
+            done[i] = r
+    todo = [i for i in range(setting.rounds) if i not in done]
+    t0 = time.perf_counter()
+    if todo:
+        if workers > 1:
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(workers) as pool:
+                for row in pool.imap_unordered(_worker, [(setting, i) for i in todo]):
+                    _save_round(folder, row)
+                    done[row.round] = row
+                    _progress(progress, len(done), setting.rounds, t0, len(todo) - (setting.rounds - len(done)))
+        else:
+            for k, i in enumerate(todo, 1):
+                row = run_round(setting, i)
+                _save_round(folder, row)
+                done[i] = row
+                _progress(progress, len(done), setting.rounds, t0, k)
+    summary = write_results(folder, setting, list(done.values()))
+    return folder, summary
+
+
+def _worker(args) -> RoundRow:
+    setting, i = args
+    return run_round(setting, i)
+
+
+def _progress(progress, done: int, total: int, t0: float, new: int) -> None:
+    el = time.perf_counter() - t0
+    rate = new / el if el > 0 and new > 0 else 0.0
+    eta = (total - done) / rate if rate > 0 else float("nan")
+    progress(f"round {done}/{total}  {rate * 60:.1f} rounds/min  ETA {eta / 60:.1f} min")
+
+
+def compare(folders: list[Path]) -> str:
+    lines = ["| result | planner | objects | bin | rounds | success | collision-free | completion | first grasp | "
+             "plan p50 (s) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for f in folders:
+        s = json.loads((Path(f) / "summary.json").read_text())
+        st = s["setting"]
+        p50 = s["plan_time_p50_s"]
+        lines.append(f"| {Path(f).name} | {st['planner']} | {st['objects']} | {'yes' if st['with_bin'] else 'no'} | "
+                     f"{s['rounds']} | {_pct(s['success_rate'])} | {_pct(s['collision_free_rate'])} | "
+                     f"{_pct(s['completion'])} | {_pct(s['first_grasp_success'])} | "
+                     f"{'n/a' if p50 is None else f'{p50:.3f}'} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sim_backend.bench", description=__doc__.splitlines()[0])
+    p.add_argument("--planner", default="geometric", help="geometric, topdown, learned or package.module:callable")
+    p.add_argument("--objects", type=int, default=10)
+    p.add_argument("--rounds", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-bin", action="store_true", help="a flat tray of the same floor, no walls")
+    p.add_argument("--noise", choices=("on", "off"), default="on")
+    p.add_argument("--objects-split", choices=("all", "train", "val", "test"), default="all")
+    p.add_argument("--max-attempts", type=int, default=None, help="per round (default 2 x objects + 5)")
+    p.add_argument("--first-only", action="store_true", help="only each round's first attempt (Fig. 7 left)")
+    p.add_argument("--planner-timeout", type=float, default=30.0, help="s; a slower plan is a failed attempt")
+    p.add_argument("--config", default=None, help="cell TOML config the rounds start from")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--out", type=Path, default=Path("bench_results"))
+    p.add_argument("--resume", type=Path, default=None, help="finish an interrupted result folder")
+    p.add_argument("--compare", type=Path, nargs="+", default=None, help="print result folders side by side")
+    args = p.parse_args(argv)
+    if args.compare:
+        print(compare(args.compare))
+        return 0
+    setting = BenchSetting(planner=args.planner, objects=args.objects, rounds=args.rounds, seed=args.seed,
+                           with_bin=not args.no_bin, noise=args.noise == "on", objects_split=args.objects_split,
+                           max_attempts=args.max_attempts, planner_timeout_s=args.planner_timeout,
+                           first_only=args.first_only, config=args.config)
+    try:
+        folder, s = run_bench(setting, args.out, workers=args.workers, resume=args.resume)
+    except CellError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print((folder / "table.md").read_text())
+    print(f"results: {folder}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -110,15 +110,21 @@ def round_config(setting: BenchSetting, seed: int):
         **({"bin": bin_over} if bin_over else {}))
 
 
-def run_round(setting: BenchSetting, index: int) -> RoundRow:
-    """One round of the benchmark (runs in a worker process)."""
+def _cell_runner(cfg, setting: BenchSetting):
     from cell.run import CellRunner
+
+    return CellRunner(cfg, setting.planner, echo=lambda *_: None, planner_timeout_s=setting.planner_timeout_s)
+
+
+def run_round(setting: BenchSetting, index: int, runner_factory=_cell_runner) -> RoundRow:
+    """One round of the benchmark (runs in a worker process). ``runner_factory(cfg, setting)`` builds the cell
+    (tests pass a scripted one)."""
     from cell.types import OutcomeKind
 
     seed = setting.seed * 100_003 + index
     cfg = round_config(setting, seed)
     t0 = time.perf_counter()
-    runner = CellRunner(cfg, setting.planner, echo=lambda *_: None, planner_timeout_s=setting.planner_timeout_s)
+    runner = runner_factory(cfg, setting)
     oracle = runner.backend.oracle
     placed = oracle.objects_in_bin()
     rows: list[AttemptRow] = []
@@ -279,13 +285,16 @@ def _plots(folder: Path, rounds: list[RoundRow]) -> None:
         return
     attempts = [a for r in rounds for a in r.attempt_rows]
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    drawn = False
     for st in ("pga_s", "contacts_s", "grasps_s", "total_s"):
         vals = [getattr(a, st) for a in attempts if a.total_s > 0]
         if vals:
             ax[0].hist(vals, bins=30, histtype="step", label=st[:-2])
+            drawn = True
     ax[0].set_xlabel("planning time (s)")
     ax[0].set_ylabel("attempts")
-    ax[0].legend()
+    if drawn:
+        ax[0].legend()
     by_left: dict[int, list[bool]] = {}
     for a in attempts:
         by_left.setdefault(a.objects_left + (1 if a.success else 0), []).append(a.success)

@@ -372,6 +372,47 @@ def compare(folders: list[Path]) -> str:
     return "\n".join(lines)
 
 
+#: Object counts of the paper's Fig. 7 (left).
+FIG7_OBJECTS = (1, 5, 10, 15, 20, 25, 30)
+
+
+def experiment_settings(name: str, base: BenchSetting) -> list[BenchSetting]:
+    """The settings of one of the paper's experiments, from the command line's base setting."""
+    from dataclasses import replace
+
+    if name == "table1":  # Table I: 10 objects, with and without bin
+        return [replace(base, with_bin=True), replace(base, with_bin=False)]
+    if name == "fig7":  # Fig. 7 left: first-grasp success against the number of objects
+        return [replace(base, objects=n, first_only=True) for n in FIG7_OBJECTS]
+    if name == "noise":
+        return [replace(base, noise=False), replace(base, noise=True)]
+    if name == "objects":
+        return [replace(base, objects_split="train"), replace(base, objects_split="test")]
+    raise ConfigError(f"unknown experiment {name!r}; choose table1, fig7, noise or objects")
+
+
+def fig7_plot(folders: list[Path], out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pts = []
+    for f in folders:
+        s = json.loads((Path(f) / "summary.json").read_text())
+        pts.append((s["setting"]["objects"], s["first_grasp_success"] or 0.0))
+    pts.sort()
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.plot([p[0] for p in pts], [100 * p[1] for p in pts], "o-")
+    ax.set_xlabel("number of objects")
+    ax.set_ylabel("success rate of first grasp (%)")
+    ax.set_ylim(0, 105)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim_backend.bench", description=__doc__.splitlines()[0])
     p.add_argument("--planner", default="geometric", help="geometric, topdown, learned or package.module:callable")
@@ -389,6 +430,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("bench_results"))
     p.add_argument("--resume", type=Path, default=None, help="finish an interrupted result folder")
     p.add_argument("--compare", type=Path, nargs="+", default=None, help="print result folders side by side")
+    p.add_argument("--experiment", choices=("table1", "fig7", "noise", "objects"), default=None,
+                   help="run one of the paper's experiments (several settings) from these options")
     args = p.parse_args(argv)
     if args.compare:
         print(compare(args.compare))
@@ -398,6 +441,18 @@ def main(argv: list[str] | None = None) -> int:
                            max_attempts=args.max_attempts, planner_timeout_s=args.planner_timeout,
                            first_only=args.first_only, config=args.config)
     try:
+        if args.experiment:
+            folders = [run_bench(st, args.out, workers=args.workers)[0]
+                       for st in experiment_settings(args.experiment, setting)]
+            table = compare(folders)
+            stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+            summary_md = args.out / f"{stamp}-{args.experiment}.md"
+            summary_md.write_text(table + "\n")
+            if args.experiment == "fig7":
+                fig7_plot(folders, args.out / f"{stamp}-fig7.png")
+            print(table)
+            print(f"results: {summary_md}")
+            return 0
         folder, s = run_bench(setting, args.out, workers=args.workers, resume=args.resume)
     except CellError as err:
         print(f"error: {err}", file=sys.stderr)

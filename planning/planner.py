@@ -92,6 +92,45 @@ def _perception():
     return cloud, pga_rule, contacts_rule, edge_contacts
 
 
+def bin_cloud_stage(frame: RGBDFrame, bin: BinGeometry) -> tuple[PGAStage | None, np.ndarray, float]:
+    """Step 1's common start, for every two-step planner: check the frame and crop the bin's cloud. Returns
+    ``(stage, bin_points, cloud_s)``; ``stage`` is a finished, empty :class:`PGAStage` (unusable frame, bin out
+    of view, bin empty) or None when planning can go on."""
+    cloud = _perception()[0]
+    empty = np.zeros((0, 3), dtype=np.float32)
+    t0 = time.perf_counter()
+
+    def stop(reason: str) -> tuple[PGAStage, np.ndarray, float]:
+        dt = time.perf_counter() - t0
+        return PGAStage((), (), empty, cloud_s=dt, reason=reason), empty, dt
+
+    vf = frame.valid_fraction
+    if vf < MIN_VALID_FRACTION:
+        return stop(f"depth image has only {vf:.1%} valid pixels (need {MIN_VALID_FRACTION:.0%}): check the camera "
+                    "(cover, exposure, range) before planning")
+    try:
+        r0, r1, c0, c1 = cloud.bin_pixel_box(frame.intrinsics, frame.T_base_camera, bin)
+    except InputError as err:  # part of the bin behind the camera
+        return stop(f"bin not in view: {err}")
+    if r1 <= r0 or c1 <= c0:
+        return stop("the bin is outside the camera's image: check camera.T_base_camera and bin.center")
+    sub = frame.depth[r0:r1, c0:c1]
+    if not np.any(np.isfinite(sub) & (sub > 0)):
+        return stop(f"no valid depth in the bin's image region (rows {r0}-{r1}, cols {c0}-{c1}): check the "
+                    "camera's view of the bin and its depth range")
+    points, _ = cloud.depth_to_points(frame.depth, frame.intrinsics, frame.T_base_camera)
+    bin_points = np.asarray(points)[np.asarray(cloud.crop_to_bin(points, bin), dtype=bool)]
+    # Away from the walls: their inner faces, seen obliquely, stand above the floor too.
+    n_obj = int(np.count_nonzero((bin_points[:, 2] > bin.floor_z + OBJECT_HEIGHT)
+                                 & bin.contains_xy(bin_points[:, :2], WALL_MARGIN)))
+    cloud_s = time.perf_counter() - t0
+    if n_obj < MIN_OBJECT_POINTS:
+        return PGAStage((), (), bin_points, cloud_s=cloud_s, bin_empty=True, reason=(
+            f"bin empty: {n_obj} points stand more than {OBJECT_HEIGHT * 100:.0f} cm above its floor "
+            f"(< {MIN_OBJECT_POINTS})")), bin_points, cloud_s
+    return None, bin_points, cloud_s
+
+
 class GeometricPlanner:
     """Rule-based two-step planner: PGA tiles scored by the antipodal-couple rule, contacts by the geometric
     contact rule, grasps by eqs. (1)-(4), selection by eqs. (6)-(8) and height."""
@@ -110,36 +149,9 @@ class GeometricPlanner:
         first, only tiles with at least one couple)."""
         cloud, pga_rule, _, _ = _perception()
         pcfg = self.cfg.perception
-        empty = np.zeros((0, 3), dtype=np.float32)
-        t0 = time.perf_counter()
-        vf = frame.valid_fraction
-        if vf < MIN_VALID_FRACTION:
-            return PGAStage((), (), empty, cloud_s=time.perf_counter() - t0, reason=(
-                f"depth image has only {vf:.1%} valid pixels (need {MIN_VALID_FRACTION:.0%}): check the camera "
-                "(cover, exposure, range) before planning"))
-        try:
-            r0, r1, c0, c1 = cloud.bin_pixel_box(frame.intrinsics, frame.T_base_camera, bin)
-        except InputError as err:  # part of the bin behind the camera
-            return PGAStage((), (), empty, cloud_s=time.perf_counter() - t0, reason=f"bin not in view: {err}")
-        if r1 <= r0 or c1 <= c0:
-            return PGAStage((), (), empty, cloud_s=time.perf_counter() - t0, reason=(
-                "the bin is outside the camera's image: check camera.T_base_camera and bin.center"))
-        sub = frame.depth[r0:r1, c0:c1]
-        if not np.any(np.isfinite(sub) & (sub > 0)):
-            return PGAStage((), (), empty, cloud_s=time.perf_counter() - t0, reason=(
-                f"no valid depth in the bin's image region (rows {r0}-{r1}, cols {c0}-{c1}): check the camera's "
-                "view of the bin and its depth range"))
-        points, _ = cloud.depth_to_points(frame.depth, frame.intrinsics, frame.T_base_camera)
-        bin_points = np.asarray(points)[np.asarray(cloud.crop_to_bin(points, bin), dtype=bool)]
-        # Away from the walls: their inner faces, seen obliquely, stand above the floor too.
-        n_obj = int(np.count_nonzero((bin_points[:, 2] > bin.floor_z + OBJECT_HEIGHT)
-                                     & bin.contains_xy(bin_points[:, :2], WALL_MARGIN)))
-        cloud_s = time.perf_counter() - t0
-        if n_obj < MIN_OBJECT_POINTS:
-            return PGAStage((), (), bin_points, cloud_s=cloud_s, bin_empty=True, reason=(
-                f"bin empty: {n_obj} points stand more than {OBJECT_HEIGHT * 100:.0f} cm above its floor "
-                f"(< {MIN_OBJECT_POINTS})"))
-
+        done, bin_points, cloud_s = bin_cloud_stage(frame, bin)
+        if done is not None:
+            return done
         t1 = time.perf_counter()
         tiles = pga_rule.make_tiles(frame.intrinsics, frame.T_base_camera, bin, pcfg)
         depth = cloud.bin_only_depth(frame.depth, frame.intrinsics, frame.T_base_camera, bin)
@@ -330,7 +342,13 @@ def _topdown(cfg: CellConfig) -> Planner:
     return TopDownPlanner(cfg)
 
 
-_REGISTRY: dict[str, PlannerFactory] = {"geometric": GeometricPlanner, "topdown": _topdown}
+def _learned(cfg: CellConfig) -> Planner:
+    from planning.learned import LearnedPlanner
+
+    return LearnedPlanner(cfg)
+
+
+_REGISTRY: dict[str, PlannerFactory] = {"geometric": GeometricPlanner, "topdown": _topdown, "learned": _learned}
 
 
 def register_planner(name: str, factory: PlannerFactory) -> None:

@@ -115,3 +115,26 @@ def reconstruct(
         out.append(Grasp(contact=P[i], width=float(W[i]), approach=A[i], baseline=Bu[i],
                          score=float(S[i]), tile_index=int(T[i])))
     return tuple(out)
+
+
+def flattest_baseline(inward: np.ndarray, friction: float) -> np.ndarray:
+    """(K,3) baselines: each inward normal tilted, within its friction cone (half angle ``atan(friction)``),
+    as close to horizontal as the cone allows, in the vertical plane that contains it.
+
+    The step-2 labels accept a contact when *some* baseline inside both cones closes the grasp, so a point's own
+    normal is only the cone's axis. Seen from above, the normals of rim points lean up; using them as they are
+    would tilt most grasps out of the 60-120 deg band. A normal closer to vertical than the cone can reach
+    keeps its residual tilt (the reconstruction then rejects it if it is still too steep)."""
+    n = np.asarray(inward, dtype=float).reshape(-1, 3)
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    horiz = np.linalg.norm(n[:, :2], axis=1)
+    elev = np.arctan2(n[:, 2], horiz)
+    alpha = np.arctan(friction)
+    new = np.sign(elev) * np.maximum(np.abs(elev) - alpha, 0.0)
+    out = n.copy()
+    ok = horiz > 1e-9
+    d = np.zeros_like(n[:, :2])
+    d[ok] = n[ok, :2] / horiz[ok, None]
+    out[ok, :2] = d[ok] * np.cos(new[ok])[:, None]
+    out[ok, 2] = np.sin(new[ok])
+    return out

@@ -6,7 +6,8 @@ top-k tiles with confidence >= 0.5 go on. Step 2: each tile's single-view cloud 
 the outlier filter included) is resampled to ``perception.cloud_points`` points by farthest-point sampling,
 turned into features by ``o_pointnet.point_features`` and scored by O-PointNet (both tiles in one batch).
 Points with score > ``perception.score_threshold`` become grasps by eqs. (1)-(4): ``p`` the point, ``w`` the
-centre of its best width class, ``b`` the inward surface normal of the cloud, ``a`` from (3)-(4).
+centre of its best width class, ``b`` the inward surface normal of the cloud tilted toward horizontal within
+its friction cone (:func:`planning.grasps.flattest_baseline`), ``a`` from (3)-(4).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import torch
 from cell.config import CellConfig
 from cell.errors import InputError
 from cell.types import BinGeometry, ContactStage, PGAStage, PGATile, PlanResult, PlanTimings, RGBDFrame
-from planning.grasps import reconstruct
+from planning.grasps import flattest_baseline, reconstruct
 from planning.planner import CLEAR_GRASPS, bin_cloud_stage
 from planning.selection import select_grasps
 
@@ -127,8 +128,8 @@ class LearnedPlanner:
                 if key not in seen:
                     seen.add(key)
                     uniq.append(i)
-            grasps.extend(reconstruct(pts[uniq], -nrm[uniq], centres[wcls[k][uniq]], score[k][uniq],
-                                      tile_index=index))
+            b = flattest_baseline(-nrm[uniq], pc.friction)
+            grasps.extend(reconstruct(pts[uniq], b, centres[wcls[k][uniq]], score[k][uniq], tile_index=index))
         self.last_select_s = time.perf_counter() - t1
         reason = ""
         if not grasps:

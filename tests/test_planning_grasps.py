@@ -122,3 +122,22 @@ def test_reconstruct_empty_and_shape_errors():
         reconstruct(np.zeros((2, 3)), np.zeros((3, 3)), [0, 0], [0, 0])
     with pytest.raises(InputError):
         reconstruct(np.zeros((2, 3)), np.ones((2, 3)), [0.0], [0.0, 0.0])
+
+
+def test_flattest_baseline_stays_in_the_cone_and_its_vertical_plane():
+    from planning.grasps import flattest_baseline
+
+    mu = 0.5
+    alpha = np.degrees(np.arctan(mu))
+    n = np.array([[np.cos(np.radians(50)), 0, -np.sin(np.radians(50))],   # 50 deg below horizontal
+                  [0, np.cos(np.radians(10)), np.sin(np.radians(10))],     # 10 deg: within the cone of horizontal
+                  [0, 0, -1.0]])                                            # vertical: no horizontal direction
+    b = flattest_baseline(n, mu)
+    np.testing.assert_allclose(np.linalg.norm(b, axis=1), 1.0)
+    elev = np.degrees(np.arcsin(b[:, 2]))
+    assert elev[0] == pytest.approx(-(50 - alpha))
+    assert elev[1] == pytest.approx(0.0, abs=1e-9)
+    np.testing.assert_allclose(b[2], [0, 0, -1.0])
+    for k in range(3):  # never farther from the normal than the cone allows, same vertical plane
+        assert np.degrees(np.arccos(np.clip(b[k] @ n[k], -1, 1))) <= alpha + 1e-9
+        assert abs(np.cross(n[k], b[k]) @ np.array([0, 0, 1.0])) < 1e-9

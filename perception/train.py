@@ -222,8 +222,8 @@ def train(kind: str, data: str, val: str | None, out: str | Path, epochs: int | 
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += float(loss) * len(sel)
-            bar.set_postfix(loss=f"{float(loss):.4f}")
+            total += loss.item() * len(sel)
+            bar.set_postfix(loss=f"{loss.item():.4f}")
         train_s += time.perf_counter() - t0
         entry = {"epoch": epoch + 1, "loss": total / n, "seconds": round(time.perf_counter() - t0, 2)}
         if val_data is not None:

@@ -83,6 +83,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--log-dir", type=Path, default=None, help="keep the MCAP files here (default: discarded)")
     p.add_argument("--json", type=Path, default=None, help="write the figures as JSON")
     args = p.parse_args(argv)
+    from cell.logs import configure_logging
+
+    configure_logging("info")
     try:
         t = measure(args.config, args.seeds, args.objects, args.planner, args.log_dir)
     except CellError as err:

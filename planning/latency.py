@@ -1,0 +1,90 @@
+"""``python -m planning.latency --planner learned|geometric|... [--frames N] [--objects K] [--threads T]``: how long
+a planner takes from a captured frame to its chosen grasp, per stage (p50 / p95, wall), on seeded sim frames
+captured first (so the physics is not timed). The planner runs its whole ``plan``: step 1, step 2,
+reconstruction, the approach-region filter, ranking and the clearance check.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cell.errors import CellError
+
+STAGES = ("cloud_s", "pga_s", "contacts_s", "grasps_s", "total_s")
+
+
+def capture_frames(n: int, objects: int, seed: int):
+    from cell.config import CellConfig
+    from sim_backend.backend import make_sim_backend
+
+    frames = []
+    for i in range(n):
+        cfg = CellConfig().with_overrides(sim={"objects": objects, "seed": seed + i})
+        be = make_sim_backend(cfg)
+        try:
+            frames.append(be.camera.capture())
+        finally:
+            be.world.close()
+    return frames
+
+
+def measure(planner_name: str, frames, warmup: int = 2) -> dict:
+    from cell.config import CellConfig
+    from planning.planner import make_planner
+
+    cfg = CellConfig()
+    planner = make_planner(planner_name, cfg)
+    bin_geom = cfg.bin.geometry()
+    for f in frames[:warmup]:
+        planner.plan(f, bin_geom)
+    rows, walls, found = [], [], 0
+    for f in frames:
+        t0 = time.perf_counter()
+        r = planner.plan(f, bin_geom)
+        walls.append(time.perf_counter() - t0)
+        rows.append(r.timings)
+        found += bool(r.grasps)
+    out = {st: {"p50": float(np.percentile([getattr(t, st) for t in rows], 50)),
+                "p95": float(np.percentile([getattr(t, st) for t in rows], 95))} for st in STAGES}
+    out["wall"] = {"p50": float(np.percentile(walls, 50)), "p95": float(np.percentile(walls, 95))}
+    out["frames"] = len(frames)
+    out["frames_with_grasp"] = found
+    out["planner"] = planner_name
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m planning.latency", description=__doc__.splitlines()[0])
+    p.add_argument("--planner", default="learned")
+    p.add_argument("--frames", type=int, default=20)
+    p.add_argument("--objects", type=int, default=10)
+    p.add_argument("--seed", type=int, default=100)
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--json", type=Path, default=None)
+    a = p.parse_args(argv)
+    if a.threads:
+        import torch
+
+        torch.set_num_threads(a.threads)
+    try:
+        frames = capture_frames(a.frames, a.objects, a.seed)
+        r = measure(a.planner, frames)
+    except CellError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"{a.planner}: {r['frames']} frames of {a.objects} objects, {r['frames_with_grasp']} with a grasp")
+    for st in (*STAGES, "wall"):
+        print(f"  {st:<11s} p50 {r[st]['p50'] * 1000:7.1f} ms   p95 {r[st]['p95'] * 1000:7.1f} ms")
+    if a.json:
+        a.json.write_text(json.dumps(r, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

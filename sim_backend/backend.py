@@ -256,7 +256,10 @@ class SimCamera(Camera):
     name = "sim L515"
 
     def __init__(self, world: SimWorld, cfg: CellConfig, rng: np.random.Generator):
+        from sim_backend.noise import DepthNoise
+
         self.world, self.cfg, self.rng = world, cfg, rng
+        self._noise = DepthNoise(pixel_std=cfg.camera.depth_noise_std)
         self._count = 0
 
     def capture(self, timeout_s: float = 2.0) -> RGBDFrame:
@@ -265,16 +268,9 @@ class SimCamera(Camera):
         except Exception as err:  # noqa: BLE001 - pybullet raises plain errors
             raise CameraError(f"sim camera render failed: {err}") from err
         cam = self.cfg.camera
-        if cam.depth_noise and cam.depth_noise_std > 0:
-            valid = depth > 0
-            sigma = cam.depth_noise_std * np.square(depth[valid])
-            depth = depth.copy()
-            depth[valid] += self.rng.normal(0.0, 1.0, sigma.shape).astype(np.float32) * sigma
-            # A few missing returns, as a real time-of-flight sensor has.
-            drop = self.rng.random(depth.shape) < 0.002
-            depth[drop] = 0.0
-            # Depth unit of an L515: 0.25 mm.
-            depth = (np.round(depth / 0.00025) * 0.00025).astype(np.float32)
+        if cam.depth_noise:
+            # The same ToF-like model the training data is made with (sim_backend/noise.py).
+            depth = self._noise.apply(depth, self.rng).astype(np.float32)
         self._count += 1
         return RGBDFrame(color=color, depth=depth, intrinsics=self.world.intrinsics,
                          T_base_camera=self.world.T_base_camera, stamp_s=self.world.sim_time,

@@ -1,0 +1,59 @@
+"""The shipped weights: they load, and the learned planner finds grasps on a sim frame with one object alone;
+a missing or wrong weights file stops the cell with a clear message."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cell.config import CellConfig
+from perception.weights import WeightsError
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.sim
+
+
+def test_shipped_weights_exist_with_model_cards():
+    models = ROOT / "perception" / "models"
+    for name in ("pgas_net", "o_pointnet"):
+        w = models / f"{name}.pt"
+        assert w.is_file() and w.stat().st_size < 10 * 2**20, name  # small enough to commit
+        card = (models / f"{name}.card.md").read_text()
+        assert "python -m perception.train" in card and "python -m sim_backend.datagen" in card
+        assert "seed" in card
+
+
+def test_learned_planner_finds_a_grasp_on_a_lone_object():
+    from planning.learned import LearnedPlanner
+    from sim_backend.backend import make_sim_backend
+
+    cfg = CellConfig().with_overrides(sim={"objects": 1, "seed": 3})
+    planner = LearnedPlanner(cfg)
+    be = make_sim_backend(cfg)
+    try:
+        frame = be.camera.capture()
+        (obj,) = be.world.objects
+        pos = be.world.body_position(obj.body)
+    finally:
+        be.world.close()
+    result = planner.plan(frame, cfg.bin.geometry())
+    assert result.selected_tiles, result.reason
+    assert result.grasps, result.reason
+    g = result.grasps[0]
+    # The grasp is on the object: its centre within a few centimetres of the object's position.
+    assert np.linalg.norm(g.center[:2] - pos[:2]) < 0.08
+    assert 0 < g.width <= cfg.gripper.max_width
+    assert result.timings.total_s > 0
+
+
+def test_missing_weights_name_the_file_and_the_fix(tmp_path):
+    from planning.learned import LearnedPlanner
+
+    cfg = CellConfig().with_overrides(perception={"pga_model": str(tmp_path / "nope.pt")})
+    with pytest.raises(WeightsError, match=r"nope\.pt does not exist.*perception\.train pga"):
+        LearnedPlanner(cfg)
+    wrong = CellConfig().with_overrides(perception={"pga_model": str(ROOT / "perception/models/o_pointnet.pt")})
+    with pytest.raises(WeightsError, match="'o_pointnet' weights, but a 'pgas_net'"):
+        LearnedPlanner(wrong)

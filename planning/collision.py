@@ -134,7 +134,7 @@ def _any_inside(obstacles: np.ndarray, centres: np.ndarray, rots: np.ndarray, bo
 
 
 def first_clear(ranked: tuple[Grasp, ...] | list[Grasp], scene_points: np.ndarray, bin: BinGeometry,
-                gripper: GripperConfig, n: int, chunk: int = 24) -> tuple[Grasp, ...]:
+                gripper: GripperConfig, n: int, chunk: int = 8) -> tuple[Grasp, ...]:
     """The first ``n`` grasps of ``ranked`` (in order) whose swept gripper is free, checking ``chunk`` at a time
     so that a long candidate list costs only as much as the grasps that will actually be tried."""
     out: list[Grasp] = []

@@ -44,7 +44,7 @@ __all__ = [
 ]
 
 #: Grasps that ``plan`` returns (clear of collisions, best first); the tree takes as many as it may try.
-CLEAR_GRASPS = 8
+CLEAR_GRASPS = 3
 #: A frame with a smaller fraction of valid depth pixels is not planned on.
 MIN_VALID_FRACTION = 0.05
 #: The bin counts as empty when fewer bin-cloud points than this stand more than OBJECT_HEIGHT above its floor.

@@ -62,6 +62,7 @@ def test_o_pointnet_shapes_and_gradients():
     assert all(p.grad is not None for p in net.parameters() if p.requires_grad)
 
 
+@pytest.mark.slow
 def test_o_pointnet_overfits_a_tiny_batch():
     torch.manual_seed(0)
     rng = np.random.default_rng(0)

@@ -21,9 +21,9 @@ def urdf_path(data_path: Path, index: int) -> Path:
 
 
 @functools.lru_cache(maxsize=1024)
-def unit_extents(data_path: Path, index: int) -> np.ndarray | None:
-    """Sorted extents (m) of the object's oriented bounding box at globalScaling 1 (its URDF's mesh scale
-    applied), from its collision mesh; None when the mesh is unreadable or not finite."""
+def unit_mesh(data_path: Path, index: int):
+    """The object's collision mesh (trimesh) with its URDF's mesh scale applied, at globalScaling 1; None
+    when it is unreadable or has non-finite vertices."""
     import trimesh
 
     urdf = urdf_path(data_path, index)
@@ -33,30 +33,36 @@ def unit_extents(data_path: Path, index: int) -> np.ndarray | None:
         m = re.search(r"<collision>.*?scale=\"([^\"]+)\"", text, re.S)
         scale = np.array([float(v) for v in m.group(1).split()]) if m else np.ones(3)
         mesh = trimesh.load(urdf.parent / fn, force="mesh")
-        vertices = np.asarray(mesh.vertices) * scale
-        if len(vertices) < 4 or not np.all(np.isfinite(vertices)):
-            return None
-        ext = trimesh.Trimesh(vertices, mesh.faces, process=False).bounding_box_oriented.primitive.extents
     except (OSError, AttributeError, ValueError, IndexError):
         return None
-    ext = np.sort(np.asarray(ext, dtype=float))
+    vertices = np.asarray(mesh.vertices) * scale
+    if len(vertices) < 4 or not np.all(np.isfinite(vertices)):
+        return None
+    return trimesh.Trimesh(vertices, mesh.faces, process=False)
+
+
+@functools.lru_cache(maxsize=1024)
+def unit_extents(data_path: Path, index: int) -> np.ndarray | None:
+    """Sorted extents (m) of the collision mesh's oriented bounding box at globalScaling 1; None if unreadable."""
+    mesh = unit_mesh(data_path, index)
+    if mesh is None:
+        return None
+    try:
+        ext = np.sort(np.asarray(mesh.bounding_box_oriented.primitive.extents, dtype=float))
+    except ValueError:
+        return None
     return ext if np.all(np.isfinite(ext)) else None
 
 
 @functools.lru_cache(maxsize=1024)
 def unit_volume(data_path: Path, index: int) -> float | None:
-    """Volume (m^3) of the object's collision mesh (its convex hull) at globalScaling 1; None if unreadable."""
-    import trimesh
-
-    urdf = urdf_path(data_path, index)
+    """Volume (m^3) of the collision mesh's convex hull at globalScaling 1; None if unreadable."""
+    mesh = unit_mesh(data_path, index)
+    if mesh is None:
+        return None
     try:
-        text = urdf.read_text()
-        fn = re.search(r"<collision>.*?filename=\"([^\"]+)\"", text, re.S).group(1)
-        m = re.search(r"<collision>.*?scale=\"([^\"]+)\"", text, re.S)
-        scale = np.array([float(v) for v in m.group(1).split()]) if m else np.ones(3)
-        mesh = trimesh.load(urdf.parent / fn, force="mesh")
-        vol = float(trimesh.Trimesh(np.asarray(mesh.vertices) * scale, mesh.faces).convex_hull.volume)
-    except (OSError, AttributeError, ValueError, IndexError):
+        vol = float(mesh.convex_hull.volume)
+    except ValueError:
         return None
     return vol if np.isfinite(vol) and vol > 0 else None
 

@@ -46,12 +46,17 @@ def resample(n_points: int, points: np.ndarray) -> np.ndarray:
 
 
 class LearnedPlanner:
+    """``use_pga=False`` is the paper's ablation without step 1: O-PointNet on the whole bin's cloud."""
+
     name = "learned"
 
-    def __init__(self, cfg: CellConfig, device: str | None = None):
+    def __init__(self, cfg: CellConfig, device: str | None = None, use_pga: bool = True):
         from perception.weights import load_weights
 
         self.cfg = cfg
+        self.use_pga = use_pga
+        if not use_pga:
+            self.name = "learned-nopga"
         pc = cfg.perception
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.pga_net, self.pga_meta = load_weights(model_path(pc.pga_model), "pgas_net",
@@ -71,6 +76,10 @@ class LearnedPlanner:
         if done is not None:
             return done
         t0 = time.perf_counter()
+        if not self.use_pga:
+            r0, r1, c0, c1 = cloud.bin_pixel_box(frame.intrinsics, frame.T_base_camera, bin)
+            whole = PGATile(index=-1, row0=r0, col0=c0, row1=r1, col1=c1, score=1.0)
+            return PGAStage((whole,), (whole,), bin_points, cloud_s=cloud_s, pga_s=time.perf_counter() - t0)
         tiles = pga_rule.make_tiles(frame.intrinsics, frame.T_base_camera, bin, pc)
         depth = cloud.bin_only_depth(frame.depth, frame.intrinsics, frame.T_base_camera, bin)
         x = check_tiles(np.stack([pga_rule.tile_input(depth, t, pc.tile_pixels) for t in tiles]), pc.tile_pixels)

@@ -348,7 +348,14 @@ def _learned(cfg: CellConfig) -> Planner:
     return LearnedPlanner(cfg)
 
 
-_REGISTRY: dict[str, PlannerFactory] = {"geometric": GeometricPlanner, "topdown": _topdown, "learned": _learned}
+def _learned_nopga(cfg: CellConfig) -> Planner:
+    from planning.learned import LearnedPlanner
+
+    return LearnedPlanner(cfg, use_pga=False)
+
+
+_REGISTRY: dict[str, PlannerFactory] = {"geometric": GeometricPlanner, "topdown": _topdown, "learned": _learned,
+                                        "learned-nopga": _learned_nopga}
 
 
 def register_planner(name: str, factory: PlannerFactory) -> None:

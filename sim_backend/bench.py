@@ -384,11 +384,13 @@ def experiment_settings(name: str, base: BenchSetting) -> list[BenchSetting]:
         return [replace(base, with_bin=True), replace(base, with_bin=False)]
     if name == "fig7":  # Fig. 7 left: first-grasp success against the number of objects
         return [replace(base, objects=n, first_only=True) for n in FIG7_OBJECTS]
+    if name == "ablation":  # Fig. 9a: without step 1 (O-PointNet on the whole bin cloud)
+        return [replace(base, planner="learned"), replace(base, planner="learned-nopga")]
     if name == "noise":
         return [replace(base, noise=False), replace(base, noise=True)]
     if name == "objects":
         return [replace(base, objects_split="train"), replace(base, objects_split="test")]
-    raise ConfigError(f"unknown experiment {name!r}; choose table1, fig7, noise or objects")
+    raise ConfigError(f"unknown experiment {name!r}; choose table1, fig7, ablation, noise or objects")
 
 
 def fig7_plot(folders: list[Path], out: Path) -> None:
@@ -430,7 +432,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("bench_results"))
     p.add_argument("--resume", type=Path, default=None, help="finish an interrupted result folder")
     p.add_argument("--compare", type=Path, nargs="+", default=None, help="print result folders side by side")
-    p.add_argument("--experiment", choices=("table1", "fig7", "noise", "objects"), default=None,
+    p.add_argument("--experiment", choices=("table1", "fig7", "ablation", "noise", "objects"), default=None,
                    help="run one of the paper's experiments (several settings) from these options")
     args = p.parse_args(argv)
     if args.compare:

@@ -57,3 +57,21 @@ def test_missing_weights_name_the_file_and_the_fix(tmp_path):
     wrong = CellConfig().with_overrides(perception={"pga_model": str(ROOT / "perception/models/o_pointnet.pt")})
     with pytest.raises(WeightsError, match="'o_pointnet' weights, but a 'pgas_net'"):
         LearnedPlanner(wrong)
+
+
+def test_ablation_without_step_one_plans_on_the_whole_bin():
+    from planning.planner import make_planner
+    from sim_backend.backend import make_sim_backend
+
+    cfg = CellConfig().with_overrides(sim={"objects": 3, "seed": 2})
+    planner = make_planner("learned-nopga", cfg)
+    be = make_sim_backend(cfg)
+    try:
+        frame = be.camera.capture()
+    finally:
+        be.world.close()
+    stage = planner.find_pgas(frame, cfg.bin.geometry())
+    (tile,) = stage.selected
+    assert tile.index == -1 and (tile.row1 - tile.row0) > 150 and (tile.col1 - tile.col0) > 200  # the whole bin
+    result = planner.plan(frame, cfg.bin.geometry())
+    assert result.candidates, result.reason

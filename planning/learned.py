@@ -123,7 +123,10 @@ class LearnedPlanner:
             wcls = w.argmax(-1).cpu().numpy()
         contacts_s = time.perf_counter() - t0
         t1 = time.perf_counter()
-        centres = width_centres(self.w_max, self.contact_net.n_width_bins)
+        # The upper edge of the predicted width class: an opening a little too wide still closes on the
+        # object, one too narrow lands a finger on it.
+        centres = (width_centres(self.w_max, self.contact_net.n_width_bins)
+                   + 0.5 * self.w_max / self.contact_net.n_width_bins)
         grasps = []
         seen: set[tuple[int, ...]] = set()
         for k, (index, pts, nrm) in enumerate(clouds):

@@ -6,8 +6,9 @@ top-k tiles with confidence >= 0.5 go on. Step 2: each tile's single-view cloud 
 the outlier filter included) is resampled to ``perception.cloud_points`` points by farthest-point sampling,
 turned into features by ``o_pointnet.point_features`` and scored by O-PointNet (both tiles in one batch).
 Points with score > ``perception.score_threshold`` become grasps by eqs. (1)-(4): ``p`` the point, ``w`` the
-centre of its best width class, ``b`` the inward surface normal of the cloud tilted toward horizontal within
-its friction cone (:func:`planning.grasps.flattest_baseline`), ``a`` from (3)-(4).
+upper edge of its best width class (the paper takes the centre; a too-narrow opening lands a finger on the
+object), ``b`` the inward surface normal of the cloud tilted toward horizontal within its friction cone
+(:func:`planning.grasps.flattest_baseline`), ``a`` from (3)-(4).
 """
 
 from __future__ import annotations

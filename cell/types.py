@@ -21,7 +21,8 @@ def _as_readonly(a: np.ndarray) -> np.ndarray:
     return a
 
 
-def _check_transform(T: np.ndarray, name: str) -> np.ndarray:
+def check_transform(T: np.ndarray, name: str) -> np.ndarray:
+    """``T`` as a float 4x4 array, or :class:`InputError` naming ``name`` if it is not a finite rigid transform."""
     T = np.asarray(T, dtype=float)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise InputError(f"{name} must be a finite 4x4 homogeneous transform, got shape {T.shape}")
@@ -85,7 +86,7 @@ class RGBDFrame:
             raise InputError(f"colour image is {color.shape}, expected {(h, w, 3)} (depth aligned to colour)")
         object.__setattr__(self, "depth", _as_readonly(depth.astype(np.float32, copy=False)))
         object.__setattr__(self, "color", _as_readonly(color.astype(np.uint8, copy=False)))
-        object.__setattr__(self, "T_base_camera", _as_readonly(_check_transform(self.T_base_camera, "T_base_camera")))
+        object.__setattr__(self, "T_base_camera", _as_readonly(check_transform(self.T_base_camera, "T_base_camera")))
 
     @property
     def valid_fraction(self) -> float:

@@ -16,7 +16,7 @@ import open3d as o3d
 
 from cell.config import PerceptionConfig
 from cell.errors import InputError
-from cell.types import BinGeometry, CameraIntrinsics, PGATile, RGBDFrame
+from cell.types import BinGeometry, CameraIntrinsics, PGATile, RGBDFrame, check_transform
 
 #: Fewest points a tile cloud may hold; below this ``tile_cloud`` raises :class:`InputError`.
 MIN_TILE_POINTS = 30
@@ -60,13 +60,6 @@ def _pixel_rays(intrinsics: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
     return rx, ry
 
 
-def _check_pose(T: np.ndarray) -> np.ndarray:
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise InputError(f"T_base_camera must be a finite 4x4 transform, got shape {T.shape}")
-    return T
-
-
 def depth_to_points(depth: np.ndarray, intrinsics: CameraIntrinsics, T_base_camera: np.ndarray,
                     mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Back-project the valid pixels of a metric depth image into the base frame.
@@ -79,7 +72,7 @@ def depth_to_points(depth: np.ndarray, intrinsics: CameraIntrinsics, T_base_came
     h, w = intrinsics.height, intrinsics.width
     if depth.shape != (h, w):
         raise InputError(f"depth image is {depth.shape}, intrinsics say {(h, w)}")
-    T = _check_pose(T_base_camera)
+    T = check_transform(T_base_camera, "T_base_camera")
     d = depth.reshape(-1).astype(np.float32, copy=False)
     with np.errstate(invalid="ignore"):
         valid = np.isfinite(d) & (d > 0)
@@ -108,7 +101,7 @@ def depth_to_points(depth: np.ndarray, intrinsics: CameraIntrinsics, T_base_came
 def _project(points_base: np.ndarray, intrinsics: CameraIntrinsics, T_base_camera: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Base-frame points -> (u, v, z_camera). Raises when a point is not in front of the camera."""
-    T = _check_pose(T_base_camera)
+    T = check_transform(T_base_camera, "T_base_camera")
     R, t = T[:3, :3], T[:3, 3]
     cam = (np.asarray(points_base, dtype=np.float64) - t) @ R  # R^T (p - t) for each row
     z = cam[:, 2]
@@ -282,7 +275,7 @@ def bin_only_depth(depth: np.ndarray, intrinsics: CameraIntrinsics, T_base_camer
     h, w = intrinsics.height, intrinsics.width
     if depth.shape != (h, w):
         raise InputError(f"depth image is {depth.shape}, intrinsics say {(h, w)}")
-    T = _check_pose(T_base_camera)
+    T = check_transform(T_base_camera, "T_base_camera")
     rx, ry = _pixel_rays(intrinsics)
     R, o = T[:3, :3], T[:3, 3]
     # Base-frame z of the ray (x, y, 1) per unit of camera depth, and the camera depth of the floor plane.

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cell.errors import InputError
+from cell.types import check_transform
 
 __all__ = [
     "UR10_DH",
@@ -100,16 +101,6 @@ def _check_q(q: np.ndarray) -> np.ndarray:
     return q
 
 
-def _check_T(T: np.ndarray, name: str) -> np.ndarray:
-    T = np.asarray(T, dtype=float)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise InputError(f"{name} must be a finite 4x4 transform, got shape {T.shape}")
-    R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-        raise InputError(f"{name} has a rotation block that is not a proper rotation")
-    return T
-
-
 def fk_all(q: np.ndarray, dh: DHParams = UR10_DH) -> list[np.ndarray]:
     """The 7 frames ``T_base_i`` for i = 0 (base, identity) .. 6 (flange) at joint angles ``q``."""
     q = _check_q(q)
@@ -158,7 +149,7 @@ def ik_all(T_base_flange: np.ndarray, dh: DHParams = UR10_DH, q6_singular: float
     joint 6 at a wrist singularity (``sin q5 = 0``), where only ``q4 + q6`` is determined. Returns an empty
     (0, 6) array when the pose is out of reach.
     """
-    T = _check_T(T_base_flange, "T_base_flange")
+    T = check_transform(T_base_flange, "T_base_flange")
     d1, _, _, d4, d5, d6 = dh.d
     a2, a3 = dh.a[1], dh.a[2]
     p6 = T[:3, 3]

@@ -21,10 +21,9 @@ import torch
 
 from cell.config import CellConfig
 from cell.errors import InputError
-from cell.types import BinGeometry, ContactStage, PGAStage, PGATile, PlanResult, PlanTimings, RGBDFrame
+from cell.types import BinGeometry, ContactStage, PGAStage, PGATile, PlanResult, RGBDFrame
 from planning.grasps import flattest_baseline, reconstruct
-from planning.planner import CLEAR_GRASPS, bin_cloud_stage
-from planning.selection import select_grasps
+from planning.planner import bin_cloud_stage, plan_in_two_steps
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -151,18 +150,4 @@ class LearnedPlanner:
         return ContactStage(tuple(grasps), contacts_s=contacts_s, reason=reason)
 
     def plan(self, frame: RGBDFrame, bin: BinGeometry) -> PlanResult:
-        from planning.collision import first_clear
-
-        pgas = self.find_pgas(frame, bin)
-        sel = tuple(t.index for t in pgas.selected)
-        if pgas.bin_empty or not pgas.selected:
-            return PlanResult((), tiles=pgas.tiles, selected_tiles=sel, reason=pgas.reason,
-                              timings=PlanTimings(pgas.cloud_s, pgas.pga_s), bin_empty=pgas.bin_empty)
-        cs = self.detect_contacts(frame, bin, pgas)
-        t0 = time.perf_counter()
-        ranked = select_grasps(cs.candidates, bin)
-        grasps = first_clear(ranked, pgas.bin_points, bin, self.cfg.gripper, CLEAR_GRASPS)
-        grasps_s = self.last_select_s + time.perf_counter() - t0
-        return PlanResult(grasps, tiles=pgas.tiles, selected_tiles=sel, candidates=cs.candidates,
-                          timings=PlanTimings(pgas.cloud_s, pgas.pga_s, cs.contacts_s, grasps_s),
-                          reason=cs.reason if not grasps else "")
+        return plan_in_two_steps(self, self.cfg, frame, bin)

@@ -219,24 +219,32 @@ class GeometricPlanner:
 
     # -- the whole plan -------------------------------------------------------------------------------------
     def plan(self, frame: RGBDFrame, bin: BinGeometry) -> PlanResult:
-        pgas = self.find_pgas(frame, bin)
-        selected_idx = tuple(t.index for t in pgas.selected)
-        if pgas.bin_empty or not pgas.selected:
-            return PlanResult((), tiles=pgas.tiles, selected_tiles=selected_idx,
-                              timings=PlanTimings(cloud_s=pgas.cloud_s, pga_s=pgas.pga_s),
-                              reason=pgas.reason or "no potential grasp area", bin_empty=pgas.bin_empty)
-        candidates, contacts_s, recon_s, reason = self._contacts(frame, bin, pgas)
-        t0 = time.perf_counter()
-        ranked = select_grasps(candidates, bin)
-        grasps = first_clear(ranked, pgas.bin_points, bin, self.cfg.gripper, CLEAR_GRASPS)
-        grasps_s = recon_s + time.perf_counter() - t0
-        self.last_select_s = grasps_s
-        if candidates and not ranked:
-            reason = f"all {len(candidates)} candidates approach from outside the bin's safe region (eqs. 6-8)"
-        elif ranked and not grasps:
-            reason = f"all {len(ranked)} candidates are blocked for the gripper's approach"
-        return PlanResult(grasps, tiles=pgas.tiles, selected_tiles=selected_idx, candidates=candidates,
-                          timings=PlanTimings(pgas.cloud_s, pgas.pga_s, contacts_s, grasps_s), reason=reason)
+        return plan_in_two_steps(self, self.cfg, frame, bin)
+
+
+def plan_in_two_steps(planner: StagedPlanner, cfg: CellConfig, frame: RGBDFrame, bin: BinGeometry) -> PlanResult:
+    """A staged planner's whole :meth:`Planner.plan`: step 1, step 2, the approach-region filter and ranking
+    (:func:`select_grasps`), then the first :data:`CLEAR_GRASPS` grasps whose swept gripper is free. The
+    planner's ``last_select_s`` (its reconstruction time in step 2) counts toward the grasps stage."""
+    pgas = planner.find_pgas(frame, bin)
+    selected_idx = tuple(t.index for t in pgas.selected)
+    if pgas.bin_empty or not pgas.selected:
+        return PlanResult((), tiles=pgas.tiles, selected_tiles=selected_idx,
+                          timings=PlanTimings(cloud_s=pgas.cloud_s, pga_s=pgas.pga_s),
+                          reason=pgas.reason or "no potential grasp area", bin_empty=pgas.bin_empty)
+    cs = planner.detect_contacts(frame, bin, pgas)
+    candidates, reason = cs.candidates, cs.reason
+    t0 = time.perf_counter()
+    ranked = select_grasps(candidates, bin)
+    grasps = first_clear(ranked, pgas.bin_points, bin, cfg.gripper, CLEAR_GRASPS)
+    grasps_s = getattr(planner, "last_select_s", 0.0) + time.perf_counter() - t0
+    planner.last_select_s = grasps_s
+    if candidates and not ranked:
+        reason = f"all {len(candidates)} candidates approach from outside the bin's safe region (eqs. 6-8)"
+    elif ranked and not grasps:
+        reason = f"all {len(ranked)} candidates are blocked for the gripper's approach"
+    return PlanResult(grasps, tiles=pgas.tiles, selected_tiles=selected_idx, candidates=candidates,
+                      timings=PlanTimings(pgas.cloud_s, pgas.pga_s, cs.contacts_s, grasps_s), reason=reason)
 
 
 # ---------------------------------------------------------------------------------------------------------------

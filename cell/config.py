@@ -178,6 +178,10 @@ class CycleConfig(_Section):
     max_consecutive_failures: int = Field(3, ge=1, le=100, description="failed cycles in a row that end the run")
     no_grasp_limit: int = Field(2, ge=1, le=100, description="captures in a row with no grasp that end the run")
     max_cycles: int = Field(50, ge=1)
+    recovery_timeout_s: float = Field(3600.0, gt=0.0,
+                                      description="wait this long for the operator's confirmation after a "
+                                                  "protective stop, then end the run")
+    max_recoveries: int = Field(20, ge=0, le=10000, description="protective-stop recoveries per run")
 
 
 class SimConfig(_Section):
@@ -211,6 +215,22 @@ class RobotConfig(_Section):
     payload: float = Field(1.0, ge=0.0, le=12.0, description="kg, gripper included")
 
 
+class SafetyConfig(_Section):
+    """Limits every commanded motion is checked against (cell/safety.py), in sim and on the real cell."""
+
+    workspace_lower: tuple[float, float, float] = Field(
+        (-0.40, -1.20, -0.05), description="base-frame box corner for the TCP and the wrist/elbow frames, m")
+    workspace_upper: tuple[float, float, float] = Field((1.30, 0.60, 1.45), description="opposite corner, m")
+    min_tcp_height_above_floor: float = Field(0.005, ge=-0.05, le=0.5,
+                                              description="the TCP never goes lower above the bin floor, m")
+
+    @model_validator(mode="after")
+    def _box(self) -> "SafetyConfig":
+        if any(lo >= hi for lo, hi in zip(self.workspace_lower, self.workspace_upper)):
+            raise ValueError("safety.workspace_lower must be below safety.workspace_upper on every axis")
+        return self
+
+
 class LoggingConfig(_Section):
     directory: str = "logs"
     level: Literal["debug", "info", "warning", "error"] = "info"
@@ -228,6 +248,7 @@ class CellConfig(_Section):
     motion: MotionConfig = MotionConfig()
     cycle: CycleConfig = CycleConfig()
     sim: SimConfig = SimConfig()
+    safety: SafetyConfig = SafetyConfig()
     logging: LoggingConfig = LoggingConfig()
 
     @model_validator(mode="after")

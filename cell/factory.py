@@ -13,6 +13,20 @@ BACKENDS = ("sim", "real")
 
 
 def make_backend(cfg: CellConfig, rng: np.random.Generator | None = None) -> Backend:
+    """The configured backend with its arm behind the workspace checks of :mod:`cell.safety`."""
+    return guard_backend(_make_unchecked(cfg, rng), cfg)
+
+
+def guard_backend(backend: Backend, cfg: CellConfig) -> Backend:
+    """Put ``backend``'s arm behind the workspace checks (once)."""
+    from cell.safety import SafeArm, Workspace
+
+    if not isinstance(backend.arm, SafeArm):
+        backend.arm = SafeArm(backend.arm, Workspace.from_config(cfg))
+    return backend
+
+
+def _make_unchecked(cfg: CellConfig, rng: np.random.Generator | None) -> Backend:
     kind = cfg.backend
     if kind == "sim":
         from sim_backend.backend import make_sim_backend

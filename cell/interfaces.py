@@ -31,6 +31,10 @@ class Camera(abc.ABC):
     def capture(self, timeout_s: float = 2.0) -> RGBDFrame:
         """Return one aligned frame or raise :class:`cell.errors.CameraError` (timeout, no device)."""
 
+    def info(self) -> dict[str, str]:
+        """Model, SDK version, serial, stream profile: what ``--dry-run`` prints."""
+        return {"name": self.name}
+
 
 class Arm(abc.ABC):
     """A 6-axis arm with its TCP at the gripper's fingertip centre."""
@@ -63,6 +67,17 @@ class Arm(abc.ABC):
     def state(self) -> RobotState:
         """Joints, TCP pose, robot mode and safety status, read now."""
 
+    def recover(self) -> None:
+        """Clear a protective stop and make the arm ready to move again (the caller has the operator's
+        confirmation). Raises :class:`cell.errors.ArmError` with the reason when that is not possible."""
+        from cell.errors import ArmError
+
+        raise ArmError(f"{self.name} cannot recover from a stop by itself; restart the run")
+
+    def info(self) -> dict[str, str]:
+        """Model, versions, serials: what ``--dry-run`` prints."""
+        return {"name": self.name}
+
 
 class Gripper(abc.ABC):
     """A parallel two-finger gripper."""
@@ -91,6 +106,9 @@ class Gripper(abc.ABC):
     @abc.abstractmethod
     def state(self) -> GripperState:
         pass
+
+    def info(self) -> dict[str, str]:
+        return {"name": self.name}
 
 
 @dataclass(frozen=True)

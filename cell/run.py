@@ -31,6 +31,7 @@ class RunStats:
     objects: int | None
     outcomes: list[PickOutcome] = field(default_factory=list)
     collisions: list[bool] = field(default_factory=list)
+    recoveries: int = 0
 
     def add(self, o: PickOutcome, attempt_collisions: list[bool | None]) -> None:
         self.outcomes.append(o)
@@ -70,6 +71,7 @@ class RunStats:
             "plan_stages_s": stages,
             "outcomes": kinds,
             "stop_reason": stop_reason,
+            "recoveries": self.recoveries,
         }
 
 
@@ -107,15 +109,16 @@ class CellRunner:
     """Owns the backend, planner, tree and recorder of one run; ticks the tree cycle by cycle."""
 
     def __init__(self, cfg: CellConfig, planner_name: str = "geometric", echo=print, recorder=None,
-                 backend=None, planner_timeout_s: float = 30.0):
+                 backend=None, planner_timeout_s: float = 30.0, operator=None, interactive: bool = False):
         import py_trees
 
         from behaviours.tree import build_tree, init_blackboard
-        from cell.factory import make_backend
+        from cell.factory import guard_backend, make_backend
         from planning.planner import GuardedPlanner, as_staged, make_planner
 
         self.cfg, self.echo = cfg, echo
-        self.backend = backend if backend is not None else make_backend(cfg, np.random.default_rng(cfg.sim.seed))
+        self.backend = (guard_backend(backend, cfg) if backend is not None
+                        else make_backend(cfg, np.random.default_rng(cfg.sim.seed)))
         planner = make_planner(planner_name, cfg)
         if not (callable(getattr(planner, "find_pgas", None)) and callable(getattr(planner, "detect_contacts", None))):
             planner = GuardedPlanner(planner, planner_timeout_s)  # a plan-only (e.g. external) planner
@@ -129,6 +132,18 @@ class CellRunner:
 
         for k in CYCLE_KEYS:
             self.bb.register_key(k, access=py_trees.common.Access.READ)
+        from cell.operator import OperatorCommands
+
+        #: Commands from the console/CLI; the tree reads them from the blackboard key ``/cell/operator``.
+        self.operator = operator if operator is not None else OperatorCommands()
+        #: True when someone can answer a recovery question (a console); otherwise only --confirm-recovery does.
+        self.interactive = interactive
+        op_bb = py_trees.blackboard.Client(name="operator", namespace="/cell")
+        op_bb.register_key("operator", access=py_trees.common.Access.WRITE)
+        op_bb.operator = self.operator
+        #: Called after every tick with the runner (the console redraws from it).
+        self.tick_hooks: list = []
+        self.recoveries = 0
         self.recorder = recorder
         self._last_tree: tuple | None = None
         self._logged_frame = None
@@ -199,7 +214,13 @@ class CellRunner:
         ticks = 0
         hung = False
         crashed = ""
+        aborted = False
         while True:
+            if self.operator.abort_requested:
+                self.root.stop(Status.INVALID)  # every running motion behaviour stops its device
+                self._safe_stop()
+                aborted = True
+                break
             try:
                 self.tree.tick()
             except Exception as err:  # noqa: BLE001 - a bug must stop the cell safely, not kill it mid-motion
@@ -211,6 +232,8 @@ class CellRunner:
             self.tick_count += 1
             ticks += 1
             self._after_tick(cycle)
+            for hook in self.tick_hooks:
+                hook(self)
             if self.root.status != Status.RUNNING:
                 break
             if ticks >= MAX_TICKS_PER_CYCLE:
@@ -223,7 +246,9 @@ class CellRunner:
         sim_s = (self.backend.oracle.sim_time_s() - timing.sim_start) if (self.backend.oracle and timing) else 0.0
         attempts = bb.attempts or ()
         grasp = attempts[-1].grasp if attempts else (bb.ranked[0] if bb.ranked else None)
-        if crashed:
+        if aborted:
+            kind, reason = OutcomeKind.ABORTED, "aborted by the operator: motion stopped"
+        elif crashed:
             kind, reason = OutcomeKind.FAULT, crashed
         elif hung:
             kind, reason = OutcomeKind.FAULT, f"cycle did not finish in {MAX_TICKS_PER_CYCLE} ticks"
@@ -261,6 +286,14 @@ class CellRunner:
         consecutive = 0
         no_grasp = 0
         for cycle in range(1, cfg.max_cycles + 1):
+            if self.operator.stop_requested:
+                return "stopped by the operator"
+            while self.operator.paused and not (self.operator.abort_requested or self.operator.stop_requested):
+                self.operator.wait(0.1)  # paused between cycles: nothing moves
+                for hook in self.tick_hooks:
+                    hook(self)
+            if self.operator.abort_requested:
+                return "aborted by the operator"
             o = self.run_cycle(cycle)
             t = o.timings
             structlog.get_logger("binpick").debug(
@@ -272,8 +305,14 @@ class CellRunner:
                       f"contacts {t.plan.contacts_s:.3f} grasps {t.plan.grasps_s:.3f})  {o.reason}")
             if o.kind is OutcomeKind.BIN_EMPTY:
                 return "bin empty"
+            if o.kind is OutcomeKind.ABORTED:
+                return "aborted by the operator"
             if o.kind is OutcomeKind.FAULT:
-                return f"fault: {o.reason}"
+                recovered, why = self.recover_from_fault(o.reason)
+                if not recovered:
+                    return f"fault: {why}"
+                consecutive, no_grasp = 0, 0
+                continue
             if o.kind is OutcomeKind.PICKED:
                 consecutive, no_grasp = 0, 0
                 continue
@@ -284,6 +323,88 @@ class CellRunner:
             if consecutive >= cfg.max_consecutive_failures:
                 return f"{consecutive} consecutive failed cycles"
         return f"reached max cycles ({cfg.max_cycles})"
+
+    # -- recovery ------------------------------------------------------------------------------------------
+    def recover_from_fault(self, reason: str) -> tuple[bool, str]:
+        """After a FAULT cycle: a protective stop is unlocked once the operator confirms (console key or
+        ``--confirm-recovery``), then the arm backs out of the bin and the next cycle re-homes and re-captures.
+        Anything else (emergency stop, lost connection, internal error) ends the run with its cause.
+        Returns (recovered, reason)."""
+        from cell.errors import CellError
+        from cell.types import SafetyStatus
+
+        log = structlog.get_logger("binpick")
+        try:
+            st = self.backend.arm.state()
+        except CellError as err:
+            return False, f"{reason}; arm state unreadable: {err}"
+        if st.safety is not SafetyStatus.PROTECTIVE_STOP:
+            return False, reason
+        if self.recoveries >= self.cfg.cycle.max_recoveries:
+            return False, f"{reason}; {self.recoveries} protective-stop recoveries already (cycle.max_recoveries)"
+        if not (self.interactive or self.operator.auto_confirm):
+            return False, (f"{reason}; protective stop needs an operator: check the cell, then run again with "
+                           "--console (and confirm) or --confirm-recovery")
+        self.echo(f"protective stop: {st.message or reason}. Check the cell, then confirm recovery.")
+        log.warning("protective_stop", reason=reason, message=st.message)
+        deadline = time.monotonic() + self.cfg.cycle.recovery_timeout_s
+        while not self.operator.take_confirmation():
+            if self.operator.abort_requested or self.operator.stop_requested:
+                return False, f"{reason}; the operator ended the run instead of recovering"
+            if time.monotonic() > deadline:
+                return False, f"{reason}; no recovery confirmation within {self.cfg.cycle.recovery_timeout_s:.0f} s"
+            self.operator.wait(0.1)
+            for hook in self.tick_hooks:
+                hook(self)
+        # The controller refuses the unlock for 5 s after the stop: retry until it accepts or time runs out.
+        last = ""
+        while True:
+            try:
+                self.backend.arm.recover()
+                break
+            except CellError as err:
+                last = str(err)
+                if time.monotonic() > deadline or self.operator.abort_requested:
+                    return False, f"{reason}; recovery failed: {last}"
+                self.operator.wait(0.5)
+        self.recoveries += 1
+        self.stats.recoveries = self.recoveries
+        ok, why = self._back_out_of_bin()
+        if not ok:
+            return False, f"{reason}; recovered from the stop, but {why}"
+        log.info("recovered", reason=reason, recoveries=self.recoveries)
+        self.echo(f"recovered ({self.recoveries}): re-homing and capturing again")
+        return True, ""
+
+    def _back_out_of_bin(self, timeout_s: float = 30.0) -> tuple[bool, str]:
+        """If the TCP is over the bin and below the lift height, move straight up first (the next cycle's
+        joint move home then starts clear of the clutter)."""
+        from cell.types import MotionStatus
+
+        arm, m = self.backend.arm, self.cfg.motion
+        geom = self.cfg.bin.geometry()
+        T = np.asarray(arm.state().T_base_tcp, dtype=float)
+        c = np.asarray(geom.center, dtype=float)
+        top = c[2] + geom.wall_height
+        inside = abs(T[0, 3] - c[0]) <= geom.size_x / 2 + 0.05 and abs(T[1, 3] - c[1]) <= geom.size_y / 2 + 0.05
+        if not inside or T[2, 3] >= top + m.lift_height - 1e-3:
+            return True, ""
+        goal = T.copy()
+        goal[2, 3] = top + m.lift_height
+        arm.move_linear(goal, m.approach_speed, m.linear_accel)
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            p = arm.poll()
+            if p.status is MotionStatus.SUCCEEDED:
+                return True, ""
+            if p.status is MotionStatus.FAILED:
+                return False, f"backing out of the bin failed: {p.message}"
+            if self.operator.abort_requested:
+                arm.stop()
+                return False, "aborted by the operator while backing out"
+            time.sleep(0.002)
+        arm.stop()
+        return False, f"backing out of the bin did not finish in {timeout_s:.0f} s"
 
     def close(self) -> None:
         self.backend.disconnect()
@@ -328,6 +449,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--no-depth-noise", action="store_true", help="sim: perfect depth")
     p.add_argument("--gui", action="store_true", help="sim: open pybullet's viewer (needs a display)")
     p.add_argument("--quiet", action="store_true", help="no per-cycle lines")
+    p.add_argument("--confirm-recovery", action="store_true",
+                   help="recover from protective stops without asking (unattended sim runs; on a real cell only "
+                        "when the integrator's risk assessment allows it)")
     return p.parse_args(argv)
 
 
@@ -352,7 +476,10 @@ def main(argv: list[str] | None = None) -> int:
             record_images=cfg.logging.record_images)
         log = configure_logging(cfg.logging.level, rec)
         echo = (lambda *_: None) if args.quiet else print
-        runner = CellRunner(cfg, args.planner, echo=echo, recorder=rec)
+        from cell.operator import OperatorCommands
+
+        runner = CellRunner(cfg, args.planner, echo=echo, recorder=rec,
+                            operator=OperatorCommands(auto_confirm=args.confirm_recovery))
         log.info("run_start", backend=cfg.backend, objects=runner.stats.objects, mcap=str(rec.path))
         reason = runner.run()
         summary = runner.stats.summary(str(rec.path), reason)

@@ -299,6 +299,7 @@ class OutcomeKind(enum.Enum):
     UNREACHABLE = "unreachable"
     FAULT = "fault"
     BIN_EMPTY = "bin_empty"
+    ABORTED = "aborted"
 
 
 @dataclass(frozen=True)

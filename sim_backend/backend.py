@@ -10,6 +10,7 @@ The oracle records what only a simulator knows (held object, contacts before clo
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
@@ -68,6 +69,10 @@ class _Trajectory:
     def at(self, t: float) -> np.ndarray:
         tau = t - self.start
         return np.array([np.interp(tau, self.times, self.q[:, j]) for j in range(self.q.shape[1])])
+
+
+#: The controller refuses to unlock a protective stop for this long after it (UR rule).
+PROTECTIVE_UNLOCK_S = 5.0
 
 
 class SimArm(Arm):
@@ -197,6 +202,33 @@ class SimArm(Arm):
         q = self.world.joint_positions()
         return RobotState(joints=q, T_base_tcp=kinematics.fk(q) @ self.T_flange_tcp,
                           mode=RobotMode.RUNNING, safety=self.safety, message=self.safety_message)
+
+    # -- safety events (fault injection; a real controller raises these itself) ------------------------------
+    def safety_stop(self, status: SafetyStatus, message: str) -> None:
+        """Halt now as the controller does on a protective or emergency stop."""
+        self.stop()
+        if self._status.status is not MotionStatus.IDLE:
+            self._status = MotionProgress(MotionStatus.FAILED, f"{status.value}: {message}")
+        self.safety, self.safety_message = status, message
+        self._stopped_at = time.monotonic()
+
+    def recover(self) -> None:
+        """Unlock a protective stop, as the dashboard's ``unlock protective stop`` does: refused during the
+        controller's 5 s rule and for an emergency stop (which needs the button released and a power cycle)."""
+        if self.safety is SafetyStatus.NORMAL:
+            return
+        if self.safety is not SafetyStatus.PROTECTIVE_STOP:
+            raise ArmError(f"{self.name}: cannot unlock {self.safety.value} from software; release the stop, "
+                           "power the arm on again and restart the run")
+        age = time.monotonic() - getattr(self, "_stopped_at", 0.0)
+        if age < PROTECTIVE_UNLOCK_S:
+            raise ArmError(f"{self.name}: protective stop cannot be unlocked for {PROTECTIVE_UNLOCK_S:.0f} s "
+                           f"after it happened ({age:.1f} s so far); wait and confirm again")
+        self.safety, self.safety_message = SafetyStatus.NORMAL, ""
+        self._status = MotionProgress(MotionStatus.IDLE)
+
+    def info(self) -> dict[str, str]:
+        return {"name": self.name, "model": "UR10 (pybullet twin)", "joints": "6"}
 
 
 class SimGripper(Gripper):

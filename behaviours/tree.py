@@ -5,6 +5,7 @@ Cell (sequence, no memory: the guard is ticked every tick)
 ├── Robot healthy                      guard: a robot fault fails the cycle and stops the running motion
 └── Pick cycle (sequence, memory)
     ├── Reset cycle
+    ├── Safe point: Go home            operator pause holds here (behaviours/gates.py)
     ├── Go home                        out of the camera's view
     ├── Capture
     ├── Find PGAs                      step 1, top-k tiles
@@ -17,6 +18,7 @@ Cell (sequence, no memory: the guard is ticked every tick)
     │       ├── Attempt (sequence, memory)
     │       │   ├── Next candidate     IK-reachable pre-grasp, grasp, lift
     │       │   ├── Open gripper
+    │       │   ├── Safe point: Pre-grasp
     │       │   ├── Pre-grasp          joint move
     │       │   ├── Approach           straight line along a
     │       │   ├── Close gripper
@@ -26,6 +28,7 @@ Cell (sequence, no memory: the guard is ticked every tick)
     │           ├── Attempt started?
     │           ├── Open gripper, Retreat up
     │           └── Attempt failed
+    ├── Safe point: To place bin
     ├── To place bin                   joint move
     ├── Verify held (before release)   dropped during transport?
     ├── Release
@@ -46,6 +49,7 @@ from py_trees.common import Status
 from behaviours.act import (AttemptStarted, Delivered, GripperAction, MoveJoints, MoveLinear, NextCandidate,
                             RobotHealthy, VerifyHeld)
 from behaviours.common import StageClock, client
+from behaviours.gates import SafePoint
 from behaviours.perceive import (CheckClearance, Capture, DetectContacts, FilterApproachRegion, FindPGAs,
                                  SelectHighest)
 from cell.config import CellConfig
@@ -102,6 +106,7 @@ def build_tree(backend: Backend, planner: StagedPlanner, cfg: CellConfig) -> py_
         # Open only as wide as the grasp needs: the free-space checks assumed the pads right beside the contacts.
         GripperAction("Open gripper", gripper, close=False, reads=("pick_plan",),
                       width=lambda bb: cfg.gripper.pregrasp_opening(bb.pick_plan.grasp.width)),
+        SafePoint("Pre-grasp"),
         MoveJoints("Pre-grasp", arm, lambda bb: bb.pick_plan.q_pregrasp, m.joint_speed, m.joint_accel,
                    reads=("pick_plan",), failure_kind=OutcomeKind.COLLISION),
         MoveLinear("Approach", arm, lambda bb: bb.pick_plan.T_base_grasp, m.approach_speed, m.linear_accel,
@@ -125,6 +130,7 @@ def build_tree(backend: Backend, planner: StagedPlanner, cfg: CellConfig) -> py_
 
     cycle = py_trees.composites.Sequence("Pick cycle", memory=True, children=[
         ResetCycle(backend),
+        SafePoint("Go home"),
         MoveJoints("Go home", arm, lambda bb: home, m.joint_speed, m.joint_accel),
         Capture(backend.camera, cfg.camera.timeout_s),
         FindPGAs(planner, bin_geom),
@@ -133,6 +139,7 @@ def build_tree(backend: Backend, planner: StagedPlanner, cfg: CellConfig) -> py_
         SelectHighest(),
         CheckClearance(bin_geom, cfg.gripper, keep=CLEAR_KEEP),
         tries,
+        SafePoint("To place bin"),
         MoveJoints("To place bin", arm, lambda bb: place, m.joint_speed, m.joint_accel),
         VerifyHeld(gripper, None, "before release", OutcomeKind.DROPPED),
         GripperAction("Release", gripper, close=False),

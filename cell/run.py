@@ -230,7 +230,8 @@ class CellRunner:
                 self._safe_stop()
                 break
             self.tick_count += 1
-            ticks += 1
+            if not self.operator.paused:  # a tree held at a safe point by a pause is not hung
+                ticks += 1
             self._after_tick(cycle)
             for hook in self.tick_hooks:
                 hook(self)

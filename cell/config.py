@@ -43,6 +43,15 @@ class GripperConfig(_Section):
     object_detect_width: float = Field(0.004, ge=0.0, description="stalled wider than this = object held, m")
     approach_clearance: float = Field(0.008, ge=0.0, le=0.05,
                                       description="gap between each contact and its open pad on approach, m")
+    # Networked real grippers (cell/real/onrobot.py, cell/real/robotiq.py; docs/real-grippers.md).
+    host: str | None = Field(None, description="OnRobot Compute Box IP (default 192.168.1.1) or, for a Robotiq "
+                                               "URCap, the UR controller (default robot.host)")
+    port: int | None = Field(None, ge=1, le=65535, description="default: 502 (Modbus TCP) / 63352 (URCap)")
+    modbus_unit: int = Field(65, ge=0, le=255, description="Modbus unit id of the OnRobot RG device")
+    timeout_s: float = Field(2.0, gt=0.0, le=30.0, description="connect / reply timeout of a gripper link, s")
+    motion_timeout_s: float = Field(6.0, gt=0.0, le=60.0, description="an open/close longer than this fails, s")
+    activation_timeout_s: float = Field(10.0, gt=0.0, le=60.0, description="Robotiq activation on connect, s")
+    speed: float = Field(1.0, gt=0.0, le=1.0, description="finger speed as a fraction of the maximum (Robotiq)")
 
     def pregrasp_opening(self, width: float) -> float:
         """Opening for the approach to a grasp of ``width``: the contacts plus the clearance on each side."""

@@ -304,6 +304,9 @@ class CellRunner:
                       f"wall={t.cycle_s:5.2f}s sim={t.sim_s:5.2f}s  capture={t.capture_s:.3f}s "
                       f"plan={t.plan.total_s:.3f}s (cloud {t.plan.cloud_s:.3f} pga {t.plan.pga_s:.3f} "
                       f"contacts {t.plan.contacts_s:.3f} grasps {t.plan.grasps_s:.3f})  {o.reason}")
+            log_failure = getattr(self.recorder, "failure", None)  # RotatingRecorder: the log cannot be written
+            if log_failure:
+                return f"logging failed, stopped safely between cycles: {log_failure}"
             if o.kind is OutcomeKind.BIN_EMPTY:
                 return "bin empty"
             if o.kind is OutcomeKind.ABORTED:
@@ -450,10 +453,36 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--no-depth-noise", action="store_true", help="sim: perfect depth")
     p.add_argument("--gui", action="store_true", help="sim: open pybullet's viewer (needs a display)")
     p.add_argument("--quiet", action="store_true", help="no per-cycle lines")
+    p.add_argument("--console", action="store_true",
+                   help="the operator console: live tree and counters; keys p pause, r resume, s stop after the "
+                        "cycle, a abort, c confirm recovery (docs/operations.md)")
     p.add_argument("--confirm-recovery", action="store_true",
                    help="recover from protective stops without asking (unattended sim runs; on a real cell only "
                         "when the integrator's risk assessment allows it)")
+    p.add_argument("--fault", action="append", default=[], metavar="NAME[@CYCLE]",
+                   help="sim: inject a fault at that cycle (default 1); repeatable; names in docs/faults.md")
     return p.parse_args(argv)
+
+
+def _fault_injector(cfg: CellConfig, faults: list[str]):
+    """The sim fault injector of the config's ``[faults]`` section plus ``--fault`` options, or None."""
+    fc = cfg.faults
+    if not (faults or fc.inject or fc.rate > 0):
+        return None
+    if cfg.backend != "sim":
+        raise ConfigError("fault injection (--fault, [faults]) is for the sim backend only; on a real cell use "
+                          "the emulator tests (tests/emulators/)")
+    from sim_backend.faults import FaultInjector
+
+    return FaultInjector.from_config(fc, faults, seed=cfg.sim.seed)
+
+
+def _faulty_backend(cfg: CellConfig, injector):
+    if injector is None:
+        return None  # CellRunner builds the configured backend
+    from sim_backend.backend import make_sim_backend
+
+    return injector.wrap(make_sim_backend(cfg, np.random.default_rng(cfg.sim.seed)))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -469,24 +498,42 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"unknown backend {args.backend!r}; choose 'sim' or 'real'")
         cfg = build_config(args)
         configure_logging(cfg.logging.level)
-        from cell.recorder import Recorder
+        from cell.recorder import RotatingRecorder
 
-        rec = Recorder.open_run(Path(cfg.logging.directory), metadata={
+        injector = _fault_injector(cfg, args.fault)  # None unless faults are asked for (sim only)
+        rec = RotatingRecorder.open_run(Path(cfg.logging.directory), metadata={
             "backend": cfg.backend, "planner": args.planner, "seed": str(cfg.sim.seed),
             "objects": str(cfg.sim.objects), "config": cfg.model_dump_json()},
-            record_images=cfg.logging.record_images)
+            record_images=cfg.logging.record_images, rotate_mb=cfg.logging.rotate_mb,
+            rotate_cycles=cfg.logging.rotate_cycles,
+            open_file=injector.open_file if injector is not None else None)
         log = configure_logging(cfg.logging.level, rec)
         echo = (lambda *_: None) if args.quiet else print
         from cell.operator import OperatorCommands
 
         runner = CellRunner(cfg, args.planner, echo=echo, recorder=rec,
-                            operator=OperatorCommands(auto_confirm=args.confirm_recovery))
+                            operator=OperatorCommands(auto_confirm=args.confirm_recovery),
+                            interactive=args.console, backend=_faulty_backend(cfg, injector))
+        if injector is not None:
+            injector.attach(runner)
         log.info("run_start", backend=cfg.backend, objects=runner.stats.objects, mcap=str(rec.path))
-        reason = runner.run()
+        if args.console:
+            from cell.console import run_with_console
+
+            reason = run_with_console(runner)  # the operator console (cell/console.py)
+        else:
+            reason = runner.run()
         summary = runner.stats.summary(str(rec.path), reason)
+        summary["mcap_files"] = [str(p) for p in rec.paths]
+        if injector is not None:
+            summary["faults_injected"] = [f"{e.name}@{e.cycle}" for e in injector.events]
         log.info("run_end", reason=reason, picked=summary["picked"], attempts=summary["attempts"])
+        if rec.failure:
+            code = 1
     except KeyboardInterrupt:
         print("\ninterrupted: closing the log cleanly", file=sys.stderr)
+        if runner is not None:
+            runner._safe_stop()  # Ctrl-C may land mid-motion
         if runner is not None and rec is not None:
             summary = runner.stats.summary(str(rec.path), "interrupted (Ctrl-C)")
         code = 130

@@ -1,0 +1,471 @@
+"""The operator console: ``python -m cell.run ... --console``.
+
+A live terminal view (rich ``Live``) of the running cell, redrawn from the run loop's ``tick_hooks`` (after every
+tree tick, and while the loop waits between cycles or for a recovery confirmation), at most ``refresh_hz`` times
+a second:
+
+- the behaviour tree, each node's status in colour and as a symbol, the running node's feedback message;
+- cycle count, picks, attempts, success rate, mean and last cycle time;
+- the last grasp (score, width, height of its centre above the bin floor) and the last failure with its reason;
+- robot mode and safety status, with a banner on a protective or emergency stop.
+
+Keys (read by a small thread from the terminal in cbreak mode, or from any file descriptor in tests):
+
+====  =====================================================================================================
+p     pause at the next safe point (no new motion starts; a move in progress finishes)
+r     resume
+s, q  stop after the current cycle
+a     abort now: the run loop stops the tree and the arm, the run ends
+c     confirm recovery after a protective stop (ignored unless one is showing, so no stale confirmation
+      can approve a later stop)
+====  =====================================================================================================
+
+Every key goes through :class:`cell.operator.OperatorCommands` (thread-safe); the tree reads it from the
+blackboard at its safe points (:mod:`behaviours.gates`) and the run loop at cycle boundaries. The tree keeps
+running in the main thread and is the only thing that commands motion; the key thread never touches a device.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import select
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+from rich.console import Console, Group
+from rich.live import Live
+from rich.panel import Panel
+from rich.table import Table
+from rich.text import Text
+from rich.tree import Tree
+
+from cell.errors import CellError
+from cell.operator import OperatorView
+from cell.types import OutcomeKind, SafetyStatus
+
+__all__ = ["KEYS", "ConsoleSnapshot", "KeyReader", "OperatorConsole", "render", "run_with_console", "snapshot"]
+
+#: key -> (what it does, shown in the help line)
+KEYS: dict[str, str] = {
+    "p": "pause at next safe point",
+    "r": "resume",
+    "s": "stop after this cycle",
+    "a": "abort now",
+    "c": "confirm recovery",
+}
+
+_STATUS_STYLE = {
+    "SUCCESS": ("✔", "green"),
+    "FAILURE": ("✘", "bold red"),
+    "RUNNING": ("▶", "bold yellow"),
+    "INVALID": ("·", "dim"),
+}
+
+
+# --------------------------------------------------------------------------------------------------------------
+# What the screen shows, as data
+
+
+@dataclass(frozen=True)
+class NodeView:
+    name: str
+    status: str           # py_trees status name: SUCCESS, FAILURE, RUNNING, INVALID
+    feedback: str
+    depth: int
+
+
+@dataclass(frozen=True)
+class GraspView:
+    score: float
+    width_m: float
+    height_m: float       # grasp centre above the bin floor
+
+
+@dataclass(frozen=True)
+class FailureView:
+    cycle: int
+    kind: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class ConsoleSnapshot:
+    nodes: tuple[NodeView, ...]
+    running: str                      # deepest running node ("" when the tree is idle)
+    running_feedback: str
+    cycle: int                        # the cycle in progress (or the next one between cycles)
+    cycles_done: int
+    picks: int
+    attempts: int
+    success_rate: float | None
+    mean_cycle_s: float | None
+    last_cycle_s: float | None
+    last_grasp: GraspView | None
+    last_failure: FailureView | None
+    robot_mode: str
+    safety: str
+    safety_message: str
+    operator: OperatorView
+    held_at: str                      # the safe point a pause holds the cycle at ("" if none)
+    interactive: bool
+    note: str                         # the console's answer to the last key
+
+
+def _nodes(root) -> tuple[NodeView, ...]:
+    out: list[NodeView] = []
+
+    def walk(node, depth: int) -> None:
+        out.append(NodeView(node.name, node.status.name, str(node.feedback_message or ""), depth))
+        for child in getattr(node, "children", ()) or ():
+            walk(child, depth + 1)
+        decorated = getattr(node, "decorated", None)
+        if decorated is not None and not getattr(node, "children", None):
+            walk(decorated, depth + 1)
+
+    walk(root, 0)
+    return tuple(out)
+
+
+def snapshot(runner, note: str = "") -> ConsoleSnapshot:
+    """Everything the console shows, read from a :class:`cell.run.CellRunner` (call it on the tree's thread)."""
+    nodes = _nodes(runner.root)
+    running = [n for n in nodes if n.status == "RUNNING"]
+    deepest = running[-1] if running else None
+    outcomes = list(runner.stats.outcomes)
+    worked = [o for o in outcomes if o.kind is not OutcomeKind.BIN_EMPTY]
+    picks = sum(o.kind is OutcomeKind.PICKED for o in outcomes)
+    attempts = sum(o.attempts for o in outcomes)
+    times = [o.timings.cycle_s for o in worked]
+    floor_z = float(runner.cfg.bin.center[2])
+
+    grasp = None
+    bb = runner.bb
+    try:
+        current = bb.attempts or ()
+    except KeyError:
+        current = ()
+    g = current[-1].grasp if current else next((o.grasp for o in reversed(outcomes) if o.grasp is not None), None)
+    if g is not None:
+        grasp = GraspView(float(g.score), float(g.width), float(g.center[2]) - floor_z)
+    failure = None
+    for o in reversed(outcomes):
+        if o.kind is not OutcomeKind.PICKED:
+            failure = FailureView(o.cycle, o.kind.value, o.reason)
+            break
+    try:
+        st = runner.backend.arm.state()
+        mode, safety, message = st.mode.value, st.safety.value, st.message
+    except CellError as err:
+        mode, safety, message = "unknown", "unknown", f"arm state unreadable: {err}"
+    held = next((n.name for n in running if n.name.startswith("Safe point:")), "")
+    return ConsoleSnapshot(
+        nodes=nodes, running=deepest.name if deepest else "", running_feedback=deepest.feedback if deepest else "",
+        cycle=len(outcomes) + (1 if runner.root.status.name == "RUNNING" or not outcomes else 0),
+        cycles_done=len(outcomes), picks=picks, attempts=attempts,
+        success_rate=picks / attempts if attempts else None,
+        mean_cycle_s=sum(times) / len(times) if times else None, last_cycle_s=times[-1] if times else None,
+        last_grasp=grasp, last_failure=failure, robot_mode=mode, safety=safety, safety_message=message,
+        operator=runner.operator.view(), held_at=held, interactive=bool(runner.interactive), note=note)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Drawing
+
+
+def banner(s: ConsoleSnapshot) -> tuple[str, str] | None:
+    """(text, style) of the banner line, or None."""
+    if s.safety == SafetyStatus.PROTECTIVE_STOP.value:
+        how = ("check the cell, then press c to confirm recovery" if s.interactive
+               else "the run ends: restart with --console or --confirm-recovery")
+        return f"PROTECTIVE STOP: {s.safety_message or 'the robot stopped'} - {how}", "bold white on red"
+    if s.safety == SafetyStatus.EMERGENCY_STOP.value:
+        return (f"EMERGENCY STOP: {s.safety_message or 'the robot stopped'} - release the stop, power the arm on "
+                "and restart the run", "bold white on red")
+    if s.safety not in (SafetyStatus.NORMAL.value,):
+        return f"ROBOT {s.safety.upper()}: {s.safety_message}", "bold white on red"
+    if s.operator.abort_requested:
+        return "ABORTING: motion stopped, the run ends", "bold white on red"
+    if s.operator.paused:
+        where = f"held at '{s.held_at}'" if s.held_at else "holds at the next safe point"
+        return f"PAUSED ({where}) - press r to resume", "bold black on yellow"
+    if s.operator.stop_requested:
+        return "STOP REQUESTED: the run ends after this cycle", "bold black on yellow"
+    return None
+
+
+def _fmt(v: float | None, unit: str = "", pct: bool = False) -> str:
+    if v is None:
+        return "n/a"
+    return f"{v:.1%}" if pct else f"{v:.2f}{unit}"
+
+
+def render(s: ConsoleSnapshot):
+    """The whole screen as one rich renderable."""
+    tree: Tree | None = None
+    stack: list[Tree] = []
+    for n in s.nodes:
+        sym, style = _STATUS_STYLE.get(n.status, ("?", ""))
+        label = Text(f"{sym} {n.name}", style=style)
+        if n.status in ("RUNNING", "FAILURE"):
+            label.append(f"  {n.status.lower()}", style=style)
+        if n.feedback and n.status in ("RUNNING", "FAILURE", "SUCCESS"):
+            label.append(f"  {n.feedback}", style="italic cyan" if n.status == "RUNNING" else "dim")
+        if tree is None:
+            tree = Tree(label, guide_style="dim")
+            stack = [tree]
+            continue
+        del stack[n.depth:]
+        stack.append(stack[-1].add(label))
+
+    stats = Table.grid(padding=(0, 2))
+    stats.add_column(style="bold")
+    stats.add_column()
+    stats.add_row("cycle", f"{s.cycle} ({s.cycles_done} done)")
+    stats.add_row("picks", str(s.picks))
+    stats.add_row("attempts", str(s.attempts))
+    stats.add_row("success rate", _fmt(s.success_rate, pct=True))
+    stats.add_row("cycle time", f"mean {_fmt(s.mean_cycle_s, ' s')}, last {_fmt(s.last_cycle_s, ' s')}")
+    g = s.last_grasp
+    stats.add_row("last grasp", "none yet" if g is None else
+                  f"score {g.score:.2f}, width {g.width_m * 1000:.0f} mm, height {g.height_m * 1000:.0f} mm")
+    f = s.last_failure
+    stats.add_row("last failure", "none" if f is None else f"cycle {f.cycle} {f.kind}: {f.reason}")
+    safety_style = "green" if s.safety == SafetyStatus.NORMAL.value else "bold red"
+    stats.add_row("robot", Text.assemble(f"mode {s.robot_mode}, safety ", (s.safety, safety_style),
+                                         f"  {s.safety_message}" if s.safety_message else ""))
+    stats.add_row("running", f"{s.running or '-'}" + (f": {s.running_feedback}" if s.running_feedback else ""))
+    op = s.operator
+    flags = [name for name, on in (("paused", op.paused), ("stop requested", op.stop_requested),
+                                   ("abort", op.abort_requested)) if on]
+    stats.add_row("operator", ", ".join(flags) or "running")
+    keys = "  ".join(f"[{k}] {v}" for k, v in KEYS.items())
+    parts = []
+    b = banner(s)
+    if b is not None:
+        parts.append(Panel(Text(b[0], style=b[1], justify="center"), style=b[1]))
+    grid = Table.grid(expand=True, padding=(0, 1))
+    grid.add_column(ratio=1)
+    grid.add_column(ratio=1)
+    grid.add_row(Panel(tree if tree is not None else Text("(no tree)"), title="behaviour tree"),
+                 Panel(stats, title="cell"))
+    parts.append(grid)
+    parts.append(Text(keys + (f"    > {s.note}" if s.note else ""), style="dim"))
+    return Group(*parts)
+
+
+def render_text(s: ConsoleSnapshot, width: int = 140) -> str:
+    """The screen as plain text (what a test or a text capture sees)."""
+    c = Console(file=io.StringIO(), width=width, color_system=None, force_terminal=False, record=True)
+    c.print(render(s))
+    return c.export_text()
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Keys
+
+
+class KeyReader:
+    """Reads single key presses from ``fd`` on a daemon thread and hands each character to ``on_key``.
+
+    On a terminal the fd is put into cbreak mode (no Enter needed, Ctrl-C still interrupts) and restored by
+    :meth:`close`. End of input (a closed pipe) ends the thread."""
+
+    def __init__(self, fd: int, on_key: Callable[[str], None], poll_s: float = 0.05):
+        self.fd, self.on_key, self.poll_s = fd, on_key, poll_s
+        self._stop = threading.Event()
+        self._saved = None
+        if os.isatty(fd):
+            import termios
+            import tty
+
+            self._saved = termios.tcgetattr(fd)
+            tty.setcbreak(fd)
+        self._thread = threading.Thread(target=self._run, name="console-keys", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select([self.fd], [], [], self.poll_s)
+                if not ready:
+                    continue
+                data = os.read(self.fd, 64)
+            except (OSError, ValueError):
+                return
+            if not data:
+                return
+            for ch in data.decode("utf-8", errors="ignore"):
+                self.on_key(ch)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        if self._saved is not None:
+            import termios
+
+            termios.tcsetattr(self.fd, termios.TCSADRAIN, self._saved)
+            self._saved = None
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The console
+
+
+class OperatorConsole:
+    """Draws the runner's state and turns keys into operator commands.
+
+    ``console``: where to draw (default: the terminal). ``key_fd``: where keys come from (default: stdin when it
+    is a terminal; None reads no keys). Use it as a context manager around ``runner.run()``; :meth:`hook` is
+    appended to ``runner.tick_hooks`` by :meth:`start`."""
+
+    def __init__(self, runner, console: Console | None = None, key_fd: int | None = -1,
+                 refresh_hz: float = 10.0):
+        self.runner = runner
+        self.console = console if console is not None else Console()
+        if key_fd == -1:
+            key_fd = sys.stdin.fileno() if _stdin_is_tty() else None
+        self.key_fd = key_fd
+        self.min_dt = 1.0 / refresh_hz
+        self._lock = threading.Lock()
+        self._note = ""
+        self._safety = SafetyStatus.NORMAL.value
+        self._dirty = True
+        self._last_draw = 0.0
+        self._last_snap: ConsoleSnapshot | None = None
+        self._live: Live | None = None
+        self._keys: KeyReader | None = None
+        self.draws = 0
+
+    # -- keys (called on the key thread) -------------------------------------------------------------------
+    def handle_key(self, key: str) -> str:
+        """Act on one key; returns the note shown on screen (also for unknown keys)."""
+        op = self.runner.operator
+        k = key.lower()
+        if k == "p":
+            op.pause()
+            note = "pause requested: the cell holds at the next safe point"
+        elif k == "r":
+            op.resume()
+            note = "resumed"
+        elif k in ("s", "q"):
+            op.request_stop()
+            note = "stop requested: the run ends after this cycle"
+        elif k == "a":
+            op.abort()
+            note = "abort: stopping the arm now"
+        elif k == "c":
+            with self._lock:
+                safety = self._safety
+            if safety == SafetyStatus.PROTECTIVE_STOP.value:
+                op.confirm_recovery()
+                note = "recovery confirmed: unlocking the protective stop"
+            else:
+                note = "nothing to confirm (no protective stop)"
+        elif k in ("\n", "\r", " "):
+            return ""
+        else:
+            note = f"unknown key {key!r}: " + ", ".join(f"{k} {v}" for k, v in KEYS.items())
+        with self._lock:
+            self._note = note
+            self._dirty = True
+        return note
+
+    # -- drawing (called on the tree's thread) -------------------------------------------------------------
+    def snapshot(self) -> ConsoleSnapshot:
+        with self._lock:
+            note = self._note
+        snap = snapshot(self.runner, note)
+        with self._lock:
+            self._safety = snap.safety
+        self._last_snap = snap
+        return snap
+
+    def hook(self, runner=None) -> None:
+        """A ``tick_hooks`` entry: redraw when due (or at once after a key or a safety change)."""
+        now = time.monotonic()
+        with self._lock:
+            dirty = self._dirty
+        try:
+            safety = self.runner.backend.arm.state().safety.value
+        except CellError:
+            safety = "unknown"
+        if not dirty and safety == self._safety and now - self._last_draw < self.min_dt:
+            return
+        self.draw()
+
+    def draw(self) -> ConsoleSnapshot:
+        snap = self.snapshot()
+        with self._lock:
+            self._dirty = False
+        self._last_draw = time.monotonic()
+        self.draws += 1
+        if self._live is not None:
+            self._live.update(render(snap), refresh=True)
+        return snap
+
+    def text(self, width: int = 140) -> str:
+        """The current screen as plain text (a fresh snapshot)."""
+        return render_text(self.snapshot(), width)
+
+    # -- lifecycle -----------------------------------------------------------------------------------------
+    def start(self) -> "OperatorConsole":
+        if self.hook not in self.runner.tick_hooks:
+            self.runner.tick_hooks.append(self.hook)
+        self._live = Live(console=self.console, auto_refresh=False, transient=False, redirect_stdout=True,
+                          redirect_stderr=True, vertical_overflow="visible")
+        self._live.start()
+        self._relog()
+        if self.key_fd is not None:
+            self._keys = KeyReader(self.key_fd, self.handle_key)
+        self.draw()
+        return self
+
+    def stop(self) -> None:
+        if self._keys is not None:
+            self._keys.close()
+            self._keys = None
+        if self._live is not None:
+            try:
+                self.draw()
+            finally:
+                self._live.stop()
+                self._live = None
+                self._relog()
+        if self.hook in self.runner.tick_hooks:
+            self.runner.tick_hooks.remove(self.hook)
+
+    def _relog(self) -> None:
+        # structlog's printer holds the stderr it was configured with: point it at whatever stderr is now
+        # (Live's redirect while the console runs), so log lines print above the view instead of through it.
+        rec = getattr(self.runner, "recorder", None)
+        from cell.logs import configure_logging
+
+        configure_logging(self.runner.cfg.logging.level, rec if rec is not None and not rec.closed else None)
+
+    def __enter__(self) -> "OperatorConsole":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def _stdin_is_tty() -> bool:
+    try:
+        return os.isatty(sys.stdin.fileno())
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def run_with_console(runner, console: Console | None = None, key_fd: int | None = -1) -> str:
+    """``runner.run()`` under the console; returns the run's stop reason."""
+    con = OperatorConsole(runner, console=console, key_fd=key_fd)
+    if con.key_fd is None:
+        print("console: stdin is not a terminal, so keys are not read (the view still updates; a protective "
+              "stop ends the run unless --confirm-recovery)", file=sys.stderr)
+        runner.interactive = False  # nobody can press c
+    with con:
+        return runner.run()

@@ -103,6 +103,22 @@ def test_rg2_command_while_busy_stops_first(rg2):
     assert not emu.ignored
 
 
+def test_rg_stale_status_after_a_command_is_not_taken_for_the_end():
+    # The device acts 50 ms after a command; until then it still reports the last grip (not busy, grip detected).
+    with RGEmulator(RG_HOST, RG_PORT + 4, start_width_mm=100.0, latency_s=0.05) as emu:
+        g = make_gripper(cfg_for("onrobot_rg2", RG_HOST, RG_PORT + 4), arm=None)
+        g.connect()
+        emu.hold_object(0.040)
+        g.close()
+        run(g)
+        assert g.state().object_detected
+        g.open(0.090)
+        assert run(g).status is MotionStatus.SUCCEEDED
+        assert emu.width_m == pytest.approx(0.090, abs=1e-4)
+        assert not g.state().object_detected
+        g.disconnect()
+
+
 @pytest.mark.parametrize("model, stroke_mm, max_force_n", [("rg2", 110, 40), ("rg6", 160, 120)])
 def test_rg_widths_and_forces_are_clipped_to_the_model(model, stroke_mm, max_force_n):
     with RGEmulator(RG_HOST, RG_PORT + 1, model=model, speed_mm_s=2000.0) as emu:
@@ -219,6 +235,22 @@ def test_robotiq_closes_on_nothing(f85):
     assert run(g).status is MotionStatus.SUCCEEDED
     st = g.state()
     assert not st.object_detected and st.width == pytest.approx(0.0) and emu.v["OBJ"] == 3
+
+
+def test_robotiq_stale_object_status_is_not_taken_for_the_end():
+    # The fingers start 50 ms after a request; until then OBJ still says "stopped on an object" (2).
+    with URCapEmulator("127.0.0.64", RQ_PORT, latency_s=0.05) as emu:
+        g = make_gripper(cfg_for("robotiq_2f85", "127.0.0.64", RQ_PORT), arm=None)
+        g.connect()
+        emu.hold_object(0.030)
+        g.close()
+        run(g)
+        assert g.state().object_detected
+        g.open(0.080)
+        assert run(g).status is MotionStatus.SUCCEEDED
+        assert emu.width_m == pytest.approx(0.080, abs=0.085 / 255)
+        assert not g.state().object_detected
+        g.disconnect()
 
 
 def test_robotiq_fault_during_a_motion_fails_it_clearly(f85):

@@ -49,6 +49,7 @@ DEFAULT_HOST = "192.168.1.1"  # the Compute Box's factory address
 DEFAULT_PORT = 502
 AT_TARGET_M = 0.0015  # fingers this close to the target count as arrived
 START_GRACE_S = 0.5  # a command whose motion never shows busy nor moves the fingers fails after this
+SETTLE_S = 0.1  # a status read sooner than this after a command may still be the previous motion's
 
 
 @dataclass(frozen=True)
@@ -120,6 +121,7 @@ class OnRobotGripper(Gripper):
         self._force = 0.0
         self._t0 = 0.0
         self._seen_busy = False
+        self._closing = False
         self._fingertip_offset = 0.0
         self._sdk_version = ""
 
@@ -214,12 +216,14 @@ class OnRobotGripper(Gripper):
         self._target, self._force = width, force
         self._t0 = time.monotonic()
         self._seen_busy = False
+        self._closing = False
         cmd = (int(round(force * 10)), int(round(width * 10000)))
         try:
             st = self._read()
             if st.fault:
                 self._progress = MotionProgress(MotionStatus.FAILED, self._fault_message(st))
                 return
+            self._closing = width < st.width
             if st.busy:
                 self._stop_motion()
                 self._pending = cmd
@@ -256,7 +260,9 @@ class OnRobotGripper(Gripper):
                         MotionStatus.FAILED, f"{self.where}: the motion did not finish within "
                         f"{self.cfg.motion_timeout_s:.1f} s (gripper.motion_timeout_s); fingers at "
                         f"{st.width * 1000:.1f} mm, target {self._target * 1000:.1f} mm")
-            elif self._seen_busy or st.grip_detected or abs(st.width - self._target) <= AT_TARGET_M:
+            elif self._seen_busy or (elapsed >= SETTLE_S and (
+                    (self._closing and st.grip_detected) or abs(st.width - self._target) <= AT_TARGET_M)):
+                # Never seen busy (a short or empty motion): the reading counts once it cannot be stale.
                 self._progress = MotionProgress(MotionStatus.SUCCEEDED)
             elif elapsed > START_GRACE_S:
                 self._progress = MotionProgress(

@@ -29,6 +29,7 @@ POS_OPEN, POS_CLOSED = 0, 255
 STA_RESET, STA_ACTIVATING, STA_ACTIVE = 0, 1, 3
 OBJ_MOVING, OBJ_STOPPED_OPENING, OBJ_STOPPED_CLOSING, OBJ_AT_POSITION = 0, 1, 2, 3
 REQUEST_GRACE_S = 0.5  # the gripper echoes a position request (PRE) within this or the request was lost
+SETTLE_S = 0.15  # OBJ read sooner than this after a request, without having seen it 0, may be the last motion's
 
 # gFLT codes of the Robotiq 2F manual, with what the operator does about each.
 FAULTS = {
@@ -83,6 +84,7 @@ class RobotiqGripper(Gripper):
         self._request = POS_OPEN
         self._force = 0.0
         self._t0 = 0.0
+        self._seen_moving = False
 
     # ---- mapping -------------------------------------------------------------------------------------------
 
@@ -133,7 +135,8 @@ class RobotiqGripper(Gripper):
 
     def _ask(self, request: str) -> str:
         if self._sock is None:
-            raise GripperError(f"{self.where}: not connected; call connect() first (the backend does on start)")
+            raise GripperError(f"{self.where}: not connected (never connected, or the link was lost); restart the "
+                               f"run to reconnect; {self._fix()}")
         try:
             self._sock.sendall(request.encode("ascii") + b"\n")
             reply = b""
@@ -217,6 +220,7 @@ class RobotiqGripper(Gripper):
         self._force = float(np.clip(force, self.model.min_force, self.model.max_force)) if np.isfinite(force) \
             else self.model.min_force
         self._t0 = time.monotonic()
+        self._seen_moving = False
         try:
             code = self._get("FLT")
             if code:
@@ -248,8 +252,12 @@ class RobotiqGripper(Gripper):
                 return self._progress
             obj = self._get("OBJ")
             if obj != OBJ_MOVING:
-                self._progress = MotionProgress(MotionStatus.SUCCEEDED)
-            elif elapsed > self.cfg.motion_timeout_s:
+                if self._seen_moving or elapsed >= SETTLE_S:
+                    self._progress = MotionProgress(MotionStatus.SUCCEEDED)
+                return self._progress
+            self._seen_moving = True
+            if elapsed > self.cfg.motion_timeout_s:
+                self._set("GTO", 0)  # stop where the fingers are
                 self._progress = MotionProgress(
                     MotionStatus.FAILED, f"{self.where}: the motion did not finish within "
                     f"{self.cfg.motion_timeout_s:.1f} s (gripper.motion_timeout_s); check the fingers are free")

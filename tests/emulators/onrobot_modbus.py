@@ -45,11 +45,13 @@ class RGEmulator:
     """One RG gripper on ``host:port`` (unit id ``unit``). Widths and speeds in mm and mm/s, as the device."""
 
     def __init__(self, host: str, port: int, model: str = "rg2", unit: int = 65, speed_mm_s: float = 500.0,
-                 start_width_mm: float = 50.0, fingertip_offset_mm: float = 0.0):
+                 start_width_mm: float = 50.0, fingertip_offset_mm: float = 0.0, latency_s: float = 0.0):
         self.host, self.port, self.unit = host, port, unit
         self.stroke_mm, self.max_force_n = MODELS[model]
         self.speed = speed_mm_s
         self.offset_mm = fingertip_offset_mm
+        self.latency_s = latency_s  # a command acts this long after it arrives; until then the status is stale
+        self._queued: list[tuple[float, int, int, int]] = []
         self._lock = threading.Lock()
         self._width = float(start_width_mm)  # raw width (between the aluminium fingers), mm
         self._target = self._width
@@ -90,7 +92,14 @@ class RGEmulator:
     # ---- physics -------------------------------------------------------------------------------------------
 
     def _update(self, now: float) -> None:
-        dt, self._t = now - self._t, now
+        while self._queued and self._queued[0][0] <= now:
+            at, *cmd = self._queued.pop(0)
+            self._advance(at)
+            self._command(*cmd)
+        self._advance(now)
+
+    def _advance(self, now: float) -> None:
+        dt, self._t = max(0.0, now - self._t), max(now, self._t)
         if not self._moving or self._safety_bits:
             return
         step = self.speed * dt
@@ -143,7 +152,8 @@ class RGEmulator:
                 for i, v in enumerate(set_values):
                     if REG_TARGET_FORCE <= address + i <= REG_CONTROL:
                         written[address + i - REG_TARGET_FORCE] = int(v)
-                self._command(*written)
+                self._queued.append((time.monotonic() + self.latency_s, *written))
+                self._update(time.monotonic())
             for reg, value in self._registers_now().items():
                 registers[reg - start_address] = value
 

@@ -30,9 +30,11 @@ READABLE = WRITABLE + ("PRE", "STA", "OBJ", "FLT")
 
 class URCapEmulator:
     def __init__(self, host: str, port: int = 63352, stroke_m: float = 0.085, activation_s: float = 0.15,
-                 min_rate: float = 400.0, max_rate: float = 2000.0, start_pos: int = 0):
+                 min_rate: float = 400.0, max_rate: float = 2000.0, start_pos: int = 0, latency_s: float = 0.0):
         self.host, self.port, self.stroke = host, port, stroke_m
         self.activation_s = activation_s
+        self.latency_s = latency_s  # a motion starts this long after its request; OBJ is stale until then
+        self._motion_at: float | None = None
         self.min_rate, self.max_rate = min_rate, max_rate  # position counts per second at SPE 0 / 255
         self._lock = threading.Lock()
         self.v = {"ACT": 0, "GTO": 0, "ATR": 0, "ARD": 0, "SPE": 255, "FOR": 255, "PRE": start_pos, "STA": 0,
@@ -76,6 +78,12 @@ class URCapEmulator:
         if v["STA"] == 1 and now - self._act_t >= self.activation_s:
             v["STA"] = 3
             v["FLT"] = self._sticky_fault
+        if self._motion_at is not None:
+            if now < self._motion_at:
+                return
+            dt, self._motion_at = now - self._motion_at, None
+            if v["STA"] == 3 and v["GTO"] and not v["FLT"]:
+                v["OBJ"] = 0 if abs(v["PRE"] - self._pos) > 1e-9 else 3
         if v["STA"] != 3 or v["FLT"] or not v["GTO"] or v["OBJ"] != 0:
             return
         step = (self.min_rate + v["SPE"] / 255.0 * (self.max_rate - self.min_rate)) * dt
@@ -93,9 +101,9 @@ class URCapEmulator:
                 v["OBJ"] = 3
 
     def _start_motion(self) -> None:
-        v = self.v
-        if v["STA"] == 3 and v["GTO"] and not v["FLT"]:
-            v["OBJ"] = 0 if abs(v["PRE"] - self._pos) > 1e-9 else 3
+        if self.v["STA"] == 3 and self.v["GTO"] and not self.v["FLT"]:
+            self._motion_at = time.monotonic() + self.latency_s
+            self._update(time.monotonic())
 
     def _set(self, name: str, value: int) -> None:
         v = self.v

@@ -244,6 +244,18 @@ class LoggingConfig(_Section):
     directory: str = "logs"
     level: Literal["debug", "info", "warning", "error"] = "info"
     record_images: bool = True
+    # Rotation (cell/recorder.py RotatingRecorder): a new, standalone file at the first cycle end past a limit.
+    rotate_mb: float | None = Field(None, gt=0.0, description="start a new MCAP file past this size, MB")
+    rotate_cycles: int | None = Field(None, ge=1, description="start a new MCAP file every this many cycles")
+
+
+class FaultsConfig(_Section):
+    """Sim fault injection (sim_backend/faults.py, docs/faults.md); nothing is injected by default."""
+
+    inject: tuple[str, ...] = Field((), description="faults as NAME or NAME@CYCLE, e.g. protective_stop@3")
+    rate: float = Field(0.0, ge=0.0, le=1.0, description="probability per cycle of one fault drawn from pool")
+    pool: tuple[str, ...] = Field((), description="faults the rate draws from; empty: every recoverable one")
+    seed: int | None = Field(None, description="seed of the draws; default: sim.seed")
 
 
 class CellConfig(_Section):
@@ -259,6 +271,7 @@ class CellConfig(_Section):
     sim: SimConfig = SimConfig()
     safety: SafetyConfig = SafetyConfig()
     logging: LoggingConfig = LoggingConfig()
+    faults: FaultsConfig = FaultsConfig()
 
     @model_validator(mode="after")
     def _cross(self) -> "CellConfig":

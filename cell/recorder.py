@@ -406,6 +406,7 @@ class Recorder:
         fsync: bool = False,
         chunk_size: int = 8 * 1024 * 1024,
         jpeg_quality: int = 90,
+        open_file: Any = None,
     ) -> None:
         self._path = Path(path)
         self._record_images = bool(record_images)
@@ -421,7 +422,8 @@ class Recorder:
         self._frame_stamps: dict[tuple[int, int, float], int] = {}  # recent frames -> their image log time
         try:
             self._path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self._path, "wb")  # noqa: SIM115 - closed in close()
+            # ``open_file(path)``: another binary file object (tests and the sim's full-disk fault).
+            self._file = open_file(self._path) if open_file is not None else open(self._path, "wb")  # noqa: SIM115
         except OSError as e:
             raise CellError(
                 f"cannot create the MCAP run log {self._path}: {e.strerror or e}. Fix: make "
@@ -885,7 +887,9 @@ class Recorder:
         """A structlog processor that copies each event to /log (put it before the renderer); it never
         raises into the caller's logging, and it passes the event on unchanged."""
         if not self._closed:
-            fields = {k: v for k, v in event_dict.items() if k not in ("event", "level", "timestamp")}
+            # Fields named like log_event's own parameters (e.g. message=...) are renamed, not passed twice.
+            fields = {(f"{k}_" if k in ("message", "log_time_ns") else k): v for k, v in event_dict.items()
+                      if k not in ("event", "level", "timestamp")}
             try:
                 level = str(event_dict.get("level", method_name))
                 self.log_event(level, str(event_dict.get("event", "")), **fields)
@@ -942,6 +946,164 @@ class Recorder:
                 self._file.close()
 
     def __enter__(self) -> "Recorder":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close()
+
+
+# -- rotation and write failures (issue 8) ----------------------------------------------------------------------
+
+
+class RotatingRecorder:
+    """A run's log as a series of standalone MCAP files, and a log that cannot break the run.
+
+    Same ``log_*`` methods as :class:`Recorder`. At the end of a cycle (after ``log_outcome``), once the current
+    file holds ``rotate_cycles`` cycles or ``rotate_mb`` MB, it is closed (summary section and footer: readable on
+    its own) and ``BASE-p0002.mcap`` ... is opened; names sort in the order written. Without limits it writes one
+    ``BASE.mcap``, like :meth:`Recorder.open_run`.
+
+    A write that fails (full disk, folder gone) never raises into the run: the file is closed as far as possible,
+    every later call is a no-op, and ``failure`` holds the cause (the run loop ends the run with it at the end of
+    the cycle). Only opening the first file raises (:class:`CellError` naming the folder and the fix).
+    """
+
+    def __init__(self, directory: Path | str, prefix: str = "run", metadata: dict[str, str] | None = None,
+                 record_images: bool = True, rotate_mb: float | None = None, rotate_cycles: int | None = None,
+                 **kwargs: Any) -> None:
+        self._dir = Path(directory)
+        self._meta = dict(metadata or {})
+        self._record_images = record_images
+        self._rotate_bytes = None if rotate_mb is None else int(float(rotate_mb) * 1e6)
+        self._rotate_cycles = rotate_cycles
+        self._kwargs = kwargs
+        self._rotating = rotate_mb is not None or rotate_cycles is not None
+        base = f"{prefix}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+        n = 2
+        stem = base
+        while any(self._dir.glob(f"{stem}.mcap")) or any(self._dir.glob(f"{stem}-p*.mcap")):
+            stem = f"{base}-{n}"
+            n += 1
+        self._stem = stem
+        self.paths: list[Path] = []
+        self.failure: str | None = None
+        self._cycles_in_file = 0
+        self._closed = False
+        self._current = self._open_next()
+
+    def _open_next(self) -> Recorder:
+        part = len(self.paths) + 1
+        name = f"{self._stem}-p{part:04d}.mcap" if self._rotating else f"{self._stem}.mcap"
+        meta = dict(self._meta, part=str(part))
+        rec = Recorder(self._dir / name, metadata=meta, record_images=self._record_images, **self._kwargs)
+        self.paths.append(rec.path)
+        self._cycles_in_file = 0
+        return rec
+
+    @classmethod
+    def open_run(cls, directory: Path | str, prefix: str = "run", **kwargs: Any) -> "RotatingRecorder":
+        return cls(directory, prefix, **kwargs)
+
+    # -- properties like Recorder's ----------------------------------------------------------------------------
+    @property
+    def path(self) -> Path:
+        return self.paths[-1]
+
+    @property
+    def record_images(self) -> bool:
+        return self._record_images
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    @property
+    def message_counts(self) -> dict[str, int]:
+        return self._current.message_counts
+
+    def bytes_written(self) -> int:
+        """Bytes on disk over every file so far."""
+        return sum(p.stat().st_size for p in self.paths if p.exists())
+
+    def __repr__(self) -> str:
+        return f"RotatingRecorder({str(self.path)!r}, files={len(self.paths)}, failure={self.failure!r})"
+
+    # -- forwarding --------------------------------------------------------------------------------------------
+    def _fail(self, err: Exception) -> None:
+        self.failure = str(err)
+        self._closed = True
+        try:
+            self._current.close()
+        except Exception:  # noqa: BLE001 - the disk is already failing; the file is closed by close()'s finally
+            pass
+        import structlog
+
+        # The recorder is closed, so this reaches the console only (its /log copy is skipped).
+        structlog.get_logger("binpick").error("logging_stopped", reason=self.failure, mcap=str(self.path))
+
+    def _call(self, name: str, *args: Any, **kwargs: Any) -> None:
+        if self._closed:
+            return
+        try:
+            getattr(self._current, name)(*args, **kwargs)
+        except InputError as err:  # one unloggable record: skip it, keep logging
+            import structlog
+
+            structlog.get_logger("binpick").warning("log_record_skipped", call=name, reason=str(err))
+        except CellError as err:
+            self._fail(err)
+
+    def log_frame(self, *a: Any, **k: Any) -> None:
+        self._call("log_frame", *a, **k)
+
+    def log_cloud(self, *a: Any, **k: Any) -> None:
+        self._call("log_cloud", *a, **k)
+
+    def log_plan(self, *a: Any, **k: Any) -> None:
+        self._call("log_plan", *a, **k)
+
+    def log_robot(self, *a: Any, **k: Any) -> None:
+        self._call("log_robot", *a, **k)
+
+    def log_tree(self, *a: Any, **k: Any) -> None:
+        self._call("log_tree", *a, **k)
+
+    def log_event(self, *a: Any, **k: Any) -> None:
+        self._call("log_event", *a, **k)
+
+    def flush(self) -> None:
+        self._call("flush")
+
+    def structlog_processor(self, logger: Any, method_name: str, event_dict: dict[str, Any]) -> dict[str, Any]:
+        if not self._closed:
+            self._current.structlog_processor(logger, method_name, event_dict)
+        return event_dict
+
+    def log_outcome(self, outcome: PickOutcome, log_time_ns: int | None = None) -> None:
+        self._call("log_outcome", outcome, log_time_ns)
+        if self._closed:
+            return
+        self._cycles_in_file += 1
+        full = (self._rotate_cycles is not None and self._cycles_in_file >= self._rotate_cycles) or (
+            self._rotate_bytes is not None and self._current.path.stat().st_size >= self._rotate_bytes)
+        if full:
+            try:
+                self._current.close()
+                self._current = self._open_next()
+            except CellError as err:
+                self._fail(err)
+
+    def close(self, summary: dict | None = None, log_time_ns: int | None = None) -> None:
+        """Finish the current file with the run summary (when given). Never raises for a write failure."""
+        if self._closed:
+            return
+        try:
+            self._current.close(summary, log_time_ns)
+        except CellError as err:
+            self._fail(err)
+        self._closed = True
+
+    def __enter__(self) -> "RotatingRecorder":
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:

@@ -9,7 +9,7 @@ import time
 import pytest
 
 from cell.config import parse_config
-from cell.errors import ConfigError, GripperError
+from cell.errors import ConfigError, GripperError, InputError
 from cell.real import make_gripper
 from cell.types import MotionStatus
 from tests.emulators.onrobot_modbus import BIT_S1_PUSHED, BIT_S1_TRIGGERED, CTRL_GRIP_OFFSET, CTRL_STOP, RGEmulator
@@ -137,6 +137,15 @@ def test_rg_widths_and_forces_are_clipped_to_the_model(model, stroke_mm, max_for
         g.disconnect()
 
 
+def test_rg_nan_width_fails_without_moving(rg2):
+    emu, g = rg2
+    n = len(emu.commands)
+    g.open(float("nan"))
+    p = g.poll()
+    assert p.status is MotionStatus.FAILED and "finite width" in p.message
+    assert len(emu.commands) == n and emu.width_m == pytest.approx(0.050)
+
+
 def test_rg_safety_fault_during_a_motion_fails_it_clearly(rg2):
     emu, g = rg2
     g.open()
@@ -235,6 +244,17 @@ def test_robotiq_closes_on_nothing(f85):
     assert run(g).status is MotionStatus.SUCCEEDED
     st = g.state()
     assert not st.object_detected and st.width == pytest.approx(0.0) and emu.v["OBJ"] == 3
+
+
+def test_robotiq_nan_width_fails_without_moving(f85):
+    emu, g = f85
+    n = len(emu.log)
+    g.open(float("nan"))
+    p = g.poll()
+    assert p.status is MotionStatus.FAILED and "finite width" in p.message
+    assert len(emu.log) == n
+    with pytest.raises(InputError):
+        g.width_to_pos(float("inf"))
 
 
 def test_robotiq_stale_object_status_is_not_taken_for_the_end():

@@ -205,14 +205,19 @@ class OnRobotGripper(Gripper):
 
     def open(self, width: float | None = None) -> None:
         w = self.max_width if width is None else float(width)
+        if not np.isfinite(w):  # bad input fails the motion, it never closes the fingers
+            self._progress = MotionProgress(MotionStatus.FAILED, f"{self.name}: open({width}) needs a finite "
+                                            "width in m; the planner gave none")
+            return
         self._start(w, float(self.cfg.force))
 
     def close(self, force: float | None = None) -> None:
-        self._start(0.0, float(self.cfg.force if force is None else force))
+        f = float(self.cfg.force if force is None else force)
+        self._start(0.0, f if np.isfinite(f) else float(self.cfg.force))
 
     def _start(self, width: float, force: float) -> None:
-        width = float(np.clip(width if np.isfinite(width) else 0.0, 0.0, self.model.max_width))
-        force = float(np.clip(force if np.isfinite(force) else 0.0, 0.0, self.model.max_force))
+        width = float(np.clip(width, 0.0, self.model.max_width))
+        force = float(np.clip(force, 0.0, self.model.max_force))
         self._target, self._force = width, force
         self._t0 = time.monotonic()
         self._seen_busy = False

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cell.config import CellConfig
-from cell.errors import ConfigError, GripperError
+from cell.errors import ConfigError, GripperError, InputError
 from cell.interfaces import Gripper
 from cell.types import GripperState, MotionProgress, MotionStatus
 
@@ -89,7 +89,9 @@ class RobotiqGripper(Gripper):
     # ---- mapping -------------------------------------------------------------------------------------------
 
     def width_to_pos(self, width: float) -> int:
-        w = float(np.clip(width if np.isfinite(width) else 0.0, 0.0, self.model.stroke))
+        if not np.isfinite(width):
+            raise InputError(f"{self.name}: width {width} is not a number of metres; pass a finite width")
+        w = float(np.clip(width, 0.0, self.model.stroke))
         return int(round(POS_CLOSED * (1.0 - w / self.model.stroke)))
 
     def pos_to_width(self, pos: int) -> float:
@@ -97,7 +99,7 @@ class RobotiqGripper(Gripper):
 
     def force_to_for(self, force: float) -> int:
         m = self.model
-        f = float(np.clip(force if np.isfinite(force) else m.min_force, m.min_force, m.max_force))
+        f = float(np.clip(force, m.min_force, m.max_force))
         return int(round(255 * (f - m.min_force) / (m.max_force - m.min_force)))
 
     # ---- link ----------------------------------------------------------------------------------------------
@@ -210,15 +212,20 @@ class RobotiqGripper(Gripper):
     # ---- motions -------------------------------------------------------------------------------------------
 
     def open(self, width: float | None = None) -> None:
-        self._start(self.width_to_pos(self.max_width if width is None else float(width)), float(self.cfg.force))
+        w = self.max_width if width is None else float(width)
+        if not np.isfinite(w):  # bad input fails the motion, it never closes the fingers
+            self._progress = MotionProgress(MotionStatus.FAILED, f"{self.name}: open({width}) needs a finite "
+                                            "width in m; the planner gave none")
+            return
+        self._start(self.width_to_pos(w), float(self.cfg.force))
 
     def close(self, force: float | None = None) -> None:
-        self._start(POS_CLOSED, float(self.cfg.force if force is None else force))
+        f = float(self.cfg.force if force is None else force)
+        self._start(POS_CLOSED, f if np.isfinite(f) else float(self.cfg.force))
 
     def _start(self, pos: int, force: float) -> None:
         self._request = pos
-        self._force = float(np.clip(force, self.model.min_force, self.model.max_force)) if np.isfinite(force) \
-            else self.model.min_force
+        self._force = float(np.clip(force, self.model.min_force, self.model.max_force))
         self._t0 = time.monotonic()
         self._seen_moving = False
         try:

@@ -164,15 +164,19 @@ def test_complete_file_reads_clean_with_expected_counts(run):
     assert times == sorted(times) and times[0] == T0
 
 
-def test_every_message_decodes_with_the_schemas_stored_in_the_file(run):
-    path, _, log = run
+def assert_decodes_with_stored_schemas(path, log) -> None:
+    """Every message of a complete file decoded with the schemas stored in it: Foxglove protobuf classes built
+    from the file's descriptors, our JSON records valid against the file's JSON Schemas. Also used on a sim
+    run's file (tests/test_postmortem.py)."""
     from mcap.reader import make_reader  # the seekable reader: needs the summary section close() wrote
 
+    assert log.detail == "", log.detail  # the reader names any message it could not decode
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
     stored = {s.name: s for s in summary.schemas.values()}
     assert sum(summary.statistics.channel_message_counts.values()) == len(log.messages)
-    jsonschema = pytest.importorskip("jsonschema")
+    import jsonschema
+
     for m in log.messages:
         schema = stored[m.schema_name]
         if m.encoding == "protobuf":
@@ -183,6 +187,11 @@ def test_every_message_decodes_with_the_schemas_stored_in_the_file(run):
             assert (m.encoding, schema.encoding) == ("json", "jsonschema")
             assert m.schema_name.startswith("binpick.")
             jsonschema.validate(m.data, json.loads(schema.data))
+
+
+def test_every_message_decodes_with_the_schemas_stored_in_the_file(run):
+    path, _, log = run
+    assert_decodes_with_stored_schemas(path, log)
     depth = by_topic(log.messages, "/camera/depth")[0].data
     # decoded with classes built from the file's FileDescriptorSet, not the installed package
     assert type(depth) is not InstalledRawImage and not isinstance(depth, InstalledRawImage)

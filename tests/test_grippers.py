@@ -159,6 +159,30 @@ def test_rg_safety_fault_during_a_motion_fails_it_clearly(rg2):
     assert g.poll().status is MotionStatus.FAILED and len(emu.commands) == n
 
 
+def test_rg_fault_in_the_tree_is_a_fault_outcome_not_a_crash(rg2):
+    import py_trees
+    from py_trees.common import Status
+
+    from behaviours.act import GripperAction
+    from behaviours.common import NAMESPACE
+    from cell.types import OutcomeKind
+
+    emu, g = rg2
+    py_trees.blackboard.Blackboard.clear()
+    setter = py_trees.blackboard.Client(name="test", namespace=NAMESPACE)
+    setter.register_key("failure", access=py_trees.common.Access.WRITE)
+    setter.failure = None
+    close = GripperAction("Close", g, close=True)
+    close.tick_once()
+    assert close.status is Status.RUNNING
+    emu.safety_fault()
+    deadline = time.monotonic() + 2.0
+    while close.status is Status.RUNNING and time.monotonic() < deadline:
+        close.tick_once()
+    assert close.status is Status.FAILURE
+    assert setter.failure.kind is OutcomeKind.FAULT and "safety circuit 1 triggered" in setter.failure.reason
+
+
 def test_rg_safety_fault_at_connect_raises():
     with RGEmulator(RG_HOST, RG_PORT + 2) as emu:
         emu.safety_fault(BIT_S1_PUSHED | BIT_S1_TRIGGERED)

@@ -11,8 +11,10 @@ The register map is the RG part of OnRobot's public Modbus TCP documentation (ho
 | 258     | fingertip offset        | 1/10 mm | read (signed) |
 | 263/264 | actual depth / relative depth | 1/10 mm | read |
 | 267     | actual width            | 1/10 mm | read   |
-| 268     | status: bit 0 busy, 1 grip detected, 2 S1 pushed, 3 S1 triggered, 4 S2 pushed, 5 S2 triggered, 6 safety error | | read |
+| 268     | status (bits below)     |         | read   |
 | 275     | actual width with fingertip offset | 1/10 mm | read |
+
+Status bits: 0 busy, 1 grip detected, 2 S1 pushed, 3 S1 triggered, 4 S2 pushed, 5 S2 triggered, 6 safety error.
 
 The fingers move at ``speed`` towards the target width when a grip command arrives (a grip command while busy
 is ignored, as on the device); an object set with :meth:`RGEmulator.hold_object` stops closing fingers at its

@@ -322,6 +322,16 @@ def test_robotiq_no_server_names_host_and_port():
     assert f"127.0.0.62:{RQ_PORT}" in msg and "cannot connect" in msg and "URCap" in msg
 
 
+def test_robotiq_replies_with_a_line_end_work_too():
+    with URCapEmulator("127.0.0.65", RQ_PORT, reply_end="\n") as emu:
+        g = make_gripper(cfg_for("robotiq_2f85", "127.0.0.65", RQ_PORT), arm=None)
+        g.connect()
+        g.open(0.040)
+        assert run(g).status is MotionStatus.SUCCEEDED
+        assert emu.width_m == pytest.approx(0.040, abs=0.085 / 255)
+        g.disconnect()
+
+
 def test_robotiq_2f140_maps_positions_to_its_stroke():
     with URCapEmulator("127.0.0.63", RQ_PORT, stroke_m=0.140) as emu:
         g = make_gripper(cfg_for("robotiq_2f140", "127.0.0.63", RQ_PORT), arm=None)

@@ -30,9 +30,11 @@ READABLE = WRITABLE + ("PRE", "STA", "OBJ", "FLT")
 
 class URCapEmulator:
     def __init__(self, host: str, port: int = 63352, stroke_m: float = 0.085, activation_s: float = 0.15,
-                 min_rate: float = 400.0, max_rate: float = 2000.0, start_pos: int = 0, latency_s: float = 0.0):
+                 min_rate: float = 400.0, max_rate: float = 2000.0, start_pos: int = 0, latency_s: float = 0.0,
+                 reply_end: str = ""):
         self.host, self.port, self.stroke = host, port, stroke_m
         self.activation_s = activation_s
+        self.reply_end = reply_end  # "" as the URCap (as its public clients expect); "\n" to test tolerance
         self.latency_s = latency_s  # a motion starts this long after its request; OBJ is stale until then
         self._motion_at: float | None = None
         self.min_rate, self.max_rate = min_rate, max_rate  # position counts per second at SPE 0 / 255
@@ -170,7 +172,8 @@ class URCapEmulator:
                     while b"\n" in buf:
                         line, buf = buf.split(b"\n", 1)
                         if line.strip():
-                            sock.sendall(emu.handle(line.decode("ascii", "replace").strip()).encode())
+                            reply = emu.handle(line.decode("ascii", "replace").strip()) + emu.reply_end
+                            sock.sendall(reply.encode())
 
         class Server(socketserver.ThreadingTCPServer):
             allow_reuse_address = True

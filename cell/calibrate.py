@@ -162,7 +162,7 @@ def collect(backend: Backend, cfg: CellConfig, targets: list[np.ndarray],
                 echo(f"pose {i:2d}  skipped: arm not still (raise calibration.settle_s)")
                 continue
             try:
-                obs = detect_board(frame.color, frame.intrinsics, spec, cal.min_corners, pose=i)
+                obs = detect_board(frame.color, frame.intrinsics, spec, cal.min_corners)
             except HandEyeError as err:
                 out.append(PoseCapture(i, T, T_base_tcp, skipped=f"{err.reason}: {err}"))
                 echo(f"pose {i:2d}  skipped: {err}")
@@ -301,6 +301,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.write and args.config is None:
             raise ConfigError("--write needs --config FILE: the TOML file to store camera.T_base_camera in")
         cfg = build_config(args)
+        if cfg.calibration.poses < cfg.calibration.min_poses:
+            raise HandEyeError("too_few_poses", f"{cfg.calibration.poses} poses asked for, calibration.min_poses = "
+                               f"{cfg.calibration.min_poses} needed; pass --poses {cfg.calibration.min_poses} or more")
         from cell.factory import make_backend
 
         backend = make_backend(cfg)

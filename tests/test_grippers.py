@@ -49,7 +49,7 @@ def assert_port_closed(host: str, port: int) -> None:
 
 @pytest.fixture
 def rg2():
-    emu = RGEmulator(RG_HOST, RG_PORT, model="rg2", start_width_mm=50.0).start()
+    emu = RGEmulator(RG_HOST, RG_PORT, model="rg2", start_width_mm=50.0, speed_mm_s=200.0).start()
     g = make_gripper(cfg_for("onrobot_rg2", RG_HOST, RG_PORT), arm=None)
     g.connect()
     yield emu, g

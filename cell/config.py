@@ -258,6 +258,42 @@ class FaultsConfig(_Section):
     seed: int | None = Field(None, description="seed of the draws; default: sim.seed")
 
 
+class CalibrationConfig(_Section):
+    """Eye-to-hand calibration (``python -m cell.calibrate``, docs/calibration.md): a ChArUco board on the
+    gripper, shown to the fixed camera in ``poses`` tool-up poses around ``center``."""
+
+    squares_x: int = Field(7, ge=3, le=30, description="ChArUco squares along the board's x side")
+    squares_y: int = Field(5, ge=3, le=30, description="ChArUco squares along its y side")
+    square_length: float = Field(0.035, gt=0.005, le=0.2, description="chessboard square side, m (as printed)")
+    marker_length: float = Field(0.026, gt=0.003, le=0.2, description="ArUco marker side, m (as printed)")
+    dictionary: str = Field("DICT_4X4_50", description="OpenCV ArUco dictionary of the markers")
+    poses: int = Field(12, ge=3, le=100, description="poses the board is shown in")
+    min_poses: int = Field(6, ge=3, le=100, description="poses with the board seen needed to solve")
+    min_corners: int = Field(8, ge=4, description="ChArUco corners an image needs to count")
+    center: tuple[float, float, float] = Field((0.70, 0.0, 0.45),
+                                               description="TCP position at the pose set's centre, base frame, m")
+    spread: float = Field(0.06, ge=0.0, le=0.3, description="TCP positions within this of the centre, m")
+    tilt_deg: float = Field(20.0, ge=0.0, le=45.0, description="board tilt away from facing the camera, deg")
+    spin_deg: float = Field(30.0, ge=0.0, le=90.0, description="turn about the tool axis, deg")
+    speed: float = Field(0.5, gt=0.0, le=1.5, description="joint speed of the calibration moves, rad/s")
+    settle_s: float = Field(0.5, ge=0.0, le=5.0, description="real: wait after each move before capturing, s")
+    move_timeout_s: float = Field(60.0, gt=0.0, description="a move not finished in this long fails, s")
+    max_translation_residual_mm: float = Field(5.0, gt=0.0, description="per-pose closed-loop limit, mm")
+    max_rotation_residual_deg: float = Field(1.0, gt=0.0, description="per-pose closed-loop limit, deg")
+    min_rotation_deg: float = Field(5.0, gt=0.0, description="relative rotations smaller than this carry no axis")
+    min_axis_separation_deg: float = Field(15.0, gt=0.0, le=90.0,
+                                           description="the rotations need two axes at least this far apart")
+    method: Literal["shah", "li"] = Field("shah", description="OpenCV robot-world/hand-eye method")
+    refine: bool = Field(True, description="refine OpenCV's solution on the corners' reprojection error")
+    sim_board_offset: float = Field(0.02, ge=0.0, le=0.2, description="sim: board face beyond the TCP, m")
+
+    @model_validator(mode="after")
+    def _board(self) -> "CalibrationConfig":
+        if self.marker_length >= self.square_length:
+            raise ValueError("calibration.marker_length must be below calibration.square_length")
+        return self
+
+
 class CellConfig(_Section):
     backend: Literal["sim", "real"] = "sim"
     robot: RobotConfig = RobotConfig()
@@ -272,6 +308,7 @@ class CellConfig(_Section):
     safety: SafetyConfig = SafetyConfig()
     logging: LoggingConfig = LoggingConfig()
     faults: FaultsConfig = FaultsConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
 
     @model_validator(mode="after")
     def _cross(self) -> "CellConfig":

@@ -88,7 +88,10 @@ class CameraConfig(_Section):
 
     serial: str | None = None
     recording: str | None = Field(None, description="play a .db3/.bag recording instead of a live camera")
-    preset: str = "short_range"
+    preset: str = Field("auto", description="RealSense depth preset: auto (L515 short_range, D400 high_accuracy) "
+                        "or a name of the device's family (cell/real/realsense.py PRESETS)")
+    fps: int = Field(30, description="real: stream rate of depth and colour, Hz (6, 15, 30, 60, 90)")
+    loop_recording: bool = Field(False, description="real: play camera.recording again from the start at its end")
     width: int = 640
     height: int = 480
     fx: float | None = Field(None, description="override; default: L515-like 70 deg horizontal field of view")
@@ -98,6 +101,22 @@ class CameraConfig(_Section):
     depth_noise_std: float = Field(0.001, ge=0.0, le=0.02, description="sim: depth noise at 1 m, m")
     timeout_s: float = Field(2.0, gt=0.0)
     T_base_camera: list[list[float]] | None = Field(None, description="real: from hand-eye calibration")
+
+    @field_validator("preset")
+    @classmethod
+    def _preset(cls, v: str) -> str:
+        from cell.real.realsense import PRESETS  # the names, without importing pyrealsense2
+
+        if v not in PRESETS:
+            raise ValueError(f"camera preset must be one of {', '.join(PRESETS)}")
+        return v
+
+    @field_validator("fps")
+    @classmethod
+    def _fps(cls, v: int) -> int:
+        if v not in (6, 15, 30, 60, 90):
+            raise ValueError("camera fps must be 6, 15, 30, 60 or 90 (RealSense stream rates)")
+        return v
 
     @field_validator("width")
     @classmethod

@@ -243,6 +243,7 @@ class RobotMode(enum.Enum):
     RUNNING = "running"
     IDLE = "idle"
     DISCONNECTED = "disconnected"
+    POWER_OFF = "power_off"   # real arm: powered off or booting (cell/real/ur_arm.py)
 
 
 class SafetyStatus(enum.Enum):

@@ -1,0 +1,545 @@
+"""The real UR10 through ur-rtde: RTDE control, receive and IO interfaces and the dashboard server.
+
+Motions start asynchronously (``moveJ(q, v, a, True)``, ``moveL(pose, v, a, True)``) and :meth:`URArm.poll`
+only reads the state the clients keep up to date in their own threads (the async progress word of the
+control script, the joints, the safety mode), so a tick never waits on the robot. A lost link is detected from
+``isConnected()`` or an exception and repaired by a background worker that tears the clients down and builds
+them again, with back-off, ``robot.reconnect_attempts`` times; after that :meth:`URArm.state` raises an
+:class:`~cell.errors.ArmError` with the cause, which ends the run cleanly.
+
+Frames: ``T_base_tcp`` is the TCP in the controller's base frame (the DH base frame of
+:mod:`planning.kinematics`); the TCP is set on the controller (``setTcp``) to the gripper's ``d`` along tool z,
+so the controller's TCP pose and ours are the same thing. UR poses are axis-angle vectors
+``[x, y, z, rx, ry, rz]``.
+
+One hazard of the SDK, measured against the emulator: ``RTDEIOInterface``'s destructor aborts the process when
+the controller vanished without a clean pause handshake (``write: Broken pipe`` thrown from a destructor). An
+IO client whose ``disconnect()`` failed is therefore kept alive on purpose until the process ends
+(:func:`_retire`); its socket closes with the process.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from cell.config import CellConfig
+from cell.errors import ArmError, DeviceError
+from cell.interfaces import Arm
+from cell.types import MotionProgress, MotionStatus, RobotMode, RobotState, SafetyStatus, check_transform
+from planning import kinematics
+
+#: UR robot modes (RTDE ``robot_mode``) -> ours, with the UR name for messages.
+UR_ROBOT_MODES: dict[int, tuple[RobotMode, str]] = {
+    -1: (RobotMode.DISCONNECTED, "NO_CONTROLLER"), 0: (RobotMode.DISCONNECTED, "DISCONNECTED"),
+    1: (RobotMode.POWER_OFF, "CONFIRM_SAFETY"), 2: (RobotMode.POWER_OFF, "BOOTING"),
+    3: (RobotMode.POWER_OFF, "POWER_OFF"), 4: (RobotMode.IDLE, "POWER_ON"), 5: (RobotMode.IDLE, "IDLE"),
+    6: (RobotMode.IDLE, "BACKDRIVE"), 7: (RobotMode.RUNNING, "RUNNING"), 8: (RobotMode.IDLE, "UPDATING_FIRMWARE"),
+}
+
+#: UR safety modes (RTDE ``safety_mode``) -> ours, the UR name and what the operator does about it.
+UR_SAFETY_MODES: dict[int, tuple[SafetyStatus, str, str]] = {
+    1: (SafetyStatus.NORMAL, "NORMAL", ""),
+    2: (SafetyStatus.NORMAL, "REDUCED", "reduced mode (safety plane or input): moves run slower"),
+    3: (SafetyStatus.PROTECTIVE_STOP, "PROTECTIVE_STOP",
+        "protective stop: the arm hit something or exceeded a safety limit; inspect the cell, then confirm "
+        "recovery (the controller refuses to unlock for 5 s after the stop)"),
+    4: (SafetyStatus.FAULT, "RECOVERY", "recovery mode: a joint is outside its safety limits; jog it back "
+        "with the teach pendant"),
+    5: (SafetyStatus.PROTECTIVE_STOP, "SAFEGUARD_STOP", "safeguard stop: a safeguard input (door, light "
+        "curtain) is open; close it, then confirm recovery"),
+    6: (SafetyStatus.EMERGENCY_STOP, "SYSTEM_EMERGENCY_STOP", "system emergency stop: release the external "
+        "emergency stop, power the arm on and restart the run"),
+    7: (SafetyStatus.EMERGENCY_STOP, "ROBOT_EMERGENCY_STOP", "emergency stop: release the emergency stop "
+        "button, power the arm on and release the brakes (pendant), then restart the run"),
+    8: (SafetyStatus.FAULT, "VIOLATION", "safety violation: restart safety from the pendant and check the "
+        "safety configuration"),
+    9: (SafetyStatus.FAULT, "FAULT", "safety fault: read the pendant's log, restart safety, power on"),
+    10: (SafetyStatus.FAULT, "VALIDATE_JOINT_ID", "validate joint ids on the pendant"),
+    11: (SafetyStatus.FAULT, "UNDEFINED_SAFETY_MODE", "undefined safety mode: restart the controller"),
+    12: (SafetyStatus.PROTECTIVE_STOP, "AUTOMATIC_MODE_SAFEGUARD_STOP", "automatic-mode safeguard stop: "
+         "close the safeguard, then confirm recovery"),
+    13: (SafetyStatus.PROTECTIVE_STOP, "SYSTEM_THREE_POSITION_ENABLING_STOP", "three-position enabling "
+         "stop: release the enabling device, then confirm recovery"),
+}
+_SAFEGUARD_MODES = (5, 12, 13)
+_PROTECTIVE_STOP = 3
+
+_RETIRED: list = []   # SDK clients whose destructor would abort the process (see the module docstring)
+
+
+def _retire(client) -> None:
+    """Disconnect ``client``; if that fails, keep it alive until the process ends instead of letting its C++
+    destructor run (RTDEIOInterface then throws from the destructor and aborts)."""
+    if client is None:
+        return
+    try:
+        client.disconnect()
+        return
+    except Exception:  # noqa: BLE001 - any SDK error: the object is not safe to destroy
+        pass
+    _RETIRED.append(client)
+    ctypes.pythonapi.Py_IncRef(ctypes.py_object(client))  # never freed, not even at interpreter exit
+
+
+def _retire_all(clients: _Clients | None, wait_s: float = 3.0) -> None:
+    """Retire the four clients, each in its own daemon thread: on a silent link a disconnect can block (a
+    pause handshake nobody answers, a thread stuck in a connect), and that must not hold up the caller."""
+    if clients is None:
+        return
+    threads = [threading.Thread(target=_retire, args=(cl,), daemon=True, name="ur-retire")
+               for cl in (clients.io, clients.control, clients.receive, clients.dashboard)]
+    for t in threads:
+        t.start()
+    t_end = time.monotonic() + wait_s
+    for t in threads:
+        t.join(max(0.0, t_end - time.monotonic()))
+
+
+def pose_to_ur(T_base_tcp: np.ndarray) -> list[float]:
+    """A 4x4 pose as the controller's ``[x, y, z, rx, ry, rz]`` (axis-angle, rad)."""
+    T = check_transform(T_base_tcp, "T_base_tcp")
+    return [*map(float, T[:3, 3]), *map(float, Rotation.from_matrix(T[:3, :3]).as_rotvec())]
+
+
+def ur_to_pose(p) -> np.ndarray:
+    """The controller's ``[x, y, z, rx, ry, rz]`` as a 4x4 ``T_base_tcp``."""
+    p = np.asarray(p, dtype=float)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(p[3:6]).as_matrix()
+    T[:3, 3] = p[:3]
+    return T
+
+
+@dataclass
+class _Clients:
+    dashboard: object
+    receive: object
+    control: object
+    io: object
+
+
+@dataclass
+class _Target:
+    kind: str                 # "joint" or "linear"
+    value: np.ndarray         # q (6,) or T_base_tcp (4, 4)
+    op_before: int            # async operation id before the move was sent
+    t_sent: float
+
+
+class URArm(Arm):
+    """A UR10 (CB3 or e-Series) driven through ur-rtde. Construct with the cell config; :meth:`connect` opens
+    the four clients (dashboard 29999, script 30003, RTDE 30004) to ``cfg.robot.host``."""
+
+    name = "UR10 (ur-rtde)"
+
+    def __init__(self, cfg: CellConfig):
+        self.cfg = cfg
+        self.rc = cfg.robot
+        self.host = cfg.robot.host
+        self._clients: _Clients | None = None
+        self._lock = threading.RLock()
+        self._target: _Target | None = None
+        self._status = MotionProgress(MotionStatus.IDLE)
+        self._last_q = np.asarray(cfg.motion.home_joints, dtype=float)
+        self._T_flange_tcp = kinematics.T_flange_tcp(cfg.gripper.d)
+        self._link_cause = ""            # why the link is down ("" = up)
+        self._reconnect_thread: threading.Thread | None = None
+        self._reconnects = 0
+        self._fatal: ArmError | None = None
+        self._info: dict[str, str] = {"name": self.name, "host": self.host}
+
+    # -- connection ------------------------------------------------------------------------------------------
+    def _sdk(self):
+        try:
+            import dashboard_client
+            import rtde_control
+            import rtde_io
+            import rtde_receive
+        except ImportError as err:
+            raise DeviceError(f"{self.name}: the ur-rtde SDK is not installed ({err}); install it with "
+                              "`pip install -e .[real]`") from None
+        return dashboard_client, rtde_control, rtde_receive, rtde_io
+
+    def _open(self) -> _Clients:
+        """Build and configure the four clients; ArmError naming the host and the fix when that fails."""
+        dashboard_client, rtde_control, rtde_receive, rtde_io = self._sdk()
+        host, freq = self.host, float(self.rc.frequency)
+        made: list = []
+        try:
+            dash = dashboard_client.DashboardClient(host)
+            dash.connect()   # 2 s timeout: an unreachable host fails here, fast
+            made.append(dash)
+            recv = rtde_receive.RTDEReceiveInterface(host, freq)
+            made.append(recv)
+            ctrl = rtde_control.RTDEControlInterface(host, freq)
+            made.append(ctrl)
+            io = rtde_io.RTDEIOInterface(host)
+            made.append(io)
+            c = _Clients(dash, recv, ctrl, io)
+            self._configure(c)
+            self._read_info(c)
+            return c
+        except ArmError:
+            for cl in reversed(made):
+                _retire(cl)
+            raise
+        except Exception as err:  # noqa: BLE001 - the SDK raises RuntimeError for every network problem
+            for cl in reversed(made):
+                _retire(cl)
+            raise ArmError(
+                f"{self.name}: cannot connect to the controller at {host} ({err}); check that the robot is "
+                f"powered on and reachable at robot.host = {host} (ping it), that ports 29999, 30003 and 30004 "
+                "are open, and on e-Series that the pendant is in remote control mode") from None
+
+    def _configure(self, c: _Clients) -> None:
+        tcp = [0.0, 0.0, float(self.cfg.gripper.d), 0.0, 0.0, 0.0]
+        if not c.control.setTcp(tcp):
+            raise ArmError(f"{self.name}: the controller did not accept the TCP offset {tcp}; is the control "
+                           "script running (dashboard 'programState')?")
+        if not c.control.setPayload(float(self.rc.payload), [float(v) for v in self.rc.payload_cog]):
+            raise ArmError(f"{self.name}: the controller did not accept the payload {self.rc.payload} kg; check "
+                           "robot.payload (at most the arm's rated payload)")
+
+    def _read_info(self, c: _Clients) -> None:
+        info = {"name": self.name, "host": self.host}
+        for key, call in (("polyscope_version", c.dashboard.polyscopeVersion),
+                          ("serial_number", c.dashboard.getSerialNumber),
+                          ("robot_model", c.dashboard.getRobotModel)):
+            try:
+                info[key] = str(call())
+            except Exception as err:  # noqa: BLE001 - older PolyScope lacks some queries
+                info[key] = f"unavailable ({err})"
+        info["controller_version"] = info.get("polyscope_version", "")
+        try:
+            import rtde_control  # noqa: F401
+
+            from importlib.metadata import version
+
+            info["sdk"] = f"ur-rtde {version('ur-rtde')}"
+        except Exception:  # noqa: BLE001
+            info["sdk"] = "ur-rtde"
+        info["tcp_offset_m"] = f"{self.cfg.gripper.d:.4f} along tool z"
+        info["payload_kg"] = f"{self.rc.payload:.2f}"
+        self._info = info
+
+    def connect(self) -> None:
+        if self._clients is not None:
+            return
+        self._clients = self._open()
+        self._link_cause, self._fatal, self._reconnects = "", None, 0
+        self._last_q = self._read_q(self._clients)
+
+    def disconnect(self) -> None:
+        t = self._reconnect_thread
+        if t is not None:
+            t.join(timeout=30.0)
+        with self._lock:
+            c, self._clients = self._clients, None
+        if c is None:
+            return
+        try:
+            if self._status.status is MotionStatus.RUNNING and c.control.isConnected():
+                c.control.stopJ(float(self.rc.stop_joint_decel), False)
+        except Exception:  # noqa: BLE001 - best effort before closing
+            pass
+        _retire_all(c)
+
+    # -- lost link ---------------------------------------------------------------------------------------------
+    def _usable(self) -> _Clients | None:
+        """The clients when the link is up; otherwise start (or keep) repairing it and return None. Raises the
+        final ArmError once the reconnect attempts are used up."""
+        if self._fatal is not None:
+            raise self._fatal
+        c = self._clients
+        if c is None:
+            if not self._link_cause:
+                raise ArmError(f"{self.name}: not connected; call connect() first (or check robot.host)")
+            return None
+        try:
+            up = c.receive.isConnected() and c.control.isConnected()
+        except Exception as err:  # noqa: BLE001
+            up, why = False, str(err)
+        else:
+            why = "the RTDE connection closed (no data from the controller)"
+        if up:
+            return c
+        self._link_lost(why)
+        return None
+
+    def _link_lost(self, cause: str) -> None:
+        with self._lock:
+            if self._reconnect_thread is not None and self._reconnect_thread.is_alive():
+                return
+            if self._clients is None and self._link_cause:
+                return
+            self._link_cause = cause
+            old, self._clients = self._clients, None
+            if self._status.status is MotionStatus.RUNNING:
+                self._status = MotionProgress(MotionStatus.FAILED, f"connection to {self.host} lost: {cause}")
+            self._target = None
+            self._reconnect_thread = threading.Thread(target=self._reconnect, args=(old, cause), daemon=True,
+                                                      name=f"ur-reconnect-{self.host}")
+            self._reconnect_thread.start()
+
+    def _reconnect(self, old: _Clients | None, cause: str) -> None:
+        _retire_all(old)
+        n = int(self.rc.reconnect_attempts)
+        last = "no attempt allowed (robot.reconnect_attempts = 0)"
+        for attempt in range(1, n + 1):
+            self._reconnects = attempt
+            try:
+                c = self._open()
+            except (ArmError, DeviceError) as err:
+                last = str(err)
+                time.sleep(float(self.rc.reconnect_backoff_s) * 2 ** (attempt - 1))
+                continue
+            with self._lock:
+                self._clients, self._link_cause = c, ""
+            return
+        self._fatal = ArmError(
+            f"{self.name}: lost the connection to the controller at {self.host} ({cause}) and {n} reconnect "
+            f"attempts failed (last: {last}); check the network cable and the robot's power, then restart the run")
+
+    # -- reading -----------------------------------------------------------------------------------------------
+    @staticmethod
+    def _read_q(c: _Clients) -> np.ndarray:
+        return np.asarray(c.receive.getActualQ(), dtype=float)
+
+    def _disconnected_state(self) -> RobotState:
+        T = kinematics.fk(self._last_q) @ self._T_flange_tcp
+        n = int(self.rc.reconnect_attempts)
+        return RobotState(joints=self._last_q.copy(), T_base_tcp=T, mode=RobotMode.DISCONNECTED,
+                          safety=SafetyStatus.NORMAL,
+                          message=f"connection to {self.host} lost ({self._link_cause or 'link down'}); "
+                                  f"reconnecting (attempt {max(self._reconnects, 1)} of {n})")
+
+    def state(self) -> RobotState:
+        c = self._usable()
+        if c is None:
+            return self._disconnected_state()
+        try:
+            q = self._read_q(c)
+            T = ur_to_pose(c.receive.getActualTCPPose())
+            robot_mode = int(c.receive.getRobotMode())
+            safety_mode = int(c.receive.getSafetyMode())
+        except Exception as err:  # noqa: BLE001 - the SDK raises RuntimeError when the link broke mid-read
+            self._link_lost(f"reading the state failed: {err}")
+            return self._disconnected_state()
+        self._last_q = q
+        mode, mode_name = UR_ROBOT_MODES.get(robot_mode, (RobotMode.IDLE, f"mode {robot_mode}"))
+        safety, safety_name, advice = UR_SAFETY_MODES.get(
+            safety_mode, (SafetyStatus.FAULT, f"safety mode {safety_mode}", "unknown safety mode"))
+        message = ""
+        if safety is not SafetyStatus.NORMAL or safety_mode != 1:
+            message = f"{safety_name}: {advice}"
+        elif mode is not RobotMode.RUNNING:
+            message = f"robot mode {mode_name}: power the arm on and release the brakes"
+        return RobotState(joints=q, T_base_tcp=T, mode=mode, safety=safety, message=message)
+
+    def info(self) -> dict[str, str]:
+        return dict(self._info)
+
+    # -- motions -----------------------------------------------------------------------------------------------
+    def _fail(self, why: str) -> None:
+        self._target = None
+        self._status = MotionProgress(MotionStatus.FAILED, why)
+
+    def _why_refused(self, c: _Clients) -> str:
+        try:
+            sm = int(c.receive.getSafetyMode())
+            if sm != 1 and sm != 2:
+                name, advice = UR_SAFETY_MODES.get(sm, (None, f"safety mode {sm}", ""))[1:]
+                return f"{name}: {advice}"
+            if not c.control.isProgramRunning():
+                return ("the control script is not running on the controller (a program error, or another "
+                        "program was started); recover() uploads it again")
+        except Exception as err:  # noqa: BLE001
+            return f"the controller could not be read ({err})"
+        return "the controller did not acknowledge the command"
+
+    def _start(self, kind: str, value: np.ndarray, send) -> None:
+        c = self._usable()
+        if c is None:
+            return self._fail(f"not connected to {self.host} ({self._link_cause}); reconnecting")
+        try:
+            op_before = int(c.control.getAsyncOperationProgressEx().operationId())
+            ok = bool(send(c))
+        except Exception as err:  # noqa: BLE001
+            self._link_lost(f"sending the move failed: {err}")
+            return self._fail(f"connection to {self.host} lost while sending the move: {err}")
+        if not ok:
+            return self._fail(f"{kind} move refused by the controller: {self._why_refused(c)}")
+        self._target = _Target(kind, value, op_before, time.monotonic())
+        self._status = MotionProgress(MotionStatus.RUNNING, kind)
+
+    def move_joints(self, q: np.ndarray, speed: float, accel: float) -> None:
+        q = np.asarray(q, dtype=float)
+        if q.shape != (6,) or not np.all(np.isfinite(q)):
+            return self._fail(f"joint target must be 6 finite angles (rad), got {q!r}")
+        v = float(np.clip(speed, 1e-3, self.rc.max_joint_speed))
+        a = float(np.clip(accel, 1e-3, self.rc.max_joint_accel))
+        self._start("joint", q.copy(), lambda c: c.control.moveJ(q.tolist(), v, a, True))
+
+    def move_linear(self, T_base_tcp: np.ndarray, speed: float, accel: float) -> None:
+        try:
+            pose = pose_to_ur(T_base_tcp)
+        except Exception as err:  # noqa: BLE001 - InputError from check_transform
+            return self._fail(f"linear target: {err}")
+        v = float(np.clip(speed, 1e-3, self.rc.max_linear_speed))
+        a = float(np.clip(accel, 1e-3, self.rc.max_linear_accel))
+        T = np.asarray(T_base_tcp, dtype=float).copy()
+        self._start("linear", T, lambda c: c.control.moveL(pose, v, a, True))
+
+    def _reached(self, c: _Clients, tgt: _Target) -> tuple[bool, str]:
+        if tgt.kind == "joint":
+            err = np.abs(self._read_q(c) - tgt.value)
+            j = int(np.argmax(err))
+            ok = float(err[j]) <= self.rc.joint_tolerance
+            return ok, f"joint {j + 1} ended {err[j]:.4f} rad from its target"
+        T = ur_to_pose(c.receive.getActualTCPPose())
+        dp = float(np.linalg.norm(T[:3, 3] - tgt.value[:3, 3]))
+        dr = float(Rotation.from_matrix(T[:3, :3].T @ tgt.value[:3, :3]).magnitude())
+        ok = dp <= self.rc.position_tolerance and dr <= 10 * self.rc.joint_tolerance
+        return ok, f"the TCP ended {dp * 1000:.1f} mm / {math.degrees(dr):.2f} deg from its target"
+
+    def poll(self) -> MotionProgress:
+        tgt = self._target
+        if tgt is None or self._status.status is not MotionStatus.RUNNING:
+            return self._status
+        c = self._usable()
+        if c is None:
+            self._fail(f"connection to {self.host} lost during the move ({self._link_cause})")
+            return self._status
+        try:
+            sm = int(c.receive.getSafetyMode())
+            if sm not in (1, 2):
+                _, name, advice = UR_SAFETY_MODES.get(sm, (None, f"safety mode {sm}", ""))
+                self._fail(f"{name} during the {tgt.kind} move: {advice}")
+                return self._status
+            st = c.control.getAsyncOperationProgressEx()
+            running = bool(st.isAsyncOperationRunning())
+            op = int(st.operationId())
+            if running:
+                return self._status
+            if op == tgt.op_before:   # the controller has not reported the move yet
+                if time.monotonic() - tgt.t_sent < 1.0:
+                    return self._status
+                self._fail(f"the controller never started the {tgt.kind} move: {self._why_refused(c)}")
+                return self._status
+            if not c.control.isProgramRunning():
+                self._fail(f"the {tgt.kind} move ended with the control script stopped: {self._why_refused(c)}")
+                return self._status
+            ok, detail = self._reached(c, tgt)
+        except Exception as err:  # noqa: BLE001
+            self._link_lost(f"polling the move failed: {err}")
+            self._fail(f"connection to {self.host} lost during the move: {err}")
+            return self._status
+        self._target = None
+        self._status = (MotionProgress(MotionStatus.SUCCEEDED) if ok
+                        else MotionProgress(MotionStatus.FAILED, f"{tgt.kind} move stopped short: {detail}"))
+        return self._status
+
+    def stop(self) -> None:
+        tgt = self._target
+        c = self._clients
+        if c is None:
+            return
+        try:
+            if tgt is not None and tgt.kind == "linear":
+                c.control.stopL(float(self.rc.stop_linear_decel), True)
+            else:
+                c.control.stopJ(float(self.rc.stop_joint_decel), True)
+        except Exception as err:  # noqa: BLE001
+            self._link_lost(f"stopping failed: {err}")
+        if self._status.status is MotionStatus.RUNNING:
+            self._fail("stopped")
+        self._target = None
+
+    # -- protective stop recovery --------------------------------------------------------------------------
+    def recover(self) -> None:
+        """The protective-stop path: close the safety popup, ``unlock protective stop`` (the controller refuses
+        it for 5 s after the stop: ArmError, call again later), wait for NORMAL, upload the control script
+        again (reconnect if that fails). Emergency stops and faults are refused with what to do."""
+        c = self._usable()
+        if c is None:
+            raise ArmError(f"{self.name}: cannot recover while the connection to {self.host} is down "
+                           f"({self._link_cause}); wait for the reconnect")
+        sm = int(c.receive.getSafetyMode())
+        status, name, advice = UR_SAFETY_MODES.get(sm, (SafetyStatus.FAULT, f"safety mode {sm}", ""))
+        if status is SafetyStatus.EMERGENCY_STOP or status is SafetyStatus.FAULT:
+            raise ArmError(f"{self.name}: {name} cannot be cleared from software: {advice}")
+        if sm in _SAFEGUARD_MODES:
+            raise ArmError(f"{self.name}: {name} is still active: {advice}; it clears by itself once the "
+                           "safeguard is reset")
+        deadline = time.monotonic() + float(self.rc.recover_timeout_s)
+        if sm == _PROTECTIVE_STOP:
+            try:
+                c.dashboard.closeSafetyPopup()
+                c.dashboard.unlockProtectiveStop()
+            except Exception as err:  # noqa: BLE001 - RuntimeError with the controller's reply
+                raise ArmError(f"{self.name}: the controller refused to unlock the protective stop ({err}); it "
+                               "accepts 5 s after the stop: wait, then confirm recovery again") from None
+            while int(c.receive.getSafetyMode()) not in (1, 2):
+                if time.monotonic() > deadline:
+                    raise ArmError(f"{self.name}: the protective stop was unlocked but the safety mode did not "
+                                   f"return to NORMAL within {self.rc.recover_timeout_s:.0f} s; check the pendant")
+                time.sleep(0.02)
+        if not c.control.isProgramRunning():
+            self._restart_script(c, deadline)
+        self._target = None
+        self._status = MotionProgress(MotionStatus.IDLE)
+
+    def _restart_script(self, c: _Clients, deadline: float) -> None:
+        try:
+            c.control.reuploadScript()
+        except Exception:  # noqa: BLE001 - fall through to the reconnect below
+            pass
+        t_end = min(deadline, time.monotonic() + 5.0)
+        while time.monotonic() < t_end:
+            if c.control.isProgramRunning():
+                self._configure(c)   # the new script starts with the default TCP and payload
+                return
+            time.sleep(0.02)
+        # The script did not come back: build the clients again (the control interface uploads it on connect).
+        with self._lock:
+            self._clients = None
+        _retire_all(c)
+        self._clients = self._open()
+
+    # -- tool IO (for cell/real/io_gripper.py) ------------------------------------------------------------
+    def set_tool_output(self, n: int, level: bool) -> None:
+        """Set tool digital output ``n`` (0 or 1). DeviceError when the link is down."""
+        c = self._usable()
+        if c is None:
+            raise ArmError(f"{self.name}: cannot set tool output {n}: connection to {self.host} lost "
+                           f"({self._link_cause})")
+        try:
+            ok = c.io.setToolDigitalOut(int(n), bool(level))
+        except Exception as err:  # noqa: BLE001
+            self._link_lost(f"setting tool output {n} failed: {err}")
+            raise ArmError(f"{self.name}: setting tool output {n} failed ({err}); the link is being "
+                           "repaired") from None
+        if not ok:
+            raise ArmError(f"{self.name}: the controller did not take tool output {n}; check the tool IO "
+                           "configuration on the pendant (tool output voltage, 'controlled by: user')")
+
+    def tool_output(self, n: int) -> bool:
+        """Level of tool digital output ``n`` as the controller reports it."""
+        c = self._usable()
+        if c is None:
+            raise ArmError(f"{self.name}: tool outputs unreadable: connection to {self.host} lost")
+        return bool((int(c.receive.getActualDigitalOutputBits()) >> (16 + int(n))) & 1)
+
+    def tool_input(self, n: int) -> bool:
+        """Level of tool digital input ``n`` (bits 16-17 of ``actual_digital_input_bits``)."""
+        c = self._usable()
+        if c is None:
+            raise ArmError(f"{self.name}: tool inputs unreadable: connection to {self.host} lost")
+        return bool(c.receive.getDigitalInState(16 + int(n)))

@@ -1,0 +1,234 @@
+"""The real UR10 backend (cell/real/ur_arm.py) and the tool-IO gripper, unmodified, through the unmodified
+ur-rtde clients, against the UR controller protocol emulator (tests/emulators/ur_controller.py).
+
+These are protocol-emulator tests, not hardware tests: they show that the backend speaks ur-rtde correctly and
+handles the controller's states (protective stop and its 5 s rule, emergency stop, lost link); they cannot show
+how a real controller times its replies. One emulator (its own process, its own loopback address) serves the
+tests of a group; each group opens one arm, so the number of connects stays small.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from cell.config import CellConfig
+from cell.errors import ArmError
+from cell.real.io_gripper import DigitalIOGripper
+from cell.real.ur_arm import URArm, pose_to_ur, ur_to_pose
+from cell.types import MotionStatus, RobotMode, SafetyStatus
+from planning import kinematics
+from tests.emulators.ur_controller import URControllerEmulator
+
+pytestmark = pytest.mark.emulated
+
+HOST_MAIN, HOST_LINK = "127.0.0.21", "127.0.0.22"
+
+
+def _cfg(host: str, **robot) -> CellConfig:
+    r = {"host": host, "frequency": 125.0, "reconnect_backoff_s": 0.2, "reconnect_attempts": 3,
+         "io_object_input": 0, **robot}
+    return CellConfig().with_overrides(robot=r, gripper={"model": "digital_io"})
+
+
+def _wait(dev, timeout_s: float = 10.0, every=None):
+    t_end = time.monotonic() + timeout_s
+    while True:
+        p = dev.poll()
+        if every is not None:
+            every()
+        if p.status is not MotionStatus.RUNNING or time.monotonic() > t_end:
+            return p
+        time.sleep(0.01)
+
+
+@pytest.fixture(scope="module")
+def emu():
+    with URControllerEmulator(HOST_MAIN) as e:
+        yield e
+
+
+@pytest.fixture(scope="module")
+def arm(emu):
+    a = URArm(_cfg(HOST_MAIN))
+    a.connect()
+    yield a
+    a.disconnect()   # before the emulator goes (a client whose peer vanished can abort the process)
+
+
+def test_pose_conversion_round_trip():
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        T = kinematics.fk(rng.uniform(-3, 3, 6))
+        np.testing.assert_allclose(ur_to_pose(pose_to_ur(T)), T, atol=1e-12)
+
+
+def test_connect_sets_tcp_payload_and_reports_info(arm, emu):
+    info = arm.info()
+    assert info["serial_number"] == "20185500123"
+    assert info["robot_model"] == "UR10"
+    assert info["polyscope_version"].startswith("5.11.1")
+    rep = emu.report()
+    # The TCP offset the controller got is the gripper's d along tool z; the payload is the configured one.
+    np.testing.assert_allclose(rep["tcp_offset"], [0, 0, arm.cfg.gripper.d, 0, 0, 0], atol=1e-12)
+    assert rep["payload"] == pytest.approx(arm.cfg.robot.payload)
+    # The command ids the emulator implements are the ones in the script this ur-rtde uploaded.
+    assert rep["scripts"] >= 1 and rep["script_problems"] == []
+    st = arm.state()
+    assert st.mode is RobotMode.RUNNING and st.safety is SafetyStatus.NORMAL and not st.faulted
+    np.testing.assert_allclose(st.joints, rep["q"], atol=1e-9)
+    np.testing.assert_allclose(st.T_base_tcp, kinematics.fk(st.joints) @ kinematics.T_flange_tcp(arm.cfg.gripper.d),
+                               atol=1e-6)
+
+
+def test_joint_move_is_clipped_and_reaches_its_target(arm, emu):
+    q0 = arm.state().joints
+    target = q0 + np.array([0.4, -0.1, 0.15, 0.0, 0.2, -0.3])
+    t0 = time.monotonic()
+    arm.move_joints(target, speed=50.0, accel=500.0)   # the SDK rejects > 3.14 rad/s: only clipping gets through
+    assert arm.poll().status is MotionStatus.RUNNING
+    p = _wait(arm)
+    took = time.monotonic() - t0
+    assert p.status is MotionStatus.SUCCEEDED, p.message
+    np.testing.assert_allclose(arm.state().joints, target, atol=1e-6)
+    np.testing.assert_allclose(emu.report()["q"], target, atol=1e-6)
+    assert took >= 0.4 / arm.cfg.robot.max_joint_speed   # the largest joint travel at the clipped speed
+
+
+def test_linear_move_follows_a_straight_line(arm, emu):
+    T0 = arm.state().T_base_tcp
+    goal = T0.copy()
+    goal[:3, 3] += [0.06, -0.04, -0.10]
+    seen = []
+    arm.move_linear(goal, speed=0.2, accel=1.0)
+    p = _wait(arm, every=lambda: seen.append(arm.state().T_base_tcp[:3, 3]))
+    assert p.status is MotionStatus.SUCCEEDED, p.message
+    T1 = arm.state().T_base_tcp
+    np.testing.assert_allclose(T1[:3, 3], goal[:3, 3], atol=1e-4)
+    np.testing.assert_allclose(T1[:3, :3], goal[:3, :3], atol=1e-4)
+    np.testing.assert_allclose(ur_to_pose(emu.report()["tcp_pose"]), goal, atol=1e-4)
+    d = goal[:3, 3] - T0[:3, 3]
+    u = d / np.linalg.norm(d)
+    off_line = [np.linalg.norm((x - T0[:3, 3]) - ((x - T0[:3, 3]) @ u) * u) for x in seen]
+    assert len(seen) > 5 and max(off_line) < 2e-3
+
+
+def test_stop_during_a_move_holds_short_of_the_target(arm, emu):
+    q0 = arm.state().joints
+    target = q0 + np.array([-1.2, 0, 0, 0, 0, 0])
+    arm.move_joints(target, speed=0.5, accel=2.0)
+    time.sleep(0.5)
+    assert arm.poll().status is MotionStatus.RUNNING
+    arm.stop()
+    p = arm.poll()
+    assert p.status is MotionStatus.FAILED and "stopped" in p.message
+    rep = emu.wait_for(lambda r: not r["moving"], timeout_s=3.0)
+    assert not rep["moving"]
+    q = arm.state().joints
+    travelled = abs(q[0] - q0[0])
+    assert 0.05 < travelled < 1.0   # it moved, then stopped well before 1.2 rad
+    time.sleep(0.1)
+    np.testing.assert_allclose(arm.state().joints, q, atol=1e-9)   # and holds
+
+
+def test_tool_io_gripper_drives_the_outputs_and_reads_the_object_input(arm, emu):
+    g = DigitalIOGripper(arm.cfg, arm)
+    g.close()
+    assert g.state().busy
+    assert _wait(g).status is MotionStatus.SUCCEEDED
+    assert emu.report()["tool_outputs"] == [False, True]
+    assert g.is_closed() is True
+    st = g.state()
+    assert math.isnan(st.width) and not st.object_detected
+    emu.set_tool_input(0, True)
+    assert _until(lambda: g.state().object_detected)
+    g.open()
+    assert _wait(g).status is MotionStatus.SUCCEEDED
+    assert emu.report()["tool_outputs"] == [True, False]
+    assert g.is_closed() is False and not g.state().object_detected   # open: no object claimed
+    emu.set_tool_input(0, False)
+
+
+def _until(pred, timeout_s: float = 2.0) -> bool:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def test_protective_stop_during_a_move_then_the_5_s_rule_then_recovery(arm, emu):
+    q0 = arm.state().joints
+    emu.protective_stop_during_next_move("emulated: collision with the bin wall")
+    arm.move_joints(q0 + np.array([0.6, 0, 0, 0, 0, 0]), speed=0.5, accel=2.0)
+    p = _wait(arm)
+    t_stop = time.monotonic()
+    assert p.status is MotionStatus.FAILED and "PROTECTIVE_STOP" in p.message
+    st = arm.state()
+    assert st.safety is SafetyStatus.PROTECTIVE_STOP and st.faulted and "5 s" in st.message
+    with pytest.raises(ArmError, match="refused to unlock"):
+        arm.recover()
+    # A move is refused while stopped (the control script is not running).
+    arm.move_joints(q0, 0.5, 2.0)
+    assert arm.poll().status is MotionStatus.FAILED
+    time.sleep(max(0.0, 5.1 - (time.monotonic() - t_stop)))
+    arm.recover()
+    st = arm.state()
+    assert st.safety is SafetyStatus.NORMAL and not st.faulted
+    rep = emu.report()
+    assert "protective stop unlocked" in rep["log"] and rep["scripts"] >= 2   # the control script came back
+    np.testing.assert_allclose(rep["tcp_offset"][2], arm.cfg.gripper.d)     # with the TCP set again
+    arm.move_joints(q0, 1.0, 2.0)
+    assert _wait(arm).status is MotionStatus.SUCCEEDED
+    np.testing.assert_allclose(arm.state().joints, q0, atol=1e-6)
+
+
+def test_emergency_stop_is_reported_and_recover_refuses_with_the_reason(arm, emu):
+    # Last test of this emulator: an emergency stop cannot be cleared from software.
+    emu.emergency_stop()
+    assert _until(lambda: arm.state().safety is SafetyStatus.EMERGENCY_STOP)
+    st = arm.state()
+    assert st.faulted and "emergency stop" in st.message.lower()
+    with pytest.raises(ArmError, match="cannot be cleared from software.*release the emergency stop"):
+        arm.recover()
+    arm.move_joints(st.joints, 0.5, 1.0)
+    p = arm.poll()
+    assert p.status is MotionStatus.FAILED and "EMERGENCY_STOP" in p.message
+
+
+@pytest.mark.slow
+def test_lost_link_is_reported_repaired_and_a_dead_controller_ends_with_the_cause():
+    with URControllerEmulator(HOST_LINK) as e:
+        a = URArm(_cfg(HOST_LINK, reconnect_attempts=2))
+        a.connect()
+        try:
+            q0 = a.state().joints
+            e.drop_connection(3.0)
+            assert _until(lambda: a.state().mode is RobotMode.DISCONNECTED, timeout_s=6.0)
+            st = a.state()
+            assert st.faulted and "lost" in st.message
+            a.move_joints(q0, 0.5, 1.0)
+            assert a.poll().status is MotionStatus.FAILED        # never blocks, never raises
+            assert _until(lambda: a.state().mode is RobotMode.RUNNING, timeout_s=10.0)
+            a.move_joints(q0 + np.array([0.2, 0, 0, 0, 0, 0]), 1.0, 2.0)
+            assert _wait(a).status is MotionStatus.SUCCEEDED
+            # Now the controller dies for good: after the reconnect attempts, a clear error with the cause.
+            e.kill_rtde()
+            err = None
+            t_end = time.monotonic() + 20.0
+            while err is None and time.monotonic() < t_end:
+                try:
+                    a.state()
+                except ArmError as exc:
+                    err = exc
+                time.sleep(0.05)
+            assert err is not None, "no ArmError after the reconnect attempts"
+            assert "2 reconnect attempts failed" in str(err) and HOST_LINK in str(err)
+            with pytest.raises(ArmError, match="reconnect attempts failed"):
+                a.state()   # and it stays that way
+        finally:
+            a.disconnect()

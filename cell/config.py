@@ -241,6 +241,26 @@ class RobotConfig(_Section):
     host: str = "192.168.1.10"
     frequency: float = Field(500.0, gt=0.0, le=500.0)
     payload: float = Field(1.0, ge=0.0, le=12.0, description="kg, gripper included")
+    # -- real UR10 through ur-rtde (cell/real/ur_arm.py, docs/real-arm.md) --
+    payload_cog: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.05), description="payload centre of gravity in the flange frame, m")
+    max_joint_speed: float = Field(2.0, gt=0.0, le=3.14, description="joint moves are clipped to this, rad/s")
+    max_joint_accel: float = Field(4.0, gt=0.0, le=40.0, description="rad/s^2")
+    max_linear_speed: float = Field(0.5, gt=0.0, le=3.0, description="linear moves are clipped to this, m/s")
+    max_linear_accel: float = Field(2.0, gt=0.0, le=150.0, description="m/s^2")
+    stop_joint_decel: float = Field(4.0, gt=0.0, le=40.0, description="stop() of a joint move, rad/s^2")
+    stop_linear_decel: float = Field(4.0, gt=0.0, le=150.0, description="stop() of a linear move, m/s^2")
+    joint_tolerance: float = Field(0.002, gt=0.0, le=0.1, description="a joint move reached its target, rad")
+    position_tolerance: float = Field(0.002, gt=0.0, le=0.05, description="a linear move reached it, m")
+    reconnect_attempts: int = Field(3, ge=0, le=100, description="after a lost link, then the run ends")
+    reconnect_backoff_s: float = Field(0.5, ge=0.0, le=60.0, description="first wait between attempts (doubles)")
+    recover_timeout_s: float = Field(10.0, gt=0.0, le=120.0,
+                                     description="recover(): wait this long for NORMAL and the control script")
+    # A gripper on the tool digital outputs (gripper.model = "digital_io", cell/real/io_gripper.py).
+    io_open_output: int = Field(0, ge=0, le=1, description="tool digital output that opens the gripper")
+    io_close_output: int | None = Field(1, ge=0, le=1, description="tool output that closes it; None: open low")
+    io_object_input: int | None = Field(None, ge=0, le=1, description="tool digital input high = object held")
+    io_actuation_s: float = Field(0.3, ge=0.0, le=5.0, description="time the fingers take to open or close, s")
 
 
 class SafetyConfig(_Section):

@@ -26,11 +26,11 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from cell.config import CalibrationConfig, CellConfig, load_config, parse_config
-from cell.errors import ArmError, CellError, ConfigError
+from cell.errors import ArmError, CameraError, CellError, ConfigError
 from cell.handeye import (BoardObservation, BoardSpec, HandEyeError, HandEyeLimits, HandEyeResult, HandEyeSample,
                           detect_board, solve_eye_to_hand, transform_error)
 from cell.interfaces import Backend
-from cell.types import MotionStatus
+from cell.types import CameraIntrinsics, MotionStatus
 
 #: The arm may move this little (m) between the two state reads around a capture.
 STILL_M = 0.0005
@@ -80,6 +80,7 @@ class PoseCapture:
     T_base_tcp: np.ndarray | None = None
     observation: BoardObservation | None = None
     skipped: str | None = None   # the reason, when the pose gave no sample
+    intrinsics: CameraIntrinsics | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -126,6 +127,26 @@ def _move_joints(backend: Backend, cfg: CellConfig, q: np.ndarray, what: str) ->
     return None
 
 
+def _capture(camera, timeout_s: float):
+    """A colour frame; a camera that refuses frames without ``T_base_camera`` (the RealSense one before it is
+    calibrated) offers ``capture_uncalibrated``, which is used then: calibration needs only colour and
+    intrinsics."""
+    grab = getattr(camera, "capture_uncalibrated", None) or camera.capture
+    return grab(timeout_s=timeout_s)
+
+
+def _uncalibrated_camera(backend: Backend, cfg: CellConfig) -> None:
+    """On a real cell, a camera that may connect before ``camera.T_base_camera`` exists."""
+    if backend.kind != "real":
+        return
+    try:
+        from cell.real.realsense import RealSenseCamera
+    except ImportError:
+        return
+    if isinstance(backend.camera, RealSenseCamera) and getattr(backend.camera, "require_pose", False):
+        backend.camera = RealSenseCamera(cfg, require_pose=False)
+
+
 def collect(backend: Backend, cfg: CellConfig, targets: list[np.ndarray],
             echo: Callable[[str], None] = print) -> list[PoseCapture]:
     """Show the board in each target pose, capture and detect it. A pose that cannot be reached, is refused by
@@ -154,7 +175,7 @@ def collect(backend: Backend, cfg: CellConfig, targets: list[np.ndarray],
             if backend.kind != "sim" and cal.settle_s > 0:
                 time.sleep(cal.settle_s)
             before = backend.arm.state().T_base_tcp
-            frame = backend.camera.capture(timeout_s=cfg.camera.timeout_s)
+            frame = _capture(backend.camera, cfg.camera.timeout_s)
             T_base_tcp = np.asarray(backend.arm.state().T_base_tcp, dtype=float)
             moved = float(np.linalg.norm(T_base_tcp[:3, 3] - np.asarray(before)[:3, 3]))
             if moved > STILL_M:
@@ -167,7 +188,7 @@ def collect(backend: Backend, cfg: CellConfig, targets: list[np.ndarray],
                 out.append(PoseCapture(i, T, T_base_tcp, skipped=f"{err.reason}: {err}"))
                 echo(f"pose {i:2d}  skipped: {err}")
                 continue
-            out.append(PoseCapture(i, T, T_base_tcp, obs))
+            out.append(PoseCapture(i, T, T_base_tcp, obs, intrinsics=frame.intrinsics))
             echo(f"pose {i:2d}  board seen: {obs.corners:2d}/{spec.corner_count} corners, "
                  f"PnP reprojection {obs.reprojection_px:.2f} px, board {obs.T_camera_board[2, 3]:.3f} m away")
     except BaseException:
@@ -205,11 +226,12 @@ def calibrate(backend: Backend, cfg: CellConfig, n_poses: int | None = None, tar
     world = getattr(backend, "world", None)
     truth = np.array(world.T_base_camera) if backend.kind == "sim" and world is not None else None
     captures = collect(backend, cfg, targets, echo)
-    intr = None
-    size = (0, 0)
-    if any(c.observation is not None for c in captures):
-        frame_intr = backend.camera.capture(timeout_s=cfg.camera.timeout_s).intrinsics
-        intr, size = frame_intr, (frame_intr.width, frame_intr.height)
+    seen = [c.intrinsics for c in captures if c.observation is not None]
+    intr = seen[0] if seen else None
+    size = (intr.width, intr.height) if intr is not None else (0, 0)
+    if any(k != intr for k in seen):
+        raise CameraError("the camera's intrinsics changed during calibration; keep one colour stream profile "
+                          "for the whole run and calibrate again")
     try:
         result, samples = solve(captures, cfg, intr)
     except HandEyeError as err:
@@ -307,6 +329,7 @@ def main(argv: list[str] | None = None) -> int:
         from cell.factory import make_backend
 
         backend = make_backend(cfg)
+        _uncalibrated_camera(backend, cfg)
         if backend.kind == "sim":
             from sim_backend.charuco import attach_board
 

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cell import calibrate as cal_mod
-from cell.calibrate import board_spec, calibration_poses, collect, main, solve, write_camera_pose
+from cell.calibrate import _capture, board_spec, calibration_poses, collect, main, solve, write_camera_pose
 from cell.config import CellConfig, load_config
+from cell.errors import ConfigError
 from cell.handeye import (BoardSpec, HandEyeError, HandEyeLimits, HandEyeSample, check_motion, detect_board,
                           solve_eye_to_hand, transform_error)
 from cell.safety import SafeArm, Workspace
@@ -150,6 +150,25 @@ def test_write_keeps_the_rest_of_the_file(tmp_path):
     q.write_text("[sim]\nobjects = 3\n")
     write_camera_pose(q, NOMINAL)
     assert load_config(q).camera.T_base_camera is not None and load_config(q).sim.objects == 3
+
+
+def test_an_uncalibrated_camera_is_read_without_its_pose():
+    """The RealSense camera refuses ``capture()`` until camera.T_base_camera exists; calibration reads its
+    ``capture_uncalibrated()`` instead (colour and intrinsics are all it needs)."""
+
+    class Uncalibrated:
+        def capture(self, timeout_s=2.0):
+            raise ConfigError("camera.T_base_camera is not set")
+
+        def capture_uncalibrated(self, timeout_s=2.0):
+            return ("frame", timeout_s)
+
+    class Plain:
+        def capture(self, timeout_s=2.0):
+            return ("plain", timeout_s)
+
+    assert _capture(Uncalibrated(), 1.5) == ("frame", 1.5)
+    assert _capture(Plain(), 0.5) == ("plain", 0.5)
 
 
 # ------------------------------------------------------------------------------------------------------- sim

@@ -456,6 +456,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--console", action="store_true",
                    help="the operator console: live tree and counters; keys p pause, r resume, s stop after the "
                         "cycle, a abort, c confirm recovery (docs/operations.md)")
+    p.add_argument("--dry-run", action="store_true",
+                   help="commissioning: connect to every device, print states and versions, check the config "
+                        "against them, move nothing")
     p.add_argument("--confirm-recovery", action="store_true",
                    help="recover from protective stops without asking (unattended sim runs; on a real cell only "
                         "when the integrator's risk assessment allows it)")
@@ -498,6 +501,10 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"unknown backend {args.backend!r}; choose 'sim' or 'real'")
         cfg = build_config(args)
         configure_logging(cfg.logging.level)
+        if args.dry_run:
+            from cell.dryrun import dry_run
+
+            return dry_run(cfg)
         from cell.recorder import RotatingRecorder
 
         injector = _fault_injector(cfg, args.fault)  # None unless faults are asked for (sim only)

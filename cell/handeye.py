@@ -20,7 +20,6 @@ about fewer than two distinct axes, or too small), residuals over the threshold.
 
 from __future__ import annotations
 
-import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -160,7 +159,11 @@ def detect_board(color: np.ndarray, intrinsics: CameraIntrinsics, spec: BoardSpe
     params.cameraMatrix = K
     params.distCoeffs = dist
     detector = cv2.aruco.CharucoDetector(board, params)
-    ch_corners, ch_ids, _, marker_ids = detector.detectBoard(gray)
+    try:
+        ch_corners, ch_ids, _, marker_ids = detector.detectBoard(gray)
+    except cv2.error as err:
+        raise HandEyeError("bad_input", f"{where}OpenCV could not search the image for the board ({err}); pass an "
+                           "8-bit colour or grey image", pose) from None
     n_markers = 0 if marker_ids is None else len(marker_ids)
     n = 0 if ch_ids is None else len(ch_ids)
     if n_markers == 0:
@@ -264,32 +267,30 @@ def transform_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
 
 
 def check_motion(T_base_tcp: list[np.ndarray], limits: HandEyeLimits) -> None:
-    """Refuse (``degenerate_motion``) a pose set whose relative rotations do not span two distinct axes by more
-    than ``limits.min_rotation_deg``: such data leaves the hand-eye translation (or rotation) undetermined."""
-    rots = [Rotation.from_matrix(T[:3, :3]) for T in T_base_tcp]
-    axes = []
-    biggest = 0.0
-    for a, b in itertools.combinations(rots, 2):
-        rv = (a.inv() * b).as_rotvec()
-        ang = float(np.linalg.norm(rv))
-        biggest = max(biggest, ang)
-        if ang >= math.radians(limits.min_rotation_deg):
-            axes.append(rv / ang)
-    if not axes:
+    """Refuse (``degenerate_motion``) a pose set whose relative rotations (every pair of poses) are all smaller
+    than ``limits.min_rotation_deg``, or whose rotation axes all lie near one line (none deviates from their
+    principal line by half of ``limits.min_axis_separation_deg``): such data leaves the hand-eye transform
+    undetermined (its translation along the one axis, or all of it for pure translations)."""
+    rots = Rotation.from_matrix(np.stack([np.asarray(T, dtype=float)[:3, :3] for T in T_base_tcp]))
+    rel = [(rots[k].inv() * rots[k + 1:]).as_rotvec().reshape(-1, 3) for k in range(len(rots) - 1)]
+    rv = np.concatenate(rel) if rel else np.zeros((0, 3))
+    ang = np.linalg.norm(rv, axis=1)
+    biggest = float(np.degrees(ang.max())) if ang.size else 0.0
+    keep = ang >= math.radians(limits.min_rotation_deg)
+    if not np.any(keep):
         raise HandEyeError("degenerate_motion", f"the TCP hardly rotates between poses (largest relative rotation "
-                           f"{math.degrees(biggest):.2f} deg < {limits.min_rotation_deg} deg): pure translations "
-                           "cannot fix the hand-eye transform; tilt the board about at least two different axes "
-                           "(raise calibration.tilt_deg)")
-    A = np.asarray(axes)
-    # Two axes are distinct when the angle between their lines (sign-free) exceeds the separation.
-    sep = max(float(np.degrees(np.arcsin(np.clip(np.linalg.norm(np.cross(A[0], a)), 0.0, 1.0)))) for a in A)
-    if len(A) > 1:
-        sep = max(sep, max(float(np.degrees(np.arcsin(np.clip(np.linalg.norm(np.cross(u, v)), 0.0, 1.0))))
-                           for u, v in itertools.combinations(A, 2)))
-    if sep < limits.min_axis_separation_deg:
-        raise HandEyeError("degenerate_motion", f"every rotation between poses is about nearly one axis (axes at "
-                           f"most {sep:.1f} deg apart, {limits.min_axis_separation_deg} deg needed): the hand-eye "
-                           "transform is undetermined along it; tilt the board about a second axis too")
+                           f"{biggest:.2f} deg < {limits.min_rotation_deg} deg): pure translations cannot fix the "
+                           "hand-eye transform; tilt the board about at least two different axes (raise "
+                           "calibration.tilt_deg)")
+    A = rv[keep] / ang[keep, None]
+    # The axes' principal line (sign-free: the largest right singular vector), and how far any axis leaves it.
+    u = np.linalg.svd(A, full_matrices=False)[2][0]
+    off = float(np.degrees(np.arcsin(np.clip(np.linalg.norm(np.cross(A, u), axis=1).max(), 0.0, 1.0))))
+    if off < limits.min_axis_separation_deg / 2:
+        raise HandEyeError("degenerate_motion", f"every rotation between poses is about nearly one axis (all axes "
+                           f"within {off:.1f} deg of one line, {limits.min_axis_separation_deg / 2:.1f} deg needed): "
+                           "the hand-eye transform is undetermined along it; tilt the board about a second axis "
+                           "too")
 
 
 def _project(K, dist, T_camera_board, obj):
@@ -376,7 +377,11 @@ def solve_eye_to_hand(samples: list[HandEyeSample], limits: HandEyeLimits = Hand
     R_tcp = [s.T_base_tcp[:3, :3] for s in samples]
     t_tcp = [s.T_base_tcp[:3, 3].reshape(3, 1) for s in samples]
     flag = {"shah": cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH, "li": cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI}[method]
-    R_bt, t_bt, R_cb, t_cb = cv2.calibrateRobotWorldHandEye(R_board_cam, t_board_cam, R_tcp, t_tcp, method=flag)
+    try:
+        R_bt, t_bt, R_cb, t_cb = cv2.calibrateRobotWorldHandEye(R_board_cam, t_board_cam, R_tcp, t_tcp,
+                                                                method=flag)
+    except cv2.error as err:
+        raise HandEyeError("bad_input", f"OpenCV's hand-eye solver failed ({err}); re-take the poses") from None
     T_board_tcp = np.eye(4)
     T_board_tcp[:3, :3], T_board_tcp[:3, 3] = R_bt, np.ravel(t_bt)
     T_camera_base = np.eye(4)

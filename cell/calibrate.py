@@ -312,7 +312,27 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--config", type=Path, default=None, help="TOML config file (see cell.example.toml)")
     p.add_argument("--poses", type=int, default=None, help="number of poses (default calibration.poses)")
     p.add_argument("--write", action="store_true", help="write camera.T_base_camera into the --config file")
+    p.add_argument("--board-image", type=Path, default=None, metavar="PNG",
+                   help="only write the configured board as a printable image (no robot moves) and exit")
+    p.add_argument("--dpi", type=int, default=300, help="resolution of --board-image (print at 100%% scale)")
     return p.parse_args(argv)
+
+
+def write_board_image(path: Path, cal: CalibrationConfig, dpi: int = 300) -> tuple[int, int]:
+    """The board at print scale (``dpi``), with a white margin of half a square; returns its size in pixels."""
+    import cv2
+
+    if not 72 <= dpi <= 2400:
+        raise ConfigError(f"--dpi {dpi} is not a print resolution; use 72 to 2400 (300 is usual)")
+    spec = board_spec(cal)
+    px = int(round(spec.square_length / 0.0254 * dpi))
+    img = spec.image(px, px // 2)
+    path = Path(path)
+    if path.suffix.lower() not in (".png", ".tif", ".tiff", ".bmp"):
+        raise ConfigError(f"--board-image {path} should be a lossless image (.png); JPEG blurs the marker edges")
+    if not cv2.imwrite(str(path), img):
+        raise ConfigError(f"could not write {path}; check that its folder exists and is writable")
+    return img.shape[1], img.shape[0]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -323,6 +343,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.write and args.config is None:
             raise ConfigError("--write needs --config FILE: the TOML file to store camera.T_base_camera in")
         cfg = build_config(args)
+        if args.board_image is not None:
+            w, h = write_board_image(args.board_image, cfg.calibration, args.dpi)
+            spec = board_spec(cfg.calibration)
+            print(f"wrote {args.board_image}: {w}x{h} px at {args.dpi} dpi = {w / args.dpi * 25.4:.1f} x "
+                  f"{h / args.dpi * 25.4:.1f} mm; print at 100 % and check that a square measures "
+                  f"{spec.square_length * 1000:.1f} mm (set calibration.square_length/marker_length to what you measure)")
+            return 0
         if cfg.calibration.poses < cfg.calibration.min_poses:
             raise HandEyeError("too_few_poses", f"{cfg.calibration.poses} poses asked for, calibration.min_poses = "
                                f"{cfg.calibration.min_poses} needed; pass --poses {cfg.calibration.min_poses} or more")

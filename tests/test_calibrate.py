@@ -171,6 +171,21 @@ def test_an_uncalibrated_camera_is_read_without_its_pose():
     assert _capture(Plain(), 0.5) == ("plain", 0.5)
 
 
+def test_board_image_prints_at_scale_and_is_detectable(tmp_path, capsys):
+    png = tmp_path / "board.png"
+    assert main(["--board-image", str(png), "--dpi", "200"]) == 0
+    img = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)
+    cal = CellConfig().calibration
+    px = round(cal.square_length / 0.0254 * 200)  # pixels per square at 200 dpi
+    assert img.shape == ((cal.squares_y + 1) * px, (cal.squares_x + 1) * px)
+    spec = board_spec(cal)
+    det = cv2.aruco.CharucoDetector(spec.cv_board())
+    _, ids, _, _ = det.detectBoard(img)
+    assert ids is not None and len(ids) == spec.corner_count
+    assert "print at 100 %" in capsys.readouterr().out
+    assert main(["--board-image", str(tmp_path / "board.jpg")]) == 2
+
+
 # ------------------------------------------------------------------------------------------------------- sim
 @pytest.mark.sim
 def test_cli_calibrates_the_sim_camera_within_2mm_and_0_2deg(tmp_path, monkeypatch, capsys):

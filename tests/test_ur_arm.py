@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from cell.config import CellConfig
-from cell.errors import ArmError
+from cell.errors import ArmError, DeviceError
 from cell.real.io_gripper import DigitalIOGripper
 from cell.real.ur_arm import URArm, pose_to_ur, ur_to_pose
 from cell.types import MotionStatus, RobotMode, SafetyStatus
@@ -232,3 +232,23 @@ def test_lost_link_is_reported_repaired_and_a_dead_controller_ends_with_the_caus
                 a.state()   # and it stays that way
         finally:
             a.disconnect()
+
+
+def test_missing_sdk_names_the_install_command(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "rtde_control", None)   # import rtde_control -> ImportError
+    with pytest.raises(DeviceError, match=r"pip install -e \.\[real\]"):
+        URArm(_cfg("127.0.0.29")).connect()
+
+
+def test_unreachable_controller_names_the_host_and_the_fix():
+    arm = URArm(_cfg("127.0.0.29"))   # nothing listens there
+    t0 = time.monotonic()
+    with pytest.raises(ArmError, match=r"127\.0\.0\.29.*robot\.host.*remote control"):
+        arm.connect()
+    assert time.monotonic() - t0 < 5.0
+    with pytest.raises(ArmError, match="not connected"):
+        arm.state()
+    arm.move_joints(np.zeros(6), 1.0, 1.0)   # bad state never crashes a tick: the move just fails
+    assert arm.poll().status is MotionStatus.FAILED

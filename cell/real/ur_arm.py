@@ -365,7 +365,10 @@ class URArm(Arm):
         return "the controller did not acknowledge the command"
 
     def _start(self, kind: str, value: np.ndarray, send) -> None:
-        c = self._usable()
+        try:
+            c = self._usable()
+        except ArmError as err:   # a move never raises: it fails, with the reason
+            return self._fail(str(err))
         if c is None:
             return self._fail(f"not connected to {self.host} ({self._link_cause}); reconnecting")
         try:
@@ -413,7 +416,11 @@ class URArm(Arm):
         tgt = self._target
         if tgt is None or self._status.status is not MotionStatus.RUNNING:
             return self._status
-        c = self._usable()
+        try:
+            c = self._usable()
+        except ArmError as err:
+            self._fail(str(err))
+            return self._status
         if c is None:
             self._fail(f"connection to {self.host} lost during the move ({self._link_cause})")
             return self._status

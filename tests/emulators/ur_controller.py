@@ -249,6 +249,7 @@ class _Controller:
         self.conns: list[_Conn] = []
         self.stop_event = threading.Event()
         self.snapshot = self._snap(time.monotonic())
+        self._snap_t = time.monotonic()
 
     # -- state -----------------------------------------------------------------------------------------------
     def _q_now(self, t: float) -> np.ndarray:
@@ -273,20 +274,9 @@ class _Controller:
                 "payload": self.payload, "cog": list(self.payload_cog)}
 
     def value(self, snap: dict, name: str):
-        q = snap["q"]
-        simple = {
-            "timestamp": snap["timestamp"], "target_q": q, "actual_q": q, "target_qd": snap["qd"],
-            "actual_qd": snap["qd"], "actual_TCP_pose": snap["tcp"], "target_TCP_pose": snap["tcp"],
-            "actual_TCP_speed": snap["tcp_speed"], "target_TCP_speed": snap["tcp_speed"],
-            "robot_mode": snap["robot_mode"], "safety_mode": snap["safety_mode"],
-            "safety_status": snap["safety_mode"], "safety_status_bits": snap["safety_bits"],
-            "runtime_state": snap["runtime"], "robot_status_bits": snap["status_bits"],
-            "actual_digital_input_bits": snap["din"], "actual_digital_output_bits": snap["dout"],
-            "speed_scaling": 1.0, "target_speed_fraction": 1.0, "payload": snap["payload"],
-            "payload_cog": snap["cog"], "actual_main_voltage": 48.0, "actual_robot_voltage": 48.0,
-            "joint_temperatures": [30.0] * 6, "actual_joint_voltage": [48.0] * 6,
-            "joint_mode": [253] * 6, "tool_output_voltage": 24, "tool_temperature": 30.0,
-        }
+        simple = snap.get("_values")
+        if simple is None:
+            simple = snap["_values"] = self._values(snap)
         if name in simple:
             return simple[name]
         m = _REGISTER.match(name)
@@ -299,6 +289,23 @@ class _Controller:
         fmt = _SCALAR_TYPES[typ]
         n = int(fmt[1]) if fmt[1].isdigit() else 1
         return [0] * n if n > 1 else 0
+
+    @staticmethod
+    def _values(snap: dict) -> dict:
+        q = snap["q"]
+        return {
+            "timestamp": snap["timestamp"], "target_q": q, "actual_q": q, "target_qd": snap["qd"],
+            "actual_qd": snap["qd"], "actual_TCP_pose": snap["tcp"], "target_TCP_pose": snap["tcp"],
+            "actual_TCP_speed": snap["tcp_speed"], "target_TCP_speed": snap["tcp_speed"],
+            "robot_mode": snap["robot_mode"], "safety_mode": snap["safety_mode"],
+            "safety_status": snap["safety_mode"], "safety_status_bits": snap["safety_bits"],
+            "runtime_state": snap["runtime"], "robot_status_bits": snap["status_bits"],
+            "actual_digital_input_bits": snap["din"], "actual_digital_output_bits": snap["dout"],
+            "speed_scaling": 1.0, "target_speed_fraction": 1.0, "payload": snap["payload"],
+            "payload_cog": snap["cog"], "actual_main_voltage": 48.0, "actual_robot_voltage": 48.0,
+            "joint_temperatures": [30.0] * 6, "actual_joint_voltage": [48.0] * 6,
+            "joint_mode": [253] * 6, "tool_output_voltage": 24, "tool_temperature": 30.0,
+        }
 
     # -- script register protocol ----------------------------------------------------------------------------
     def _write_async(self, value: int) -> None:
@@ -456,7 +463,15 @@ class _Controller:
                 elif not self.executing:
                     self.executing = True
                     self._process(cmd, t)
-            self.snapshot = self._snap(t)
+            self._snap_t = -1.0   # state changed: the next data package computes a fresh snapshot
+
+    def current_snapshot(self) -> dict:
+        """The state the data packages carry, computed at most once per millisecond."""
+        t = time.monotonic()
+        with self.lock:
+            if t - self._snap_t > 0.001:
+                self.snapshot, self._snap_t = self._snap(t), t
+            return self.snapshot
 
     # -- faults and dashboard actions ------------------------------------------------------------------------
     def _halt(self, t: float) -> None:
@@ -591,12 +606,20 @@ class _Controller:
 
 
 def _pack(values: list[tuple[str, str]], ctl: _Controller, snap: dict) -> bytes:
-    out = bytearray()
+    packer = _PACKERS.get(tuple(values))
+    if packer is None:
+        packer = _PACKERS[tuple(values)] = struct.Struct(">" + "".join(_SCALAR_TYPES[t][1:] for _, t in values))
+    flat: list = []
     for name, typ in values:
         v = ctl.value(snap, name)
-        fmt = _SCALAR_TYPES[typ]
-        out += struct.pack(fmt, *v) if fmt[1].isdigit() else struct.pack(fmt, v)
-    return bytes(out)
+        if _SCALAR_TYPES[typ][1].isdigit():
+            flat.extend(v)
+        else:
+            flat.append(v)
+    return packer.pack(*flat)
+
+
+_PACKERS: dict[tuple, struct.Struct] = {}
 
 
 def _packet(kind: bytes, payload: bytes = b"") -> bytes:
@@ -737,14 +760,13 @@ class _RTDEServer:
             silent = now < ctl.silent_until or ctl.dead
             with ctl.lock:
                 conns = list(ctl.conns)
-                snap = ctl.snapshot
             nxt = now + 0.002
             for c in conns:
                 if not c.started or silent:
                     continue
                 t_due = due.get(id(c), now)
                 if now >= t_due:
-                    pkt = _packet(_U, b"\x01" + _pack(c.out_names, ctl, snap))
+                    pkt = _packet(_U, b"\x01" + _pack(c.out_names, ctl, ctl.current_snapshot()))
                     try:
                         with c.lock:
                             c.sock.sendall(pkt)

@@ -112,7 +112,7 @@ class CommandLog(Arm):
 
     def _note(self, kind: str, target=None) -> None:
         t = None if target is None else np.array(target, dtype=float)
-        self.commands.append(Command(kind, t, self.injector.cycle, len(self.commands)))
+        self.commands.append(Command(kind, t, self.injector._sync(), len(self.commands)))
         self.injector.seq += 1
 
     def connect(self) -> None:
@@ -234,6 +234,7 @@ class FaultyGripper(Gripper):
         self.max_width = inner.max_width
         self._lie_armed = False
         self._lying = False
+        self.lied = False  # the lie was told at least once (an object was held while reported empty)
         self._stuck = False
 
     def __getattr__(self, item):
@@ -266,6 +267,7 @@ class FaultyGripper(Gripper):
         st = self.inner.state()
         if self._lie_armed and not st.busy and st.object_detected:
             self._lying, self._lie_armed = True, False
+            self.lied = True
         if self._lying:
             return replace(st, object_detected=False)
         return st
@@ -362,6 +364,7 @@ class FaultInjector:
         self.seq = 0
         self._drawn_upto = 0
         self._disk_full = False
+        self.started = 0
         self.manual_cycle: int | None = None
 
     # -- wiring ---------------------------------------------------------------------------------------------------
@@ -432,8 +435,10 @@ class FaultInjector:
         return False
 
     def disk_full(self) -> bool:
-        if not self._disk_full and self.take("disk_full", "log writes fail with ENOSPC"):
-            self._disk_full = True
+        """Full from the first tick of the fault's cycle on (the previous cycle's records are on disk)."""
+        if not self._disk_full and any(p.name == "disk_full" and not p.fired and p.cycle <= self.started
+                                       for p in self.pending):
+            self._disk_full = self.take("disk_full", "log writes fail with ENOSPC")
         return self._disk_full
 
     def unfired(self) -> list[str]:
@@ -448,6 +453,7 @@ class FaultInjector:
 
     # -- trigger points -------------------------------------------------------------------------------------------
     def on_tick(self, runner) -> None:
+        self.started = self._sync()  # the cycle whose ticks are running
         running = {b.name for b in runner.root.iterate() if b.status.value == "RUNNING"}
         if running & set(MOVING):
             arm = self.sim_arm

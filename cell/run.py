@@ -162,7 +162,8 @@ class CellRunner:
         if rec is None:
             return
         snap = self._snapshot()
-        if snap != self._last_tree:
+        changed = snap != self._last_tree
+        if changed:
             rec.log_tree(snap)
             self._last_tree = snap
         frame = self.bb.frame
@@ -176,7 +177,7 @@ class CellRunner:
                                                               or self.bb.ranked is not None):
             self._log_plan(cycle)
             self._logged_plan = key
-        if self.tick_count % 5 == 0:
+        if changed or self.tick_count % 5 == 0:  # a tree change too: a protective stop lands on /robot/state
             rec.log_robot(self.backend.arm.state(), self.backend.gripper.state())
 
     def _plan_result(self):

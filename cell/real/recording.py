@@ -29,7 +29,7 @@ import numpy as np
 
 from cell.config import CellConfig
 from cell.errors import CellError, InputError
-from cell.real.realsense import import_rs, sidecar_path
+from cell.real.realsense import import_rs, sdk_version, sidecar_path
 from cell.types import CameraIntrinsics, RGBDFrame
 
 #: Depth quantum of the recorded z16 depth, m (an L515's; a D400 uses 1 mm). 65535 units = 16.4 m.
@@ -53,6 +53,12 @@ def _video_stream(rs, kind, uid: int, fmt, bpp: int, k: CameraIntrinsics, fps: i
     s.width, s.height, s.fps, s.bpp, s.fmt = k.width, k.height, fps, bpp, fmt
     s.intrinsics = _rs_intrinsics(rs, k)
     return s
+
+
+def record_suffix(version: tuple[int, ...]) -> str:
+    """The file type ``rs.recorder`` of SDK ``version`` writes: ROS2 ``.db3`` (2.59 refuses anything else) or
+    ROS1 ``.bag`` (2.56 and older, e.g. the L515's 2.53.1). The cut at 2.57 is assumed, not measured."""
+    return ".db3" if tuple(version) >= (2, 57) else ".bag"
 
 
 def quantise_depth(depth: np.ndarray, depth_units: float) -> np.ndarray:
@@ -117,13 +123,16 @@ def _record(rs, path: Path, frames: list[RGBDFrame], counts: list[np.ndarray], k
 def write_recording(path: str | Path, frames: Sequence[RGBDFrame], *, depth_units: float = DEFAULT_DEPTH_UNITS,
                     fps: int = 30, serial: str = "binpick-sim", sidecar: bool = True,
                     source: dict | None = None) -> Path:
-    """Record ``frames`` (same size, intrinsics and pose) to the RealSense file ``path`` (``.db3``) and, unless
-    ``sidecar`` is False, their pose and provenance (``source``: any JSON-able dict) to ``path + '.json'``.
-    Returns the recording's path. An existing file of that name is replaced."""
+    """Record ``frames`` (same size, intrinsics and pose) to the RealSense file ``path`` (``.db3``; ``.bag`` with
+    pyrealsense2 < 2.57) and, unless ``sidecar`` is False, their pose and provenance (``source``: any JSON-able
+    dict) to ``path + '.json'``. Returns the recording's path. An existing file of that name is replaced."""
     path = Path(path)
     frames = list(frames)
-    if path.suffix.lower() != ".db3":
-        raise InputError(f"recording {path} must end in .db3: pyrealsense2 2.57+ records only ROS2 .db3 files")
+    rs = import_rs()
+    suffix = record_suffix(sdk_version(rs))
+    if path.suffix.lower() != suffix:
+        raise InputError(f"recording {path} must end in {suffix}: pyrealsense2 {rs.__version__} records only "
+                         f"{'ROS2 .db3' if suffix == '.db3' else 'ROS1 .bag'} files")
     if not frames:
         raise InputError("no frames to record; pass at least one RGBDFrame")
     if not 0 < depth_units <= 0.01:
@@ -136,7 +145,6 @@ def write_recording(path: str | Path, frames: Sequence[RGBDFrame], *, depth_unit
             raise InputError(f"frame {n} has another T_base_camera than frame 0; a recording keeps one camera pose")
     counts = [quantise_depth(f.depth, depth_units) for f in frames]  # fail before touching the file
 
-    rs = import_rs()
     path.parent.mkdir(parents=True, exist_ok=True)
     path.unlink(missing_ok=True)
     _record(rs, path, frames, counts, k0, depth_units, fps, serial)
@@ -186,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--objects", type=int, default=5, help="objects dropped into the bin")
     ap.add_argument("--seed", type=int, default=0, help="scene (and noise) seed")
     ap.add_argument("--frames", type=int, default=3, help="captures of the scene to record")
-    ap.add_argument("--out", required=True, help="output file, .db3")
+    ap.add_argument("--out", required=True, help="output file, .db3 (.bag with pyrealsense2 < 2.57)")
     ap.add_argument("--config", help="cell TOML config (camera mode, bin, noise)")
     ap.add_argument("--depth-units", type=float, default=DEFAULT_DEPTH_UNITS, help="z16 depth unit, m")
     ap.add_argument("--no-depth-noise", action="store_true", help="perfect sim depth")

@@ -252,3 +252,29 @@ def test_unreachable_controller_names_the_host_and_the_fix():
         arm.state()
     arm.move_joints(np.zeros(6), 1.0, 1.0)   # bad state never crashes a tick: the move just fails
     assert arm.poll().status is MotionStatus.FAILED
+
+
+def test_e_series_not_in_remote_control_is_refused_with_the_fix():
+    with URControllerEmulator("127.0.0.23", remote_control=False):
+        arm = URArm(_cfg("127.0.0.23"))
+        with pytest.raises(ArmError, match="(?i)remote control"):
+            arm.connect()
+        arm.disconnect()
+
+
+def test_cb3_controller_connects_without_the_e_series_queries():
+    with URControllerEmulator("127.0.0.24", version=(3, 15, 7, 106331),
+                              polyscope="URSoftware 3.15.7.106331 (Sep 21 2021)") as e:
+        arm = URArm(_cfg("127.0.0.24"))
+        arm.connect()
+        try:
+            info = arm.info()
+            assert info["polyscope_version"].startswith("3.15.7")
+            assert info["serial_number"].startswith("unavailable")   # PolyScope < 5.6 has no serial query
+            assert "CB3" in info["controller"]
+            q = arm.state().joints + np.array([0, 0, 0, 0, 0, 0.3])
+            arm.move_joints(q, 1.0, 2.0)
+            assert _wait(arm).status is MotionStatus.SUCCEEDED
+            np.testing.assert_allclose(e.report()["q"], q, atol=1e-6)
+        finally:
+            arm.disconnect()

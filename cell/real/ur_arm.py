@@ -217,6 +217,9 @@ class URArm(Arm):
             except Exception as err:  # noqa: BLE001 - older PolyScope lacks some queries
                 info[key] = f"unavailable ({err})"
         info["controller_version"] = info.get("polyscope_version", "")
+        major = info["controller_version"].split(".")[0]
+        info["controller"] = {"3": "CB3 (PolyScope 3.x)", "5": "e-Series (PolyScope 5.x)"}.get(
+            major, f"PolyScope {major}")
         try:
             import rtde_control  # noqa: F401
 

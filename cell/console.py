@@ -207,9 +207,23 @@ def render(s: ConsoleSnapshot):
     """The whole screen as one rich renderable."""
     tree: Tree | None = None
     stack: list[Tree] = []
-    for n in s.nodes:
+    nodes = list(s.nodes)
+    skip_below: int | None = None
+    for i, n in enumerate(nodes):
+        if skip_below is not None and n.depth > skip_below:
+            continue
+        skip_below = None
         sym, style = _STATUS_STYLE.get(n.status, ("?", ""))
         label = Text(f"{sym} {n.name}", style=style)
+        # A branch the cycle has not entered is one line: "· Back off (+4)".
+        below = 0
+        for m in nodes[i + 1:]:
+            if m.depth <= n.depth:
+                break
+            below += 1
+        if below and n.status == "INVALID" and all(m.status == "INVALID" for m in nodes[i + 1:i + 1 + below]):
+            label.append(f" (+{below})", style="dim")
+            skip_below = n.depth
         if n.status in ("RUNNING", "FAILURE"):
             label.append(f"  {n.status.lower()}", style=style)
         if n.feedback and n.status in ("RUNNING", "FAILURE", "SUCCESS"):
@@ -434,6 +448,7 @@ class OperatorConsole:
             finally:
                 self._live.stop()
                 self._live = None
+                self.console.print()  # the summary that follows starts on its own line
                 self._relog()
         if self.hook in self.runner.tick_hooks:
             self.runner.tick_hooks.remove(self.hook)

@@ -210,6 +210,11 @@ class CycleConfig(_Section):
                                       description="wait this long for the operator's confirmation after a "
                                                   "protective stop, then end the run")
     max_recoveries: int = Field(20, ge=0, le=10000, description="protective-stop recoveries per run")
+    tick_hz: float = Field(100.0, gt=0.0, le=2000.0,
+                           description="real cell: the tree is ticked at this rate (the sim ticks as fast as "
+                                       "its physics steps)")
+    timeout_s: float = Field(300.0, gt=0.0, description="a cycle running longer than this (wall) is stopped as "
+                                                        "hung, the arm is stopped, and the run ends")
 
 
 class SimConfig(_Section):

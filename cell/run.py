@@ -216,7 +216,13 @@ class CellRunner:
         hung = False
         crashed = ""
         aborted = False
+        # The sim's motions advance its physics per poll; a real cell's happen in real time, so its tree is
+        # ticked at a fixed rate instead of spinning.
+        period = 0.0 if self.backend.kind == "sim" else 1.0 / self.cfg.cycle.tick_hz
+        next_tick = time.perf_counter()
+        paused_s = 0.0
         while True:
+            t_it = time.perf_counter()
             if self.operator.abort_requested:
                 self.root.stop(Status.INVALID)  # every running motion behaviour stops its device
                 self._safe_stop()
@@ -233,13 +239,24 @@ class CellRunner:
             self.tick_count += 1
             if not self.operator.paused:  # a tree held at a safe point by a pause is not hung
                 ticks += 1
+            if period:
+                next_tick += period
+                delay = next_tick - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+                else:
+                    next_tick = time.perf_counter()  # late: do not try to catch up with a burst of ticks
             self._after_tick(cycle)
             for hook in self.tick_hooks:
                 hook(self)
             if self.root.status != Status.RUNNING:
                 break
-            if ticks >= MAX_TICKS_PER_CYCLE:
+            if self.operator.paused:  # time held at a safe point does not count toward the timeout
+                paused_s += time.perf_counter() - t_it
+            if (period == 0.0 and ticks >= MAX_TICKS_PER_CYCLE) or (
+                    time.perf_counter() - t0 - paused_s > self.cfg.cycle.timeout_s):
                 self.root.stop(Status.INVALID)
+                self._safe_stop()
                 hung = True
                 break
         bb = self.bb
@@ -253,7 +270,9 @@ class CellRunner:
         elif crashed:
             kind, reason = OutcomeKind.FAULT, crashed
         elif hung:
-            kind, reason = OutcomeKind.FAULT, f"cycle did not finish in {MAX_TICKS_PER_CYCLE} ticks"
+            kind, reason = OutcomeKind.FAULT, (f"cycle did not finish in {MAX_TICKS_PER_CYCLE} ticks" if not period
+                                               else f"cycle did not finish in {self.cfg.cycle.timeout_s:.0f} s "
+                                                    "(cycle.timeout_s)")
         elif self.root.status == Status.SUCCESS and bb.delivered:
             kind, reason = OutcomeKind.PICKED, "delivered to the place bin"
             if self.backend.oracle is not None:
@@ -552,6 +571,7 @@ def main(argv: list[str] | None = None) -> int:
         # Whatever happened, the log is finished (summary and index) and the devices are released.
         if rec is not None:
             rec.close(summary)
+            configure_logging(cfg.logging.level)  # events after the run no longer go into its closed MCAP
         if runner is not None:
             runner.close()
     if summary is not None:

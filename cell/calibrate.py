@@ -303,6 +303,7 @@ def build_config(args: argparse.Namespace) -> CellConfig:
         data["calibration"]["poses"] = args.poses
     if data["backend"] == "sim":
         data["sim"]["objects"] = 0  # an empty bin: nothing for the board to hit or hide behind
+        data["camera"]["depth_noise"] = False  # calibration reads colour only
     return parse_config(data, "command line")
 
 

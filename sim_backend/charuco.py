@@ -109,10 +109,12 @@ def attach_board(world, spec: BoardSpec, tcp_offset: float, offset: float = 0.02
     T_flange_board = T_flange_tcp @ T_tcp_board
     board = SimBoard(body, spec, T_flange_board, T_tcp_board, tmp)
 
+    off_pos, off_orn = T_flange_board[:3, 3].tolist(), _quat_xyzw(T_flange_board[:3, :3])
+
     def follow() -> None:
-        T = world.tool_pose() @ T_flange_board
-        q = _quat_xyzw(T[:3, :3])
-        pb.resetBasePositionAndOrientation(body, T[:3, 3].tolist(), q, physicsClientId=c)
+        st = pb.getLinkState(world.robot, world.tool_link, computeForwardKinematics=True, physicsClientId=c)
+        pos, orn = pb.multiplyTransforms(st[4], st[5], off_pos, off_orn)
+        pb.resetBasePositionAndOrientation(body, pos, orn, physicsClientId=c)
 
     board._hook = follow
     world.step_hooks.hooks.append(follow)

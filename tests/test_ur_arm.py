@@ -208,11 +208,16 @@ def test_lost_link_is_reported_repaired_and_a_dead_controller_ends_with_the_caus
         try:
             q0 = a.state().joints
             e.drop_connection(3.0)
+            t0 = time.monotonic()
+            # Reported from the silence of the data within a fraction of a second (the SDK itself needs 2.5 s).
             assert _until(lambda: a.state().mode is RobotMode.DISCONNECTED, timeout_s=6.0)
+            assert time.monotonic() - t0 < 1.5
             st = a.state()
             assert st.faulted and "lost" in st.message
-            a.move_joints(q0, 0.5, 1.0)
-            assert a.poll().status is MotionStatus.FAILED        # never blocks, never raises
+            t1 = time.monotonic()
+            a.move_joints(q0, 0.5, 1.0)                          # never blocks, never raises: it fails
+            a.stop()
+            assert a.poll().status is MotionStatus.FAILED and time.monotonic() - t1 < 0.5
             assert _until(lambda: a.state().mode is RobotMode.RUNNING, timeout_s=10.0)
             a.move_joints(q0 + np.array([0.2, 0, 0, 0, 0, 0]), 1.0, 2.0)
             assert _wait(a).status is MotionStatus.SUCCEEDED

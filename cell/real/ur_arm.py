@@ -154,6 +154,12 @@ class URArm(Arm):
         self._reconnects = 0
         self._fatal: ArmError | None = None
         self._info: dict[str, str] = {"name": self.name, "host": self.host}
+        self._closing = False
+        # Freshness of the data: the controller's timestamp and when we last saw it change. Commands are not
+        # sent on stale data: a command sent into a dead link waits for a handshake that never comes (the SDK
+        # waits up to 300 s), and the SDK itself notices a silent link only after its 2.5 s read deadline.
+        self._ts_last, self._ts_seen = -1.0, time.monotonic()
+        self._stale_s = max(0.25, 25.0 / float(cfg.robot.frequency))   # 25 RTDE periods, at least 0.25 s
 
     # -- connection ------------------------------------------------------------------------------------------
     def _sdk(self):
@@ -235,11 +241,14 @@ class URArm(Arm):
     def connect(self) -> None:
         if self._clients is not None:
             return
+        self._closing = False
         self._clients = self._open()
+        self._ts_last, self._ts_seen = -1.0, time.monotonic()
         self._link_cause, self._fatal, self._reconnects = "", None, 0
         self._last_q = self._read_q(self._clients)
 
     def disconnect(self) -> None:
+        self._closing = True
         t = self._reconnect_thread
         if t is not None:
             t.join(timeout=30.0)
@@ -259,7 +268,7 @@ class URArm(Arm):
         """The clients when the link is up; otherwise start (or keep) repairing it and return None. Raises the
         final ArmError once the reconnect attempts are used up."""
         if self._fatal is not None:
-            raise self._fatal
+            raise ArmError(str(self._fatal))
         c = self._clients
         if c is None:
             if not self._link_cause:
@@ -303,8 +312,12 @@ class URArm(Arm):
                 last = str(err)
                 time.sleep(float(self.rc.reconnect_backoff_s) * 2 ** (attempt - 1))
                 continue
+            if self._closing:   # disconnect() was called meanwhile: do not leave live clients behind
+                _retire_all(c)
+                return
             with self._lock:
                 self._clients, self._link_cause = c, ""
+                self._ts_last, self._ts_seen = -1.0, time.monotonic()
             return
         self._fatal = ArmError(
             f"{self.name}: lost the connection to the controller at {self.host} ({cause}) and {n} reconnect "
@@ -315,18 +328,36 @@ class URArm(Arm):
     def _read_q(c: _Clients) -> np.ndarray:
         return np.asarray(c.receive.getActualQ(), dtype=float)
 
-    def _disconnected_state(self) -> RobotState:
+    def _data_age(self, c: _Clients) -> float:
+        """Seconds since the controller's data last changed (0 while it streams)."""
+        ts, now = float(c.receive.getTimestamp()), time.monotonic()
+        if ts != self._ts_last:
+            self._ts_last, self._ts_seen = ts, now
+        return now - self._ts_seen
+
+    def _stale(self, c: _Clients) -> str:
+        """'' while data arrives, else why the link looks dead (the SDK notices only after 2.5 s)."""
+        try:
+            age = self._data_age(c)
+        except Exception as err:  # noqa: BLE001
+            return f"the state is unreadable ({err})"
+        return f"no data from the controller for {age:.1f} s" if age > self._stale_s else ""
+
+    def _disconnected_state(self, why: str = "") -> RobotState:
         T = kinematics.fk(self._last_q) @ self._T_flange_tcp
         n = int(self.rc.reconnect_attempts)
         return RobotState(joints=self._last_q.copy(), T_base_tcp=T, mode=RobotMode.DISCONNECTED,
                           safety=SafetyStatus.NORMAL,
-                          message=f"connection to {self.host} lost ({self._link_cause or 'link down'}); "
+                          message=f"connection to {self.host} lost ({why or self._link_cause or 'link down'}); "
                                   f"reconnecting (attempt {max(self._reconnects, 1)} of {n})")
 
     def state(self) -> RobotState:
         c = self._usable()
         if c is None:
             return self._disconnected_state()
+        stale = self._stale(c)
+        if stale:
+            return self._disconnected_state(stale)
         try:
             q = self._read_q(c)
             T = ur_to_pose(c.receive.getActualTCPPose())
@@ -374,6 +405,9 @@ class URArm(Arm):
             return self._fail(str(err))
         if c is None:
             return self._fail(f"not connected to {self.host} ({self._link_cause}); reconnecting")
+        stale = self._stale(c)
+        if stale:
+            return self._fail(f"{kind} move not sent: {stale} (link to {self.host} down?)")
         try:
             op_before = int(c.control.getAsyncOperationProgressEx().operationId())
             ok = bool(send(c))
@@ -459,7 +493,10 @@ class URArm(Arm):
     def stop(self) -> None:
         tgt = self._target
         c = self._clients
-        if c is None:
+        if c is None or self._stale(c):   # nothing reaches a silent controller; do not wait on it
+            if self._status.status is MotionStatus.RUNNING:
+                self._fail("stop not sent: the link to the controller is down (it finishes its move alone)")
+            self._target = None
             return
         try:
             if tgt is not None and tgt.kind == "linear":

@@ -34,6 +34,8 @@ from cell.types import CameraIntrinsics, MotionStatus
 
 #: The arm may move this little (m) between the two state reads around a capture.
 STILL_M = 0.0005
+#: An arm reporting no motion has arrived when every joint is this close to the target (rad).
+ARRIVED_RAD = 0.01
 
 
 def board_spec(cal: CalibrationConfig) -> BoardSpec:
@@ -97,7 +99,7 @@ class CalibrationRun:
         return [c for c in self.captures if c.observation is not None]
 
 
-def _wait(arm, what: str, timeout_s: float, poll_sleep: float) -> None:
+def _wait(arm, q: np.ndarray, what: str, timeout_s: float, poll_sleep: float) -> None:
     t0 = time.monotonic()
     while True:
         p = arm.poll()
@@ -105,8 +107,12 @@ def _wait(arm, what: str, timeout_s: float, poll_sleep: float) -> None:
             return
         if p.status is MotionStatus.FAILED:
             raise ArmError(f"{what} failed: {p.message}")
-        if p.status is MotionStatus.IDLE:
-            raise ArmError(f"{what}: the arm reports no motion after the move was started; check the arm's mode")
+        if p.status is MotionStatus.IDLE:  # no motion under way: fine only if the arm is where it was sent
+            err = float(np.max(np.abs(np.asarray(arm.state().joints) - q)))
+            if err <= ARRIVED_RAD:
+                return
+            raise ArmError(f"{what}: the arm reports no motion and is {err:.3f} rad from the target; check that "
+                           "the arm is in remote control and its program runs")
         if time.monotonic() - t0 > timeout_s:
             arm.stop()
             raise ArmError(f"{what} did not finish in {timeout_s:.0f} s; the arm was stopped. Check that it is not "
@@ -123,7 +129,7 @@ def _move_joints(backend: Backend, cfg: CellConfig, q: np.ndarray, what: str) ->
     arm.move_joints(q, cal.speed, cfg.motion.joint_accel)
     if refusals is not None and len(refusals) > before:
         return refusals[-1]
-    _wait(arm, what, cal.move_timeout_s, 0.0 if backend.kind == "sim" else 0.01)
+    _wait(arm, np.asarray(q, dtype=float), what, cal.move_timeout_s, 0.0 if backend.kind == "sim" else 0.01)
     return None
 
 
@@ -210,7 +216,8 @@ def solve(captures: list[PoseCapture], cfg: CellConfig, intrinsics) -> tuple[Han
         raise HandEyeError("too_few_poses", f"the board was seen in {len(samples)} of {len(captures)} poses, "
                            f"calibration.min_poses = {cal.min_poses} needed ({why or 'no pose skipped'}); fix the "
                            "reasons above (board in view, reachable poses) or capture more poses (--poses)")
-    result = solve_eye_to_hand(samples, limits_of(cal), cal.method, intrinsics=intrinsics, refine=cal.refine)
+    result = solve_eye_to_hand(samples, limits_of(cal), cal.method, intrinsics=intrinsics, refine=cal.refine,
+                               labels=[c.index for c in used])
     return result, samples
 
 
@@ -244,13 +251,12 @@ def format_run(run: CalibrationRun) -> str:
     lines = []
     r = run.result
     if r is not None:
-        used = run.used
         lines.append(f"solved from {r.poses} poses ({r.method}{', refined on the corners' if r.refined else ''}, "
                      f"{run.image_size[0]}x{run.image_size[1]} colour)")
         lines.append("pose  translation  rotation  reprojection")
         for res in r.residuals:
             px = f"{res.reprojection_px:9.2f} px" if res.reprojection_px is not None else "        -"
-            lines.append(f"{used[res.index].index:4d}  {res.translation_mm:8.2f} mm  {res.rotation_deg:6.3f} deg  {px}")
+            lines.append(f"{res.index:4d}  {res.translation_mm:8.2f} mm  {res.rotation_deg:6.3f} deg  {px}")
         lines.append(f"rms   {r.rms_translation_mm:8.2f} mm  {r.rms_rotation_deg:6.3f} deg   "
                      f"(max {r.max_translation_mm:.2f} mm, {r.max_rotation_deg:.3f} deg)")
         lines.append("T_base_camera =")

@@ -301,10 +301,11 @@ def _project(K, dist, T_camera_board, obj):
     return proj.reshape(-1, 2)
 
 
-def _residuals(samples, T_base_camera, T_tcp_board, K=None, dist=None) -> tuple[PoseResidual, ...]:
+def _residuals(samples, T_base_camera, T_tcp_board, K=None, dist=None, labels=None) -> tuple[PoseResidual, ...]:
     out = []
     T_camera_base = np.linalg.inv(T_base_camera)
-    for i, s in enumerate(samples):
+    labels = list(range(len(samples))) if labels is None else list(labels)
+    for i, s in zip(labels, samples):
         t, r = transform_error(s.T_base_tcp @ T_tcp_board, T_base_camera @ s.T_camera_board)
         px = None
         if K is not None and s.object_points is not None:
@@ -349,26 +350,30 @@ def refine_on_corners(samples: list[HandEyeSample], T_base_camera: np.ndarray, T
 
 def solve_eye_to_hand(samples: list[HandEyeSample], limits: HandEyeLimits = HandEyeLimits(),
                       method: str = "shah", intrinsics: CameraIntrinsics | None = None, refine: bool = True,
-                      distortion: np.ndarray | None = None) -> HandEyeResult:
+                      distortion: np.ndarray | None = None, labels: list[int] | None = None) -> HandEyeResult:
     """``T_base_camera`` and ``T_tcp_board`` from robot/board pose pairs, with per-pose residuals.
 
     OpenCV's closed form (``method``), then, when ``refine`` and the samples carry their corners and
     ``intrinsics`` are given, :func:`refine_on_corners`. Raises :class:`HandEyeError`: ``too_few_poses``,
     ``degenerate_motion``, ``residuals_too_high`` (the worst pose is named: re-take or drop it), ``bad_input``
-    (a pose is not a rigid transform)."""
+    (a pose is not a rigid transform). ``labels`` name the samples in residuals and messages (default: their
+    positions in ``samples``)."""
     import cv2
 
     if method not in METHODS:
         raise HandEyeError("bad_input", f"unknown hand-eye method {method!r}; use one of {', '.join(METHODS)}")
     samples = list(samples)
+    labels = list(range(len(samples))) if labels is None else [int(v) for v in labels]
+    if len(labels) != len(samples):
+        raise HandEyeError("bad_input", f"{len(labels)} labels for {len(samples)} samples; pass one label per sample")
     need = max(3, limits.min_poses)
     if len(samples) < need:
         raise HandEyeError("too_few_poses", f"{len(samples)} usable poses, at least {need} needed; capture more "
                            "poses (--poses) or fix the poses whose board was not seen")
     try:
         for i, s in enumerate(samples):
-            check_transform(s.T_base_tcp, f"pose {i} T_base_tcp")
-            check_transform(s.T_camera_board, f"pose {i} T_camera_board")
+            check_transform(s.T_base_tcp, f"pose {labels[i]} T_base_tcp")
+            check_transform(s.T_camera_board, f"pose {labels[i]} T_camera_board")
     except InputError as err:
         raise HandEyeError("bad_input", f"{err}; pass rigid 4x4 transforms (metres)") from None
     check_motion([s.T_base_tcp for s in samples], limits)
@@ -393,7 +398,7 @@ def solve_eye_to_hand(samples: list[HandEyeSample], limits: HandEyeLimits = Hand
     refined = bool(refine and K is not None and all(s.object_points is not None for s in samples))
     if refined:
         T_base_camera, T_tcp_board = refine_on_corners(samples, T_base_camera, T_tcp_board, K, dist)
-    res = _residuals(samples, T_base_camera, T_tcp_board, K, dist)
+    res = _residuals(samples, T_base_camera, T_tcp_board, K, dist, labels)
     result = HandEyeResult(T_base_camera, T_tcp_board, res, method, len(samples), refined)
     worst = max(res, key=lambda r: r.translation_mm / limits.max_translation_mm
                 + r.rotation_deg / limits.max_rotation_deg)

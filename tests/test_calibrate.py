@@ -92,6 +92,11 @@ def test_a_pose_that_breaks_the_loop_is_named():
         solve_eye_to_hand(samples, HandEyeLimits(max_translation_mm=5.0))
     assert e.value.reason == "residuals_too_high" and e.value.pose == 3 and "pose 3" in str(e.value)
     assert e.value.result.max_translation_mm > 5.0
+    # Named by the caller's pose numbers (the command's, which count skipped poses too).
+    with pytest.raises(HandEyeError) as e:
+        solve_eye_to_hand(samples, HandEyeLimits(max_translation_mm=5.0), labels=list(range(10, 20)))
+    assert e.value.pose == 13 and "pose 13 does not close" in str(e.value)
+    assert [r.index for r in e.value.result.residuals] == list(range(10, 20))
 
 
 def _board_view(spec: BoardSpec, K: np.ndarray, T_camera_board: np.ndarray, size=(640, 480)) -> np.ndarray:

@@ -102,6 +102,20 @@ def test_loop_recording_plays_from_the_start_again(sim_frames, rec):
     assert same_pixel(again, sim_frames[1].depth).mean() < 0.5
 
 
+def test_no_frame_within_the_timeout_is_a_camera_error(sim_frames, rec):
+    cam = camera(rec, loop_recording=True)  # looping: the file never ends
+    try:
+        cam.connect()
+        cam._playback.pause()  # a stalled stream: frames stop coming
+        with pytest.raises(CameraError, match=r"no frame from .*scene.db3 within 0.20 s"):
+            for _ in range(20):  # what the pipeline queued before the pause comes first
+                cam.capture(timeout_s=0.2)
+        cam._playback.resume()
+        assert cam.capture().depth.shape == (480, 640)  # and it reads again once frames come
+    finally:
+        cam.disconnect()
+
+
 def test_sidecar_holds_the_pose_and_provenance(sim_frames, rec):
     meta = json.loads(sidecar_path(rec).read_text())
     assert meta["frames"] == len(sim_frames) and meta["depth_units"] == UNITS
@@ -176,6 +190,7 @@ def test_write_recording_refuses_what_it_cannot_record(sim_frames, tmp_path):
     with pytest.raises(InputError, match="T_base_camera"):
         recording.write_recording(tmp_path / "two.db3", [f, other])
     assert not (tmp_path / "far.db3").exists() and not (tmp_path / "two.db3").exists()
+    assert recording.record_suffix((2, 53, 1)) == ".bag"  # the L515's SDK writes ROS1 bags
     z = recording.quantise_depth(np.array([[0.0, np.nan, 1.0, 1.00013]]), UNITS)
     np.testing.assert_array_equal(z, [[0, 0, 4000, 4001]])
 

@@ -378,7 +378,11 @@ class RealSenseCamera(Camera):
     def _read(self, timeout_s: float | None, T_base_camera: np.ndarray) -> RGBDFrame:
         rs = self._rs
         timeout = self.cfg.camera.timeout_s if timeout_s is None else float(timeout_s)
-        frames = self._wait(timeout)
+        try:
+            frames = self._wait(timeout)
+        except RuntimeError as err:  # the SDK's own errors (device unplugged, pipeline stopped)
+            raise CameraError(f"reading {self._info.get('recording') or self._info.get('serial')} failed ({err}); "
+                              "replug the camera (or check the recording) and restart the run") from None
         try:
             frames = self._align.process(frames)
             depth_f, color_f = frames.get_depth_frame(), frames.get_color_frame()

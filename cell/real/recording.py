@@ -118,6 +118,7 @@ def _record(rs, path: Path, frames: list[RGBDFrame], counts: list[np.ndarray], k
         for s in (depth_sensor, color_sensor):
             s.stop()
             s.close()
+        del recorder  # it writes while it lives; the file is finished once it and the device are gone
 
 
 def write_recording(path: str | Path, frames: Sequence[RGBDFrame], *, depth_units: float = DEFAULT_DEPTH_UNITS,

@@ -15,6 +15,7 @@ from __future__ import annotations
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -24,7 +25,7 @@ from cell.handeye import BoardSpec
 THICKNESS = 0.004
 
 
-@dataclass(eq=False)
+@dataclass(frozen=True, eq=False)
 class SimBoard:
     """The attached board: its body and the true mount ``T_tcp_board`` (what calibration should find)."""
 
@@ -33,7 +34,7 @@ class SimBoard:
     T_flange_board: np.ndarray
     T_tcp_board: np.ndarray
     _tmp: tempfile.TemporaryDirectory = field(repr=False)
-    _hook: object = field(repr=False, default=None)
+    _hook: Callable[[], None] = field(repr=False)
 
     def detach(self, world) -> None:
         if self._hook in world.step_hooks.hooks:
@@ -107,8 +108,6 @@ def attach_board(world, spec: BoardSpec, tcp_offset: float, offset: float = 0.02
     T_flange_tcp[2, 3] = tcp_offset
     T_tcp_board = tcp_board_mount(spec, offset)
     T_flange_board = T_flange_tcp @ T_tcp_board
-    board = SimBoard(body, spec, T_flange_board, T_tcp_board, tmp)
-
     off_pos, off_orn = T_flange_board[:3, 3].tolist(), _quat_xyzw(T_flange_board[:3, :3])
 
     def follow() -> None:
@@ -116,10 +115,9 @@ def attach_board(world, spec: BoardSpec, tcp_offset: float, offset: float = 0.02
         pos, orn = pb.multiplyTransforms(st[4], st[5], off_pos, off_orn)
         pb.resetBasePositionAndOrientation(body, pos, orn, physicsClientId=c)
 
-    board._hook = follow
     world.step_hooks.hooks.append(follow)
     follow()
-    return board
+    return SimBoard(body, spec, T_flange_board, T_tcp_board, tmp, follow)
 
 
 def _quat_xyzw(R: np.ndarray) -> list[float]:

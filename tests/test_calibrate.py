@@ -219,6 +219,8 @@ def sim():
     be = make_backend(cfg)
     board = attach_board(be.world, board_spec(cfg.calibration), cfg.gripper.d, cfg.calibration.sim_board_offset)
     yield cfg, be, board
+    board.detach(be.world)
+    assert board._hook not in be.world.step_hooks.hooks
     be.world.close()
 
 

@@ -323,7 +323,8 @@ class CalibrationConfig(_Section):
     settle_s: float = Field(0.5, ge=0.0, le=5.0, description="real: wait after each move before capturing, s")
     move_timeout_s: float = Field(60.0, gt=0.0, description="a move not finished in this long fails, s")
     max_translation_residual_mm: float = Field(5.0, gt=0.0, description="per-pose closed-loop limit, mm")
-    max_rotation_residual_deg: float = Field(1.0, gt=0.0, description="per-pose closed-loop limit, deg")
+    max_rotation_residual_deg: float = Field(2.0, gt=0.0, description="per-pose closed-loop limit, deg "
+                                             "(one image's PnP rotation noise reaches ~1 deg at 640x480)")
     min_rotation_deg: float = Field(5.0, gt=0.0, description="relative rotations smaller than this carry no axis")
     min_axis_separation_deg: float = Field(15.0, gt=0.0, le=90.0,
                                            description="the rotations need two axes at least this far apart")

@@ -217,7 +217,7 @@ def solve(captures: list[PoseCapture], cfg: CellConfig, intrinsics) -> tuple[Han
                            f"calibration.min_poses = {cal.min_poses} needed ({why or 'no pose skipped'}); fix the "
                            "reasons above (board in view, reachable poses) or capture more poses (--poses)")
     result = solve_eye_to_hand(samples, limits_of(cal), cal.method, intrinsics=intrinsics, refine=cal.refine,
-                               labels=[c.index for c in used])
+                               labels=[c.index for c in used], board_point=board_spec(cal).center)
     return result, samples
 
 

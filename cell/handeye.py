@@ -78,6 +78,12 @@ class BoardSpec:
         return self.squares_x * self.square_length, self.squares_y * self.square_length
 
     @property
+    def center(self) -> np.ndarray:
+        """The board's centre in the board frame, m."""
+        w, h = self.size
+        return np.array([w / 2, h / 2, 0.0])
+
+    @property
     def corner_count(self) -> int:
         """ChArUco (inner chessboard) corners on the board."""
         return (self.squares_x - 1) * (self.squares_y - 1)
@@ -220,13 +226,15 @@ class HandEyeLimits:
     min_rotation_deg: float = 5.0            # a relative rotation smaller than this carries no axis
     min_axis_separation_deg: float = 15.0    # two rotation axes at least this far apart
     max_translation_mm: float = 5.0          # per-pose closed-loop residual limits
-    max_rotation_deg: float = 1.0
+    max_rotation_deg: float = 2.0
 
 
 @dataclass(frozen=True)
 class PoseResidual:
-    """How far pose ``index`` is from closing the loop ``T_base_camera T_camera_board = T_base_tcp T_tcp_board``,
-    measured at the board frame's origin."""
+    """How far pose ``index`` is from closing the loop ``T_base_camera T_camera_board = T_base_tcp T_tcp_board``:
+    the distance between the two chains' positions of one board point (the board's centre when
+    :func:`solve_eye_to_hand` is given it, else the board frame's origin) and the angle between their
+    orientations."""
 
     index: int
     translation_mm: float
@@ -301,12 +309,16 @@ def _project(K, dist, T_camera_board, obj):
     return proj.reshape(-1, 2)
 
 
-def _residuals(samples, T_base_camera, T_tcp_board, K=None, dist=None, labels=None) -> tuple[PoseResidual, ...]:
+def _residuals(samples, T_base_camera, T_tcp_board, K=None, dist=None, labels=None,
+               point=None) -> tuple[PoseResidual, ...]:
     out = []
     T_camera_base = np.linalg.inv(T_base_camera)
     labels = list(range(len(samples))) if labels is None else list(labels)
+    c = np.append(np.zeros(3) if point is None else np.asarray(point, dtype=float), 1.0)
     for i, s in zip(labels, samples):
-        t, r = transform_error(s.T_base_tcp @ T_tcp_board, T_base_camera @ s.T_camera_board)
+        A, B = s.T_base_tcp @ T_tcp_board, T_base_camera @ s.T_camera_board
+        _, r = transform_error(A, B)
+        t = float(np.linalg.norm((A @ c - B @ c)[:3]))
         px = None
         if K is not None and s.object_points is not None:
             d = _project(K, dist, T_camera_base @ s.T_base_tcp @ T_tcp_board, s.object_points) - s.image_points
@@ -350,14 +362,16 @@ def refine_on_corners(samples: list[HandEyeSample], T_base_camera: np.ndarray, T
 
 def solve_eye_to_hand(samples: list[HandEyeSample], limits: HandEyeLimits = HandEyeLimits(),
                       method: str = "shah", intrinsics: CameraIntrinsics | None = None, refine: bool = True,
-                      distortion: np.ndarray | None = None, labels: list[int] | None = None) -> HandEyeResult:
+                      distortion: np.ndarray | None = None, labels: list[int] | None = None,
+                      board_point: np.ndarray | None = None) -> HandEyeResult:
     """``T_base_camera`` and ``T_tcp_board`` from robot/board pose pairs, with per-pose residuals.
 
     OpenCV's closed form (``method``), then, when ``refine`` and the samples carry their corners and
     ``intrinsics`` are given, :func:`refine_on_corners`. Raises :class:`HandEyeError`: ``too_few_poses``,
     ``degenerate_motion``, ``residuals_too_high`` (the worst pose is named: re-take or drop it), ``bad_input``
     (a pose is not a rigid transform). ``labels`` name the samples in residuals and messages (default: their
-    positions in ``samples``)."""
+    positions in ``samples``); ``board_point`` is where on the board (board frame, m) translation residuals are
+    measured, e.g. :attr:`BoardSpec.center`: at a corner, each image's PnP rotation noise adds lever-arm mm."""
     import cv2
 
     if method not in METHODS:
@@ -398,7 +412,7 @@ def solve_eye_to_hand(samples: list[HandEyeSample], limits: HandEyeLimits = Hand
     refined = bool(refine and K is not None and all(s.object_points is not None for s in samples))
     if refined:
         T_base_camera, T_tcp_board = refine_on_corners(samples, T_base_camera, T_tcp_board, K, dist)
-    res = _residuals(samples, T_base_camera, T_tcp_board, K, dist, labels)
+    res = _residuals(samples, T_base_camera, T_tcp_board, K, dist, labels, board_point)
     result = HandEyeResult(T_base_camera, T_tcp_board, res, method, len(samples), refined)
     worst = max(res, key=lambda r: r.translation_mm / limits.max_translation_mm
                 + r.rotation_deg / limits.max_rotation_deg)

@@ -267,3 +267,52 @@ def test_pure_translations_in_the_sim_are_refused_as_degenerate(sim):
     with pytest.raises(HandEyeError) as e:
         solve(caps, cfg, be.world.intrinsics)
     assert e.value.reason == "degenerate_motion"   # ... but the motion fixes nothing
+
+
+# ---------------------------------------------------------------------------------------- real backend, emulated
+@pytest.mark.emulated
+@pytest.mark.slow
+def test_calibration_on_the_real_backend_against_the_emulators(tmp_path, capsys):
+    """The command with ``--backend real``: URArm (ur-rtde clients) against the UR controller emulator, an OnRobot
+    gripper emulator, and the RealSense camera (pyrealsense2 playback, no T_base_camera yet) playing a recording
+    of what the camera at TRUE_CAMERA sees with the board at each pose, in the order the command visits them."""
+    from cell.real.recording import write_recording
+    from sim_backend.backend import make_sim_backend
+    from sim_backend.charuco import attach_board, set_camera_pose
+    from tests.emulators.onrobot_modbus import RGEmulator
+    from tests.emulators.ur_controller import URControllerEmulator
+
+    ur_host, rg_host, rg_port = "127.0.0.74", "127.0.0.75", 15034
+    cfg = CellConfig().with_overrides(sim={"objects": 0}, camera={"depth_noise": False},
+                                      calibration={"poses": 10, "speed": 1.5, "settle_s": 0.0})
+    sim_be = make_sim_backend(cfg)
+    try:
+        board = attach_board(sim_be.world, board_spec(cfg.calibration), cfg.gripper.d,
+                             cfg.calibration.sim_board_offset)
+        set_camera_pose(sim_be.world, TRUE_CAMERA)
+        inv_tcp = np.linalg.inv(kinematics.T_flange_tcp(cfg.gripper.d))
+        q = np.asarray(cfg.motion.home_joints)
+        frames = []
+        for T in calibration_poses(cfg.calibration):
+            q = kinematics.ik(T @ inv_tcp, q, np.asarray(cfg.motion.joint_lower), np.asarray(cfg.motion.joint_upper))
+            sim_be.world.set_joints(q)
+            board._hook()  # the board to the flange, without stepping the physics
+            frames.append(sim_be.camera.capture())
+    finally:
+        sim_be.world.close()
+    rec = write_recording(tmp_path / "board.db3", frames, sidecar=False)
+    cfg_file = tmp_path / "cell.toml"
+    cfg_file.write_text(
+        f'backend = "real"  # the cell\n[robot]\nhost = "{ur_host}"\nfrequency = 125.0\n'
+        f'[gripper]\nmodel = "onrobot_rg2"\nhost = "{rg_host}"\nport = {rg_port}\n'
+        f'[camera]\nrecording = "{rec}"\n[calibration]\nposes = 10\nspeed = 1.5\nsettle_s = 0.0\n')
+    with URControllerEmulator(ur_host) as ur, RGEmulator(rg_host, rg_port, model="rg2"):
+        code = main(["--config", str(cfg_file), "--write"])
+        moves = sum(entry.startswith("move") for entry in ur.report()["log"])
+    out = capsys.readouterr()
+    assert code == 0, out.out + out.err
+    assert out.out.count("board seen") == 10 and "sim truth" not in out.out
+    assert moves >= 11  # ten poses and home, each through the emulated controller
+    t, r = transform_error(TRUE_CAMERA, np.asarray(load_config(cfg_file).camera.T_base_camera))
+    assert t < 0.002 and r < 0.2, f"{t * 1000:.2f} mm, {r:.3f} deg"
+    assert "# the cell" in cfg_file.read_text()

@@ -261,6 +261,8 @@ class RobotConfig(_Section):
     reconnect_backoff_s: float = Field(0.5, ge=0.0, le=60.0, description="first wait between attempts (doubles)")
     recover_timeout_s: float = Field(10.0, gt=0.0, le=120.0,
                                      description="recover(): wait this long for NORMAL and the control script")
+    stale_data_s: float = Field(0.25, gt=0.0, le=2.5,
+                                description="no new RTDE data for this long = link down: reported, no commands sent")
     # A gripper on the tool digital outputs (gripper.model = "digital_io", cell/real/io_gripper.py).
     io_open_output: int = Field(0, ge=0, le=1, description="tool digital output that opens the gripper")
     io_close_output: int | None = Field(1, ge=0, le=1, description="tool output that closes it; None: open low")

@@ -159,7 +159,7 @@ class URArm(Arm):
         # sent on stale data: a command sent into a dead link waits for a handshake that never comes (the SDK
         # waits up to 300 s), and the SDK itself notices a silent link only after its 2.5 s read deadline.
         self._ts_last, self._ts_seen = -1.0, time.monotonic()
-        self._stale_s = max(0.25, 25.0 / float(cfg.robot.frequency))   # 25 RTDE periods, at least 0.25 s
+        self._stale_s = max(float(cfg.robot.stale_data_s), 5.0 / float(cfg.robot.frequency))
 
     # -- connection ------------------------------------------------------------------------------------------
     def _sdk(self):

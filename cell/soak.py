@@ -140,6 +140,9 @@ def run_soak(args: argparse.Namespace, echo=print) -> dict:
                 break
             if cycle == 1 or cycle % args.sample_every == 0 or cycle == args.cycles // 2:
                 stats.sample(cycle)
+                if args.summary is not None:  # a progress summary: a long soak stopped early still reports
+                    part = summarize(stats, rec, time.perf_counter() - t0, f"running (cycle {cycle})", args)
+                    _write_json(args.summary, part)
             if not args.quiet:
                 echo(f"soak {cycle:5d}  {o.kind.value:<11s} {', '.join(e.name for e in new) or '-':<22s} "
                      f"{note:<22s} rss={stats.rss_samples[-1][1]:.0f} MB  wall={o.timings.cycle_s:5.2f}s")
@@ -167,7 +170,7 @@ def summarize(stats: SoakStats, rec, wall: float, stop_reason: str, args) -> dic
     # Growth over the second half (after warm-up): the figure that says whether memory is bounded.
     half = [s for s in samples if s[0] >= stats.cycles / 2]
     slope = None
-    if len(half) >= 2 and half[-1][0] > half[0][0]:
+    if len(half) >= 3 and half[-1][0] - half[0][0] >= 100:  # a slope over fewer cycles is noise
         x = np.array([s[0] for s in half], float)
         y = np.array([s[1] for s in half], float)
         slope = float(np.polyfit(x, y, 1)[0]) * 1000.0
@@ -185,6 +188,13 @@ def summarize(stats: SoakStats, rec, wall: float, stop_reason: str, args) -> dic
         "wall_s": round(wall, 1), "wall_s_per_cycle": round(wall / max(stats.cycles, 1), 3),
         "fault_rate": args.fault_rate, "stop_reason": stop_reason,
     }
+
+
+def _write_json(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=float))
+    tmp.replace(path)  # atomic: a reader never sees half a file
 
 
 def format_summary(s: dict) -> str:
@@ -237,8 +247,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(format_summary(s))
     if args.summary is not None:
-        args.summary.parent.mkdir(parents=True, exist_ok=True)
-        args.summary.write_text(json.dumps(s, indent=2, sort_keys=True, default=float))
+        _write_json(args.summary, s)
     return 0 if s["cycles"] == args.cycles else 1
 
 

@@ -88,10 +88,11 @@ def test_camera_failure_stops_safely_with_the_cause(tmp_path, fault, needle):
 
 
 def test_bad_depth_frames_end_their_cycle_and_the_cell_goes_on(tmp_path):
-    runner, inj, reason = _run(tmp_path, ["zero_depth@1", "nan_patches@2", "dropped_frames@3"], objects=3,
-                               cycles=3, no_grasp_limit=3)
+    # Cycle 2's capture loses 3 frames, then the 4th gets NaN/zero patches.
+    runner, inj, reason = _run(tmp_path, ["zero_depth@1", "nan_patches@2", "dropped_frames@2"], objects=3,
+                               cycles=2, no_grasp_limit=3)
     kinds = [o.kind for o in runner.stats.outcomes]
-    assert len(kinds) == 3, reason
+    assert len(kinds) == 2, reason
     o1 = runner.stats.outcomes[0]
     assert o1.kind is OutcomeKind.NO_GRASP and "valid pixels" in o1.reason and o1.attempts == 0
     # After the all-zero frame only the next cycle's home move came, no move into the bin.

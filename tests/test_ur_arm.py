@@ -94,7 +94,8 @@ def test_joint_move_is_clipped_and_reaches_its_target(arm, emu):
     p = _wait(arm)
     took = time.monotonic() - t0
     assert p.status is MotionStatus.SUCCEEDED, p.message
-    np.testing.assert_allclose(arm.state().joints, target, atol=1e-6)
+    # The receive client may be one data package behind the control client that reported the end.
+    assert _until(lambda: np.allclose(arm.state().joints, target, rtol=0, atol=1e-6))
     np.testing.assert_allclose(emu.report()["q"], target, atol=1e-6)
     assert took >= 0.4 / arm.cfg.robot.max_joint_speed   # the largest joint travel at the clipped speed
 
@@ -107,6 +108,7 @@ def test_linear_move_follows_a_straight_line(arm, emu):
     arm.move_linear(goal, speed=0.2, accel=1.0)
     p = _wait(arm, every=lambda: seen.append(arm.state().T_base_tcp[:3, 3]))
     assert p.status is MotionStatus.SUCCEEDED, p.message
+    assert _until(lambda: np.allclose(arm.state().T_base_tcp[:3, 3], goal[:3, 3], rtol=0, atol=1e-4))
     T1 = arm.state().T_base_tcp
     np.testing.assert_allclose(T1[:3, 3], goal[:3, 3], atol=1e-4)
     np.testing.assert_allclose(T1[:3, :3], goal[:3, :3], atol=1e-4)
@@ -128,7 +130,7 @@ def test_stop_during_a_move_holds_short_of_the_target(arm, emu):
     assert p.status is MotionStatus.FAILED and "stopped" in p.message
     rep = emu.wait_for(lambda r: not r["moving"], timeout_s=3.0)
     assert not rep["moving"]
-    assert _until(lambda: np.allclose(arm.state().joints, rep["q"], atol=1e-9))   # the client caught up
+    assert _until(lambda: np.allclose(arm.state().joints, rep["q"], rtol=0, atol=1e-9))   # client caught up
     q = arm.state().joints
     travelled = abs(q[0] - q0[0])
     assert 0.05 < travelled < 1.0   # it moved, then stopped well before 1.2 rad
@@ -186,7 +188,7 @@ def test_protective_stop_during_a_move_then_the_5_s_rule_then_recovery(arm, emu)
     np.testing.assert_allclose(rep["tcp_offset"][2], arm.cfg.gripper.d)     # with the TCP set again
     arm.move_joints(q0, 1.0, 2.0)
     assert _wait(arm).status is MotionStatus.SUCCEEDED
-    np.testing.assert_allclose(arm.state().joints, q0, atol=1e-6)
+    assert _until(lambda: np.allclose(arm.state().joints, q0, rtol=0, atol=1e-6))
 
 
 def test_emergency_stop_is_reported_and_recover_refuses_with_the_reason(arm, emu):

@@ -522,6 +522,14 @@ class _Controller:
             if low == "stop":
                 self._halt(time.monotonic())
                 return "Stopped"
+            if low == "play":   # no installation programs here: the reply a controller gives without one
+                return "Failed to execute: play"
+            if low == "pause":
+                return "Failed to execute: pause"
+            if low.startswith("load "):
+                return f"File not found: {cmd[5:]}"
+            if low == "get loaded program":
+                return "No program loaded"
             if low == "close safety popup":
                 return "closing safety popup"
             if low == "close popup":

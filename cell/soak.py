@@ -1,6 +1,6 @@
 """``python -m cell.soak --cycles N [--seed S] [--summary FILE]``: a long unattended sim run with injected faults.
 
-The sim cell picks for N cycles. The bin is refilled with new seeded objects when it is empty (or when the cell
+The sim cell picks for N cycles. The bin is refilled with seeded objects when it is empty (or when the cell
 ends a run on a no-grasp or failure streak: then the scene is swapped, as an operator would). Faults drawn from
 the recoverable set (``--fault-rate``, ``--faults``; docs/faults.md) are injected and recovered; faults that stop
 the cell safely by design (e-stop, lost connection, camera timeout ...) count as safe stops, after which the soak
@@ -72,7 +72,7 @@ def run_soak(args: argparse.Namespace, echo=print) -> dict:
     from cell.recorder import RotatingRecorder
     from cell.run import CellRunner
     from sim_backend.backend import make_sim_backend
-    from sim_backend.faults import FAULTS, FaultInjector, refill
+    from sim_backend.faults import FAULTS, FaultInjector, ObjectPool
 
     if args.cycles < 1:
         raise ConfigError("--cycles must be at least 1")
@@ -90,6 +90,8 @@ def run_soak(args: argparse.Namespace, echo=print) -> dict:
     runner = CellRunner(cfg, args.planner, echo=lambda *_: None, recorder=rec, backend=backend,
                         operator=OperatorCommands(auto_confirm=True))
     injector.attach(runner)
+    injector.command_log.keep = 2000  # the soak needs no full command history (bounded memory)
+    pool = ObjectPool(backend, size=max(args.pool, args.objects))
     stop_reason = f"completed {args.cycles} cycles"
     no_grasp = consecutive = 0
     seen_events = 0
@@ -123,18 +125,17 @@ def run_soak(args: argparse.Namespace, echo=print) -> dict:
                 no_grasp = no_grasp + 1 if o.kind is OutcomeKind.NO_GRASP else 0
             if o.kind is OutcomeKind.BIN_EMPTY:
                 stats.refills += 1
-                refill(backend, args.objects)
+                pool.refill(args.objects)
                 note = "refilled"
             elif no_grasp >= cfg.cycle.no_grasp_limit or consecutive >= cfg.cycle.max_consecutive_failures:
                 # The cell would end its run here; swap the scene (what is left is not pickable) and go on.
                 stats.scene_swaps += 1
-                for ob in list(backend.world.objects):
-                    backend.world.remove_object(ob.body)
-                refill(backend, args.objects)
+                pool.clear()
+                pool.refill(args.objects)
                 no_grasp = consecutive = 0
                 note = "scene swapped"
-            elif o.kind is OutcomeKind.PICKED and backend.oracle is not None:
-                backend.oracle.clear_placed()
+            elif o.kind is OutcomeKind.PICKED:
+                pool.park_delivered()
             if rec.failure:
                 stop_reason = f"logging failed: {rec.failure}"
                 break
@@ -223,6 +224,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="seed of scenes, refills, noise and fault draws")
     p.add_argument("--summary", type=Path, default=None, help="write the summary as JSON here")
     p.add_argument("--objects", type=int, default=4, help="objects per (re)fill of the bin (default 4)")
+    p.add_argument("--pool", type=int, default=24,
+                   help="sim bodies ever loaded; refills re-drop parked ones beyond that (pybullet never frees a "
+                        "loaded URDF's memory)")
     p.add_argument("--fault-rate", type=float, default=0.05, help="probability per cycle of one injected fault")
     p.add_argument("--faults", nargs="*", default=None,
                    help="faults drawn by the rate (default: every recoverable one, docs/faults.md)")

@@ -106,14 +106,17 @@ class CommandLog(Arm):
         self.inner, self.injector = inner, injector
         self.name = getattr(inner, "name", "arm")
         self.commands: list[Command] = []
+        self.keep: int | None = None  # keep only the last this many (long runs); None: all
 
     def __getattr__(self, item):
         return getattr(self.inner, item)
 
     def _note(self, kind: str, target=None) -> None:
         t = None if target is None else np.array(target, dtype=float)
-        self.commands.append(Command(kind, t, self.injector._sync(), len(self.commands)))
+        self.commands.append(Command(kind, t, self.injector._sync(), self.injector.seq))
         self.injector.seq += 1
+        if self.keep is not None and len(self.commands) > 2 * self.keep:
+            del self.commands[:-self.keep]
 
     def connect(self) -> None:
         self.inner.connect()
@@ -532,13 +535,74 @@ def spawn_slab(world, size=(0.40, 0.30, 0.04)) -> int:
     return body
 
 
-def refill(backend: Backend, n: int) -> int:
-    """Soak helper: delivered objects (counted by the oracle) and strays outside the pick bin are removed, then
-    ``n`` new seeded objects are dropped in. Returns how many landed in the bin."""
-    world = backend.world
-    if backend.oracle is not None:
-        backend.oracle.clear_placed()
-    for o in list(world.objects):
-        if not world.in_bin(o.body, world.cfg.bin):
-            world.remove_object(o.body)
-    return len(world.spawn_objects(n))
+class ObjectPool:
+    """Refills for long sim runs that do not grow memory: pybullet keeps ~25-70 kB per ``loadURDF`` even after
+    ``removeBody`` (measured here), so objects leaving play are parked far away and dropped back in later.
+
+    At most ``size`` bodies are ever loaded; a refill loads new seeded objects while the pool is below that
+    and otherwise re-drops parked ones at new seeded poses (all draws from the world's generator)."""
+
+    def __init__(self, backend: Backend, size: int = 24):
+        self.backend, self.world, self.size = backend, backend.world, size
+        self.parked: list = []
+        self.loaded = len(self.world.objects)
+
+    def _park(self, o) -> None:
+        w = self.world
+        k = len(self.parked)
+        w.pb.resetBasePositionAndOrientation(o.body, [30.0 + 0.5 * (k % 20), 30.0 + 0.5 * (k // 20), 0.3],
+                                             [0, 0, 0, 1], physicsClientId=w.client)
+        w.pb.resetBaseVelocity(o.body, [0, 0, 0], [0, 0, 0], physicsClientId=w.client)
+        w.objects = [x for x in w.objects if x.body != o.body]
+        self.parked.append(o)
+
+    def park_delivered(self) -> int:
+        """Objects resting in the place bin leave play (counted as placed by the oracle); returns how many."""
+        w = self.world
+        gone = [o for o in w.objects if w.in_bin(o.body, w.cfg.place_bin)]
+        for o in gone:
+            self._park(o)
+        if self.backend.oracle is not None:
+            self.backend.oracle.placed_total += len(gone)
+        return len(gone)
+
+    def clear(self) -> None:
+        """Everything in play leaves it (a scene swap)."""
+        self.park_delivered()
+        for o in list(self.world.objects):
+            self._park(o)
+
+    def refill(self, n: int) -> int:
+        """Delivered objects and strays leave play, then ``n`` objects are dropped into the pick bin. Returns
+        how many are in the bin afterwards."""
+        w = self.world
+        self.park_delivered()
+        for o in list(w.objects):
+            if not w.in_bin(o.body, w.cfg.bin):
+                self._park(o)
+        fresh = min(n, max(0, self.size - self.loaded))
+        if fresh:
+            before = len(w.objects)
+            w.spawn_objects(fresh)  # loads: counted against the pool's size whether or not they stayed
+            self.loaded += fresh
+            n -= len(w.objects) - before
+        if n > 0 and self.parked:
+            rng, b, pb = w.rng, w.cfg.bin, w.pb
+            pick = rng.choice(len(self.parked), size=min(n, len(self.parked)), replace=False)
+            chosen = [self.parked[i] for i in sorted(pick.tolist(), reverse=True)]
+            for i in sorted(pick.tolist(), reverse=True):
+                self.parked.pop(i)
+            for k, o in enumerate(chosen):
+                x = b.center[0] + rng.uniform(-1, 1) * (b.size_x / 2 - 0.07)
+                y = b.center[1] + rng.uniform(-1, 1) * (b.size_y / 2 - 0.07)
+                z = b.center[2] + 0.10 + 0.06 * k
+                orn = pb.getQuaternionFromEuler(rng.uniform(-np.pi, np.pi, 3).tolist())
+                pb.resetBasePositionAndOrientation(o.body, [x, y, z], orn, physicsClientId=w.client)
+                pb.resetBaseVelocity(o.body, [0, 0, 0], [0, 0, 0], physicsClientId=w.client)
+                w.objects.append(o)
+            for _ in range(int(1.5 / w.dt)):
+                pb.stepSimulation(physicsClientId=w.client)
+            for o in list(w.objects):
+                if not w.in_bin(o.body, b):
+                    self._park(o)
+        return sum(bool(w.in_bin(o.body, w.cfg.bin)) for o in w.objects)

@@ -227,12 +227,10 @@ class URArm(Arm):
         info["controller"] = {"3": "CB3 (PolyScope 3.x)", "5": "e-Series (PolyScope 5.x)"}.get(
             major, f"PolyScope {major}")
         try:
-            import rtde_control  # noqa: F401
-
             from importlib.metadata import version
 
             info["sdk"] = f"ur-rtde {version('ur-rtde')}"
-        except Exception:  # noqa: BLE001
+        except Exception:  # noqa: BLE001 - an install without metadata
             info["sdk"] = "ur-rtde"
         info["tcp_offset_m"] = f"{self.cfg.gripper.d:.4f} along tool z"
         info["payload_kg"] = f"{self.rc.payload:.2f}"

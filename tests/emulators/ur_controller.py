@@ -46,7 +46,7 @@ import numpy as np
 RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT = 30004, 29999, 30003
 
 # RTDE package types.
-_V, _v, _O, _I, _S, _P, _U, _M = b"V", b"v", b"O", b"I", b"S", b"P", b"U", b"M"
+_V, _v, _O, _I, _S, _P, _U = b"V", b"v", b"O", b"I", b"S", b"P", b"U"
 
 # UR robot modes, safety modes, runtime states (RTDE guide / ur-rtde enums).
 ROBOT_MODE_POWER_OFF, ROBOT_MODE_IDLE, ROBOT_MODE_RUNNING = 3, 5, 7
@@ -366,8 +366,7 @@ class _Controller:
         if mv is None:
             return
         d, s = mv.profile.dist_speed(t)
-        ad = max(decel, 1e-3) if mv.kind == "joint" else max(decel, 1e-3)
-        mv.profile.stop = (t, d, s, ad)
+        mv.profile.stop = (t, d, s, max(decel, 1e-3))   # rad/s^2 along a joint path, m/s^2 along a line
 
     def _program_error(self, why: str) -> None:
         self.log.append(f"program stopped: {why}")
@@ -400,8 +399,6 @@ class _Controller:
             if why:
                 self._program_error(why)
                 return True
-            if self.protective_on_move:
-                pass  # armed: the stop fires from the loop once the arm has moved a little
             if is_async:
                 self._write_async(0)
             else:

@@ -287,3 +287,36 @@ def test_cb3_controller_connects_without_the_e_series_queries():
             np.testing.assert_allclose(e.report()["q"], q, atol=1e-6)
         finally:
             arm.disconnect()
+
+
+class _ToolIO:
+    """Stands in for URArm's tool IO: outputs as commanded, unless ``stuck`` (a miswired or unpowered tool)."""
+
+    def __init__(self, stuck: bool = False):
+        self.out, self.stuck, self.calls = {0: False, 1: False}, stuck, []
+
+    def set_tool_output(self, n, level):
+        self.calls.append((n, level))
+        if not self.stuck:
+            self.out[n] = level
+
+    def tool_output(self, n):
+        return self.out[n]
+
+    def tool_input(self, n):
+        return False
+
+
+def test_single_output_gripper_and_outputs_that_do_not_follow():
+    cfg = _cfg("127.0.0.29", io_close_output=None, io_actuation_s=0.0)
+    io = _ToolIO()
+    g = DigitalIOGripper(cfg, io)
+    g.open()
+    assert _wait(g).status is MotionStatus.SUCCEEDED and io.out[0] is True
+    g.close()
+    assert _wait(g).status is MotionStatus.SUCCEEDED and io.out[0] is False and io.calls[-1] == (0, False)
+    assert all(n == 0 for n, _ in io.calls)   # output 1 is never touched
+    stuck = DigitalIOGripper(_cfg("127.0.0.29", io_actuation_s=0.0), _ToolIO(stuck=True))
+    stuck.close()
+    p = _wait(stuck, timeout_s=3.0)
+    assert p.status is MotionStatus.FAILED and "tool outputs" in p.message

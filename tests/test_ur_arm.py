@@ -104,6 +104,8 @@ def test_linear_move_follows_a_straight_line(arm, emu):
     T0 = arm.state().T_base_tcp
     goal = T0.copy()
     goal[:3, 3] += [0.06, -0.04, -0.10]
+    c, s_ = math.cos(0.2), math.sin(0.2)   # and turn 0.2 rad about tool x: the axis-angle path end to end
+    goal[:3, :3] = T0[:3, :3] @ np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]])
     seen = []
     arm.move_linear(goal, speed=0.2, accel=1.0)
     p = _wait(arm, every=lambda: seen.append(arm.state().T_base_tcp[:3, 3]))

@@ -134,6 +134,7 @@ def test_ik_failure_fails_the_attempt_and_the_cell_goes_on(tmp_path):
     assert _event(inj, "ik_failure").cycle == 1
     o = runner.stats.outcomes[0]
     assert o.kind is not OutcomeKind.FAULT and o.attempts >= 1
+    assert o.kind is not OutcomeKind.PICKED or o.attempts >= 2  # the refused approach failed its attempt
     assert len(runner.stats.outcomes) == 2 and not reason.startswith("fault")
 
 
@@ -146,7 +147,9 @@ def test_target_outside_the_workspace_never_reaches_the_arm(tmp_path):
     for c in inj.command_log.commands:
         if c.kind == "move_linear":
             assert c.target[2, 3] >= floor + runner.cfg.safety.min_tcp_height_above_floor - 1e-9
-    assert e.cycle == 1 and runner.stats.outcomes[0].kind is not OutcomeKind.FAULT
+    o = runner.stats.outcomes[0]
+    assert e.cycle == 1 and o.kind is not OutcomeKind.FAULT
+    assert o.kind is not OutcomeKind.PICKED or o.attempts >= 2  # the refused attempt failed, a retry may pick
     assert len(runner.stats.outcomes) == 2
 
 

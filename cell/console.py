@@ -190,7 +190,8 @@ def banner(s: ConsoleSnapshot) -> tuple[str, str] | None:
     if s.operator.abort_requested:
         return "ABORTING: motion stopped, the run ends", "bold white on red"
     if s.operator.paused:
-        where = f"held at '{s.held_at}'" if s.held_at else "holds at the next safe point"
+        where = (f"held at '{s.held_at}'" if s.held_at else
+                 "between cycles" if not s.running else "holds at the next safe point")
         return f"PAUSED ({where}) - press r to resume", "bold black on yellow"
     if s.operator.stop_requested:
         return "STOP REQUESTED: the run ends after this cycle", "bold black on yellow"
@@ -226,7 +227,7 @@ def render(s: ConsoleSnapshot):
             skip_below = n.depth
         if n.status in ("RUNNING", "FAILURE"):
             label.append(f"  {n.status.lower()}", style=style)
-        if n.feedback and n.status in ("RUNNING", "FAILURE", "SUCCESS"):
+        if n.feedback and n.status in ("RUNNING", "FAILURE", "SUCCESS") and n.feedback.lower() != n.status.lower():
             label.append(f"  {n.feedback}", style="italic cyan" if n.status == "RUNNING" else "dim")
         if tree is None:
             tree = Tree(label, guide_style="dim")

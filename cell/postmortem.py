@@ -279,8 +279,9 @@ def format_summary(s: dict) -> str:
     fl = s["faults"]
     lines += ["", "faults"]
     lines += [f"  cycle {c['cycle']}: {c['reason']}" for c in fl["cycles"]]
-    lines += [f"  t={e['t_s']:7.2f}s robot safety -> {e['safety']} {e['message']}" for e in fl["safety_events"]]
-    lines += [f"  t={e['t_s']:7.2f}s {e['level']}: {e['message']}" for e in fl["log"]]
+    timed = [(e["t_s"], f"robot safety -> {e['safety']} {e['message']}".rstrip()) for e in fl["safety_events"]]
+    timed += [(e["t_s"], f"{e['level']}: {e['message']}") for e in fl["log"]]
+    lines += [f"  t={t:7.2f}s {text}" for t, text in sorted(timed, key=lambda x: x[0])]
     if fl["recoveries"]:
         lines.append(f"  protective-stop recoveries: {fl['recoveries']}")
     if len(lines) and lines[-1] == "faults":

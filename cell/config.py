@@ -210,6 +210,8 @@ class CycleConfig(_Section):
                                       description="wait this long for the operator's confirmation after a "
                                                   "protective stop, then end the run")
     max_recoveries: int = Field(20, ge=0, le=10000, description="protective-stop recoveries per run")
+    reconnect_wait_s: float = Field(60.0, gt=0.0, description="wait this long for an arm that is reconnecting "
+                                                               "by itself after a lost link, then end the run")
     tick_hz: float = Field(100.0, gt=0.0, le=2000.0,
                            description="real cell: the tree is ticked at this rate (the sim ticks as fast as "
                                        "its physics steps)")

@@ -78,6 +78,10 @@ class Arm(abc.ABC):
         """Model, versions, serials: what ``--dry-run`` prints."""
         return {"name": self.name}
 
+    def reconnecting(self) -> bool:
+        """True while the arm is re-establishing a lost connection by itself (the run loop then waits for it)."""
+        return False
+
 
 class Gripper(abc.ABC):
     """A parallel two-finger gripper."""

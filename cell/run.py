@@ -355,13 +355,26 @@ class CellRunner:
         Anything else (emergency stop, lost connection, internal error) ends the run with its cause.
         Returns (recovered, reason)."""
         from cell.errors import CellError
-        from cell.types import SafetyStatus
+        from cell.types import RobotMode, SafetyStatus
 
         log = structlog.get_logger("binpick")
         try:
             st = self.backend.arm.state()
         except CellError as err:
             return False, f"{reason}; arm state unreadable: {err}"
+        if st.mode is RobotMode.DISCONNECTED:
+            st, why = self._wait_for_reconnect(st)
+            if st is None:
+                return False, f"{reason}; {why}"
+            if st.safety is SafetyStatus.NORMAL and not st.faulted:
+                ok, why = self._back_out_of_bin()
+                if not ok:
+                    return False, f"{reason}; reconnected, but {why}"
+                self.recoveries += 1
+                self.stats.recoveries = self.recoveries
+                log.info("reconnected", reason=reason, recoveries=self.recoveries)
+                self.echo(f"reconnected ({self.recoveries}): re-homing and capturing again")
+                return True, ""
         if st.safety is not SafetyStatus.PROTECTIVE_STOP:
             return False, reason
         if self.recoveries >= self.cfg.cycle.max_recoveries:
@@ -399,6 +412,32 @@ class CellRunner:
         log.info("recovered", reason=reason, recoveries=self.recoveries)
         self.echo(f"recovered ({self.recoveries}): re-homing and capturing again")
         return True, ""
+
+    def _wait_for_reconnect(self, st):
+        """While the arm reconnects by itself (``Arm.reconnecting``), wait up to ``cycle.reconnect_wait_s``.
+        Returns (the state once connected, "") or (None, why not)."""
+        from cell.errors import CellError
+        from cell.types import RobotMode
+
+        if not self.backend.arm.reconnecting():
+            return None, "the arm is not reconnecting by itself: check the network and the controller, then " \
+                         "restart the run"
+        self.echo(f"connection to the arm lost: {st.message or 'reconnecting'}")
+        deadline = time.monotonic() + self.cfg.cycle.reconnect_wait_s
+        while True:
+            try:
+                st = self.backend.arm.state()
+            except CellError as err:
+                return None, f"reconnecting failed: {err}"
+            if st.mode is not RobotMode.DISCONNECTED:
+                return st, ""
+            if not self.backend.arm.reconnecting():
+                return None, f"the arm gave up reconnecting: {st.message}"
+            if time.monotonic() > deadline or self.operator.abort_requested or self.operator.stop_requested:
+                return None, f"not reconnected within {self.cfg.cycle.reconnect_wait_s:.0f} s"
+            self.operator.wait(0.2)
+            for hook in self.tick_hooks:
+                hook(self)
 
     def _back_out_of_bin(self, timeout_s: float = 30.0) -> tuple[bool, str]:
         """If the TCP is over the bin and below the lift height, move straight up first (the next cycle's

@@ -179,3 +179,6 @@ class SafeArm(Arm):
 
     def info(self) -> dict[str, str]:
         return self.inner.info()
+
+    def reconnecting(self) -> bool:
+        return self.inner.reconnecting()

@@ -79,3 +79,30 @@ def test_one_full_pick_cycle_on_the_real_backend(devices, recording, tmp_path):
     assert outcome.attempts == 1 and outcome.grasp is not None
     # Home, pre-grasp, approach, lift, place: each went through the emulated controller.
     assert _moves(ur.report()) >= 5
+
+
+def test_lost_link_mid_cycle_reconnects_and_the_run_goes_on(devices, recording, tmp_path):
+    """The RTDE link drops during the pre-grasp move: that cycle ends as a fault, URArm reconnects in the
+    background, the run loop waits for it, backs out, and the next cycle re-homes, re-captures and picks."""
+    ur, rg = devices
+    rg.hold_object(0.04)
+    cfg = _cfg(recording, tmp_path).with_overrides(
+        cycle={"max_cycles": 2}, robot={"reconnect_backoff_s": 0.5, "reconnect_attempts": 10},
+        camera={"loop_recording": True})
+    runner = CellRunner(cfg, "geometric", echo=lambda *_: None)
+    dropped = {"done": False}
+
+    def drop_when_moving(r):
+        if not dropped["done"] and any(b.name == "Pre-grasp" and b.status.value == "RUNNING"
+                                       for b in r.root.iterate()):
+            ur.drop_connection(3.0)
+            dropped["done"] = True
+    runner.tick_hooks.append(drop_when_moving)
+    try:
+        reason = runner.run()
+    finally:
+        runner.close()
+    kinds = [o.kind for o in runner.stats.outcomes]
+    assert dropped["done"] and kinds[0] is OutcomeKind.FAULT, kinds
+    assert runner.recoveries == 1, reason
+    assert kinds[1] is OutcomeKind.PICKED, (kinds, reason)

@@ -375,6 +375,11 @@ class URArm(Arm):
             message = f"robot mode {mode_name}: power the arm on and release the brakes"
         return RobotState(joints=q, T_base_tcp=T, mode=mode, safety=safety, message=message)
 
+    def reconnecting(self) -> bool:
+        """A DISCONNECTED state is always being repaired (a silent link first, then the reconnect thread) until
+        the attempts run out."""
+        return self._fatal is None and not self._closing
+
     def info(self) -> dict[str, str]:
         return dict(self._info)
 

@@ -69,6 +69,11 @@ def test_example_config_in_repo_is_valid():
     assert c.backend == "sim"
 
 
+def test_real_example_config_is_valid_and_real():
+    c = load_config(ROOT / "cell.real.example.toml")
+    assert c.backend == "real" and c.gripper.model == "onrobot_rg2" and c.camera.serial
+
+
 def _run_cli(*args, timeout=120):
     return subprocess.run([sys.executable, "-m", "cell.run", *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=timeout)

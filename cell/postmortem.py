@@ -10,7 +10,8 @@ over the run, faults: fault cycles, safety stops seen on /robot/state, warnings 
 - ``--plots``: PNG plots of the stage timings and the outcomes over the run in ``--out``.
 - ``--replay``: runs today's planner (``--planner``, default geometric) on the frames logged in the run, with the
   run's own config, and reports each cycle where its choice differs from the logged one (a regression check
-  after retraining or a planner change).
+  after retraining or a planner change); ``--baseline OLD`` compares with planner OLD replayed on the same
+  frames instead (the log keeps depth in millimetres, so a sim run's own planner can differ from its log).
 
 A run's messages are grouped into cycles in file order: a cycle is everything written after the previous
 /cycle/summary up to and including its own. A truncated file (a run that was killed) is read up to its last
@@ -593,7 +594,8 @@ def write_plots(run: RunLog, out: Path) -> list[Path]:
                          "collision", "no_grasp", "unreachable", "fault", "aborted", "bin_empty"})
     fig, ax = plt.subplots(figsize=(10, 4.5))
     ys = [order.index(k) for k in kinds]
-    ax.scatter(cyc, ys, c=["tab:green" if k == "picked" else "tab:red" for k in kinds], s=40, zorder=3)
+    colours = {"picked": "tab:green", "bin_empty": "tab:gray", "aborted": "tab:orange"}
+    ax.scatter(cyc, ys, c=[colours.get(k, "tab:red") for k in kinds], s=40, zorder=3)
     ax.set_yticks(range(len(order)), order)
     ax.set_xlabel("cycle")
     ax.set_title(f"{run.path.name}: outcomes and success rate")
@@ -626,16 +628,21 @@ def compare_grasps(logged, replayed) -> tuple[bool, dict[str, float]]:
     return same, {"centre_m": dc, "approach_deg": da, "baseline_deg": db, "width_m": dw}
 
 
-def replay(run: RunLog, planner_name: str = "geometric", cycles: list[int] | None = None) -> dict[str, Any]:
-    """Run ``planner_name`` on every logged capture (or ``cycles``) and compare with the logged choice.
+def replay(run: RunLog, planner_name: str = "geometric", cycles: list[int] | None = None,
+           baseline: str | None = None) -> dict[str, Any]:
+    """Run ``planner_name`` on every logged capture (or ``cycles``) and compare its choice with the reference:
+    the logged choice, or with ``baseline`` the choice of that planner replayed on the same frames (a regression
+    check free of the log's depth quantization).
 
     Each compared cycle is ``same`` (top choices agree within the tolerances), ``near`` (they do not, but the
-    logged choice is one of the replay's clear grasps) or ``differs``; cycles without a logged plan or images
+    reference choice is one of the replay's clear grasps) or ``differs``; cycles without a logged plan or images
     are ``skipped``."""
     from planning.planner import make_planner
 
     cfg, note = run_config(run)
     planner = make_planner(planner_name, cfg)
+    ref_planner = make_planner(baseline, cfg) if baseline else None
+    ref_name = f"replayed {baseline}" if baseline else "logged"
     bin_geom = cfg.bin.geometry()
     rows = []
     for c in run.cycles:
@@ -650,36 +657,41 @@ def replay(run: RunLog, planner_name: str = "geometric", cycles: list[int] | Non
         if frame is None:
             rows.append(dict(row, status="skipped", detail="no images logged (logging.record_images off?)"))
             continue
-        logged = _grasp_from_record(plan[-1].data.get("chosen"))
         t0 = time.perf_counter()
         try:
             result = planner.plan(frame, bin_geom)
+            row["plan_s"] = time.perf_counter() - t0
+            if ref_planner is not None:
+                ref_result = ref_planner.plan(frame, bin_geom)
+                ref, ref_reason = (ref_result.grasps[0] if ref_result.grasps else None), ref_result.reason
+            else:
+                ref, ref_reason = _grasp_from_record(plan[-1].data.get("chosen")), plan[-1].data.get("reason")
         except CellError as err:
-            rows.append(dict(row, status="differs", detail=f"replayed planner failed: {err}"))
+            rows.append(dict(row, status="differs", detail=f"a replayed planner failed: {err}"))
             continue
-        row["plan_s"] = time.perf_counter() - t0
         mine = result.grasps[0] if result.grasps else None
         row["replayed_grasps"] = len(result.grasps)
         row["logged_grasps"] = plan[-1].data.get("counts", {}).get("grasps")
-        if logged is None and mine is None:
-            row.update(status="same", detail=f"no grasp either time ({result.reason or plan[-1].data.get('reason')})")
-        elif logged is None:
-            row.update(status="differs", detail=f"logged: none ({plan[-1].data.get('reason')}); replay finds a "
-                                                f"grasp of score {mine.score:.2f}")
+        if ref is None and mine is None:
+            row.update(status="same", detail=f"no grasp either time ({result.reason or ref_reason})")
+        elif ref is None:
+            row.update(status="differs", detail=f"{ref_name}: none ({ref_reason}); replay finds a grasp of score "
+                                                f"{mine.score:.2f}")
         elif mine is None:
-            row.update(status="differs", detail=f"logged a grasp; replay finds none ({result.reason})")
+            row.update(status="differs", detail=f"{ref_name} has a grasp; replay finds none ({result.reason})")
         else:
-            same, diff = compare_grasps(logged, mine)
-            rank = next((i for i, g in enumerate(result.grasps) if compare_grasps(logged, g)[0]), None)
+            same, diff = compare_grasps(ref, mine)
+            rank = next((i for i, g in enumerate(result.grasps) if compare_grasps(ref, g)[0]), None)
             status = "same" if same else ("near" if rank is not None else "differs")
-            row.update(status=status, diff=diff, logged_rank_in_replay=rank,
-                       detail=(f"centre {diff['centre_m'] * 1000:.1f} mm apart (heights {logged.center[2]:.3f} / "
+            row.update(status=status, diff=diff, reference_rank_in_replay=rank,
+                       detail=(f"centre {diff['centre_m'] * 1000:.1f} mm apart (heights {ref.center[2]:.3f} / "
                                f"{mine.center[2]:.3f} m), approach {diff['approach_deg']:.1f} deg, baseline "
                                f"{diff['baseline_deg']:.1f} deg, width {diff['width_m'] * 1000:.1f} mm"
-                               + (f"; the logged choice is the replay's #{rank + 1}" if status == "near" else "")))
+                               + (f"; the {ref_name} choice is the replay's #{rank + 1}" if status == "near" else "")))
         rows.append(row)
     compared = [r for r in rows if r["status"] != "skipped"]
-    return {"planner": planner_name, "logged_planner": run.metadata.get("planner", "?"), "config_note": note,
+    return {"planner": planner_name, "reference": ref_name, "logged_planner": run.metadata.get("planner", "?"),
+            "config_note": note,
             "tolerance": {"centre_m": SAME_CENTRE_M, "angle_deg": SAME_ANGLE_DEG, "width_m": SAME_WIDTH_M},
             "compared": len(compared), "same": sum(r["status"] == "same" for r in compared),
             "near": [r["cycle"] for r in compared if r["status"] == "near"],
@@ -687,17 +699,18 @@ def replay(run: RunLog, planner_name: str = "geometric", cycles: list[int] | Non
 
 
 def format_replay(r: dict) -> str:
-    lines = [f"replay: planner {r['planner']} on the frames of a {r['logged_planner']} run "
-             f"(same = centre within {r['tolerance']['centre_m'] * 1000:.0f} mm, angles within "
-             f"{r['tolerance']['angle_deg']:.0f} deg, width within {r['tolerance']['width_m'] * 1000:.0f} mm)"]
+    lines = [f"replay: planner {r['planner']} on the frames of a {r['logged_planner']} run, against the "
+             f"{r['reference']} choice (same = centre within {r['tolerance']['centre_m'] * 1000:.0f} mm, angles "
+             f"within {r['tolerance']['angle_deg']:.0f} deg, width within {r['tolerance']['width_m'] * 1000:.0f} mm)"]
     if r["config_note"]:
         lines.append(f"  note: {r['config_note']}")
     for row in r["cycles"]:
         lines.append(f"  cycle {row['cycle']:3d} {row['outcome'] or '?':<11s} {row['status']:<8s} {row.get('detail', '')}")
-    lines.append(f"  {r['same']}/{r['compared']} choices the same; near (the logged choice is among the replay's "
-                 f"clear grasps) in cycles {r['near'] or 'none'}; differs in cycles {r['differs'] or 'none'}")
-    lines.append("  (the logged depth is 16UC1 millimetres, so near-ties in 'highest first' can flip even for the "
-                 "run's own planner: compare against a replay with the old planner, not only the log)")
+    lines.append(f"  {r['same']}/{r['compared']} choices the same; near (the {r['reference']} choice is among the "
+                 f"replay's clear grasps) in cycles {r['near'] or 'none'}; differs in cycles {r['differs'] or 'none'}")
+    if r["reference"] == "logged":
+        lines.append("  (the log keeps depth as 16UC1 millimetres; a sim camera's float depth planned differently "
+                     "can flip near-ties even for the run's own planner: --baseline OLD compares two replays)")
     return "\n".join(lines)
 
 
@@ -713,6 +726,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--plots", action="store_true", help="PNG plots of timings and outcomes over the run")
     p.add_argument("--replay", action="store_true", help="run today's planner on the logged frames and compare")
     p.add_argument("--planner", default="geometric", help="the planner --replay runs (default geometric)")
+    p.add_argument("--baseline", default=None, metavar="PLANNER",
+                   help="with --replay: compare against this planner replayed on the same frames, not the log")
     p.add_argument("--out", type=Path, default=None, help="where PNGs go (default: RUN-postmortem/ beside the file)")
     return p.parse_args(argv)
 
@@ -736,7 +751,7 @@ def main(argv: list[str] | None = None) -> int:
             result["plots"] = plots
             text.append("plots: " + (", ".join(plots) or "none (no finished cycle)"))
         if args.replay:
-            rep = replay(run, args.planner)
+            rep = replay(run, args.planner, baseline=args.baseline)
             result["replay"] = rep
             text.append(format_replay(rep))
         if args.cycle is None and not args.replay:

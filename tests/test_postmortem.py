@@ -170,8 +170,12 @@ def test_replay_reports_agreement_and_differences(sim_run, tmp_path):
     # On the sim run: every logged capture is replayed, and a different planner is reported cycle by cycle.
     with_plans = [c.cycle for c in run.cycles if c.topic("/planning/plan")]
     r = replay(run, "topdown")
+    assert r["reference"] == "logged"
     assert [row["cycle"] for row in r["cycles"] if row["status"] != "skipped"] == with_plans
     assert r["compared"] == len(with_plans) and r["same"] + len(r["near"]) + len(r["differs"]) == r["compared"]
+    # Against a baseline replayed on the same frames, the same planner agrees with itself everywhere.
+    r = replay(run, "geometric", cycles=with_plans[:2], baseline="geometric")
+    assert r["reference"] == "replayed geometric" and r["compared"] == 2 and r["same"] == 2
 
 
 def test_truncated_file_reads_to_its_last_complete_cycle(sim_run, tmp_path, capsys):

@@ -545,14 +545,19 @@ class ObjectPool:
     def __init__(self, backend: Backend, size: int = 24):
         self.backend, self.world, self.size = backend, backend.world, size
         self.parked: list = []
+        self._mass: dict[int, float] = {}
         self.loaded = len(self.world.objects)
 
     def _park(self, o) -> None:
+        """Out of play: static (mass 0) in the air far from everything, so it costs the physics nothing."""
         w = self.world
         k = len(self.parked)
-        w.pb.resetBasePositionAndOrientation(o.body, [30.0 + 0.5 * (k % 20), 30.0 + 0.5 * (k // 20), 0.3],
-                                             [0, 0, 0, 1], physicsClientId=w.client)
+        if o.body not in self._mass:
+            self._mass[o.body] = float(w.pb.getDynamicsInfo(o.body, -1, physicsClientId=w.client)[0])
         w.pb.resetBaseVelocity(o.body, [0, 0, 0], [0, 0, 0], physicsClientId=w.client)
+        w.pb.changeDynamics(o.body, -1, mass=0.0, physicsClientId=w.client)
+        w.pb.resetBasePositionAndOrientation(o.body, [30.0 + 0.5 * (k % 20), 30.0 + 0.5 * (k // 20), 5.0],
+                                             [0, 0, 0, 1], physicsClientId=w.client)
         w.objects = [x for x in w.objects if x.body != o.body]
         self.parked.append(o)
 
@@ -598,6 +603,7 @@ class ObjectPool:
                 z = b.center[2] + 0.10 + 0.06 * k
                 orn = pb.getQuaternionFromEuler(rng.uniform(-np.pi, np.pi, 3).tolist())
                 pb.resetBasePositionAndOrientation(o.body, [x, y, z], orn, physicsClientId=w.client)
+                pb.changeDynamics(o.body, -1, mass=self._mass[o.body], physicsClientId=w.client)
                 pb.resetBaseVelocity(o.body, [0, 0, 0], [0, 0, 0], physicsClientId=w.client)
                 w.objects.append(o)
             for _ in range(int(1.5 / w.dt)):

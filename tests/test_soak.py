@@ -186,3 +186,32 @@ def test_soak_100_cycles(tmp_path, monkeypatch, capsys):
         log = read_log(f)
         assert not log.truncated and log.summary_present
     assert "soak summary" in capsys.readouterr().out
+
+
+@pytest.mark.sim
+def test_refills_reuse_a_bounded_pool_of_bodies():
+    import numpy as np
+
+    from cell.config import CellConfig
+    from sim_backend.backend import make_sim_backend
+    from sim_backend.faults import ObjectPool
+
+    cfg = CellConfig().with_overrides(sim={"objects": 2, "seed": 4})
+    backend = make_sim_backend(cfg, np.random.default_rng(4))
+    w = backend.world
+    try:
+        pool = ObjectPool(backend, size=5)
+        seen = set()
+        for _ in range(6):
+            pool.clear()
+            assert pool.refill(2) >= 1
+            seen |= {o.body for o in w.objects}
+            assert all(w.in_bin(o.body, cfg.bin) for o in w.objects)
+            for o in pool.parked:  # out of play: static, far away
+                assert w.pb.getDynamicsInfo(o.body, -1, physicsClientId=w.client)[0] == 0.0
+                assert w.body_position(o.body)[2] > 4.0
+        assert pool.loaded <= 5 and len(seen) <= 5  # never more bodies loaded than the pool's size
+        for o in w.objects:  # back in play with their mass
+            assert w.pb.getDynamicsInfo(o.body, -1, physicsClientId=w.client)[0] > 0.0
+    finally:
+        w.close()

@@ -435,7 +435,7 @@ def format_cycle(r: dict) -> str:
             lines.append(f"  planner's choice: contact {np.round(ch['contact'], 3).tolist()} width "
                          f"{ch['width'] * 1000:.0f} mm score {_f(ch['score'], nd=2)} tile {ch['tile_index']}")
     tl = r["tiles"]
-    lines.append(f"  best tiles: " + ", ".join(f"#{x['index']} {_f(x['score'], nd=2)} ({x['n_couples']} couples"
+    lines.append("  best tiles: " + ", ".join(f"#{x['index']} {_f(x['score'], nd=2)} ({x['n_couples']} couples"
                                                f"{', selected' if x['selected'] else ''})" for x in tl["best"]))
     lines.append("  tree:")
     lines += [f"    +{e['t_s']:6.2f}s  {e['node']:<32s} {e['status'].lower():<8s} {e['feedback']}" for e in r["tree"]]

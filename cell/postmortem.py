@@ -109,7 +109,11 @@ def load_run(path: Path | str) -> RunLog:
     pending: list[LoggedMessage] = []
     run_msgs: list[LoggedMessage] = []
     run_summary = None
+    undecoded = 0
     for m in log.messages:
+        if isinstance(m.data, (bytes, bytearray)):  # the reader could not decode it (named in log.detail)
+            undecoded += 1
+            continue
         if m.topic == "/run/summary":
             run_summary = m.data if isinstance(m.data, dict) else None
             run_msgs.append(m)
@@ -123,7 +127,11 @@ def load_run(path: Path | str) -> RunLog:
         unfinished = tuple(pending)
     else:
         run_msgs.extend(pending)  # run_end events, the last robot states
-    return RunLog(path, dict(log.metadata.get("run", {})), tuple(cycles), run_summary, log.truncated, log.detail,
+    detail = log.detail
+    if undecoded:
+        print(f"warning: {path.name}: {undecoded} messages did not decode and are left out ({log.detail})",
+              file=sys.stderr)
+    return RunLog(path, dict(log.metadata.get("run", {})), tuple(cycles), run_summary, log.truncated, detail,
                   unfinished, tuple(run_msgs))
 
 
@@ -764,6 +772,11 @@ def main(argv: list[str] | None = None) -> int:
             print("\n\n".join(text))
     except CellError as err:
         print(f"error: {err}", file=sys.stderr)
+        return 2
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as err:
+        print(f"error: {args.mcap} holds a record this tool cannot read ({type(err).__name__}: {err}). Fix: pass a "
+              "file written by cell.recorder (python -m cell.run); a damaged file reads up to its last good cycle",
+              file=sys.stderr)
         return 2
     return 0
 

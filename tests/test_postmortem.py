@@ -200,6 +200,18 @@ def test_truncated_file_reads_to_its_last_complete_cycle(sim_run, tmp_path, caps
                           text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr and "warning:" in proc.stderr and "cycles" in proc.stdout
+    # An MCAP that is not ours (a cycle record of the wrong shape): one error line, exit 2.
+    from mcap.writer import Writer
+
+    odd = tmp_path / "odd.mcap"
+    with open(odd, "wb") as f:
+        wr = Writer(f)
+        wr.start()
+        sid = wr.register_schema("binpick.CycleSummary", "jsonschema", b"{}")
+        cid = wr.register_channel("/cycle/summary", "json", sid)
+        wr.add_message(cid, log_time=1, publish_time=1, data=b'{"cycle": 1, "kind": "picked", "timings": "fast"}')
+        wr.finish()
+    assert main([str(odd)]) == 2 and "cannot read" in capsys.readouterr().err
     bad = tmp_path / "not.mcap"
     bad.write_text("hello")
     assert main([str(bad)]) == 2 and "not an MCAP file" in capsys.readouterr().err

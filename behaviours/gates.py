@@ -8,7 +8,8 @@ finishes before the sequence reaches the next gate). Otherwise the gate returns 
 
 A paused gate sleeps a little in each tick (``idle_s``, woken early by the next operator command) so a paused
 cell does not spin a CPU core; the guard "Robot healthy" still runs every tick, so a protective stop during a
-pause is seen at once. An abort is the run loop's business (it stops the tree), not the gate's.
+pause is seen at once. An abort is the run loop's business (it stops the tree); a gate reached after an abort
+was requested holds too, so no new movement starts in the tick before the run loop acts.
 """
 
 from __future__ import annotations
@@ -55,10 +56,13 @@ class SafePoint(py_trees.behaviour.Behaviour):
 
     def update(self) -> Status:
         op = self._operator()
-        if op is None or not op.paused or op.abort_requested:
+        if op is None or not (op.paused or op.abort_requested):
             self.feedback_message = ""
             return Status.SUCCESS
         self.held_ticks += 1
+        if op.abort_requested:  # the run loop stops the tree before its next tick: start nothing meanwhile
+            self.feedback_message = "aborted by the operator"
+            return Status.RUNNING
         self.feedback_message = f"paused by the operator: holding before {self.before!r} (press r to resume)"
         op.wait(self.idle_s)  # returns early on the next command (resume, abort ...)
         return Status.RUNNING

@@ -85,6 +85,9 @@ def test_a_gate_is_open_without_an_operator_and_holds_without_spinning_when_paus
     op.resume()
     gate.tick_once()
     assert gate.status.name == "SUCCESS"
+    op.abort()  # an abort requested mid-tick: the gate starts nothing before the run loop stops the tree
+    gate.tick_once()
+    assert gate.status.name == "RUNNING"
 
 
 @pytest.mark.sim

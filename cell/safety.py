@@ -26,6 +26,10 @@ from cell.types import MotionProgress, MotionStatus, RobotState, check_transform
 from planning import kinematics
 
 
+#: Largest joint change allowed between two samples of a straight line (rad): more means a singularity.
+MAX_JOINT_STEP = 0.5
+
+
 class SafetyViolation(CellError):
     """A commanded motion would leave the configured workspace, joint limits or minimum height."""
 
@@ -101,19 +105,37 @@ class Workspace:
         for u in np.linspace(0.0, 1.0, n)[1:-1]:
             self.check_joints(q0 + u * (q1 - q0), f"joint move path at {u:.0%}")
 
-    def check_linear_move(self, T_from: np.ndarray, T_to: np.ndarray) -> None:
-        """The TCP's straight line (and slerped orientation) from ``T_from`` to ``T_to``."""
+    def check_linear_move(self, T_from: np.ndarray, T_to: np.ndarray, q_from: np.ndarray | None = None) -> None:
+        """The TCP's straight line (and slerped orientation) from ``T_from`` to ``T_to``. With ``q_from`` (the
+        arm's joints now) the arm itself is followed along the line too: inverse kinematics nearest the previous
+        sample, each configuration's joints and elbow/wrist frames checked, and a jump of the configuration
+        (a singularity or branch change on the way) refused."""
         self.check_tcp(T_to, "linear move target")
         T0 = check_transform(T_from, "linear move start TCP pose")
         T1 = np.asarray(T_to, float)
         dist = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
         n = max(2, int(math.ceil(dist / self.step)) + 1)
         slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]])))
-        for u in np.linspace(0.0, 1.0, n)[1:-1]:
+        q_prev = None if q_from is None else np.asarray(q_from, float)
+        T_tcp_flange = np.linalg.inv(kinematics.T_flange_tcp(self.tcp_offset))
+        for u in np.linspace(0.0, 1.0, n)[1:]:
             T = np.eye(4)
             T[:3, :3] = slerp([u]).as_matrix()[0]
             T[:3, 3] = T0[:3, 3] + u * (T1[:3, 3] - T0[:3, 3])
-            self.check_tcp(T, f"linear move path at {u:.0%}")
+            where = "linear move target" if u == 1.0 else f"linear move path at {u:.0%}"
+            if u < 1.0:
+                self.check_tcp(T, where)
+            if q_prev is None:
+                continue
+            q = kinematics.ik(T @ T_tcp_flange, q_prev, self.joint_lower, self.joint_upper)
+            if q is None:
+                raise SafetyViolation(f"{where}: no joint solution within the limits for this TCP pose")
+            if float(np.max(np.abs(q - q_prev))) > MAX_JOINT_STEP:
+                raise SafetyViolation(
+                    f"{where}: the arm would swing {float(np.max(np.abs(q - q_prev))):.2f} rad between two path "
+                    "samples 1 cm apart (a singularity or a change of configuration on the line)")
+            self.check_joints(q, where)
+            q_prev = q
 
 
 class SafeArm(Arm):
@@ -155,7 +177,8 @@ class SafeArm(Arm):
 
     def move_linear(self, T_base_tcp: np.ndarray, speed: float, accel: float) -> None:
         try:
-            self.workspace.check_linear_move(self.inner.state().T_base_tcp, T_base_tcp)
+            st = self.inner.state()
+            self.workspace.check_linear_move(st.T_base_tcp, T_base_tcp, q_from=st.joints)
         except SafetyViolation as err:
             return self._refuse(err)
         except CellError as err:

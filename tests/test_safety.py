@@ -113,3 +113,15 @@ def test_bad_workspace_config_names_the_field():
 
     with pytest.raises(ConfigError, match="workspace_lower"):
         parse_config({"safety": {"workspace_lower": [2.0, -1.0, 0.0]}})
+
+
+def test_a_straight_line_the_arm_cannot_follow_is_refused(ws):
+    """Both ends inside the box, but the line runs over the base where the UR10 has no solution: refused with
+    the reason, nothing sent."""
+    arm = SafeArm(RecordingArm(), ws)
+    T = arm.state().T_base_tcp.copy()
+    T[:3, 3] = (0.0, 0.0, 1.0)
+    arm.move_linear(T, 0.1, 1.0)
+    p = arm.poll()
+    assert p.status is MotionStatus.FAILED and ("no joint solution" in p.message or "swing" in p.message)
+    assert arm.inner.sent == []

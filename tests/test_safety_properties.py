@@ -222,7 +222,12 @@ def test_random_straight_moves_reach_the_arm_only_inside_the_box_and_above_the_m
     start_ok = _point_ok((kinematics.fk(q0) @ T_TCP)[:3, 3], MIN_TCP_Z)
     end_ok = _point_ok(np.asarray(xyz), MIN_TCP_Z)
     if start_ok:
-        assert bool(arm.sent) == end_ok  # from a safe state: sent exactly when the whole line is safe
+        if arm.sent:
+            assert end_ok  # from a safe state: sent only when the whole line is inside
+        elif end_ok:
+            # A line inside the box may still be refused, but only because the arm cannot follow it.
+            assert safe.refusals and ("no joint solution" in safe.refusals[-1] or "swing" in safe.refusals[-1] or
+                                      "link frame" in safe.refusals[-1]), safe.refusals
     elif arm.sent:
         assert end_ok  # from outside (a recovery move), only back toward safety
 

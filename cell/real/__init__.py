@@ -19,6 +19,13 @@ from cell.errors import ConfigError
 from cell.interfaces import Backend
 
 
+def check_stroke(max_width: float, device: str, stroke: float) -> None:
+    """``gripper.max_width`` must fit the device's stroke, or the planner would plan openings it cannot make."""
+    if max_width > stroke + 1e-9:
+        raise ConfigError(f"gripper.max_width {max_width:.3f} m is wider than the {device}'s {stroke:.3f} m "
+                          f"stroke; set gripper.max_width <= {stroke:.3f}")
+
+
 def make_gripper(cfg: CellConfig, arm):
     model = cfg.gripper.model
     if model in ("onrobot_rg2", "onrobot_rg6"):

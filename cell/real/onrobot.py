@@ -23,6 +23,7 @@ import numpy as np
 from cell.config import CellConfig
 from cell.errors import ConfigError, GripperError
 from cell.interfaces import Gripper
+from cell.real import check_stroke
 from cell.types import GripperState, MotionProgress, MotionStatus
 
 REG_TARGET_FORCE = 0
@@ -104,10 +105,7 @@ class OnRobotGripper(Gripper):
         if g.model not in MODELS:
             raise ConfigError(f"gripper.model {g.model!r} is not an OnRobot RG; use onrobot_rg2 or onrobot_rg6")
         self.model = MODELS[g.model]
-        if g.max_width > self.model.max_width + 1e-9:
-            raise ConfigError(f"gripper.max_width {g.max_width:.3f} m is wider than the {self.model.name}'s "
-                              f"{self.model.max_width:.3f} m stroke; set gripper.max_width <= "
-                              f"{self.model.max_width:.3f}")
+        check_stroke(g.max_width, self.model.name, self.model.max_width)
         self.cfg = g
         self.name = f"OnRobot {self.model.name}"
         self.max_width = g.max_width

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cell.real import check_stroke
 from cell.config import CellConfig
 from cell.errors import ConfigError, GripperError, InputError
 from cell.interfaces import Gripper
@@ -70,10 +71,7 @@ class RobotiqGripper(Gripper):
         if g.model not in MODELS:
             raise ConfigError(f"gripper.model {g.model!r} is not a Robotiq 2F; use robotiq_2f85 or robotiq_2f140")
         self.model = MODELS[g.model]
-        if g.max_width > self.model.stroke + 1e-9:
-            raise ConfigError(f"gripper.max_width {g.max_width:.3f} m is wider than the Robotiq "
-                              f"{self.model.name}'s {self.model.stroke:.3f} m stroke; set gripper.max_width <= "
-                              f"{self.model.stroke:.3f}")
+        check_stroke(g.max_width, f"Robotiq {self.model.name}", self.model.stroke)
         self.cfg = g
         self.name = f"Robotiq {self.model.name}"
         self.max_width = g.max_width

@@ -574,7 +574,7 @@ def main(argv: list[str] | None = None) -> int:
             rotate_cycles=cfg.logging.rotate_cycles,
             open_file=injector.open_file if injector is not None else None)
         log = configure_logging(cfg.logging.level, rec)
-        echo = (lambda *_: None) if args.quiet else print
+        echo = (lambda *_: None) if args.quiet else (lambda *a: print(*a, flush=True))  # lines as they happen
         from cell.operator import OperatorCommands
 
         runner = CellRunner(cfg, args.planner, echo=echo, recorder=rec,

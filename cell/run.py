@@ -549,6 +549,13 @@ def _faulty_backend(cfg: CellConfig, injector):
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        # Ctrl-C always ends the run cleanly (arm stopped, log closed with its summary), even when the cell
+        # was started from a shell or tool that left SIGINT ignored.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     from cell.logs import configure_logging
 
     runner = None

@@ -104,9 +104,12 @@ def test_a_failing_disk_stops_logging_without_raising(tmp_path):
 
 def _start_run(tmp_path, *extra):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
+    # Ctrl-C as a terminal delivers it: an earlier test in this process (Ray, worker pools) may have left
+    # SIGINT ignored, and an ignored signal stays ignored in a child across exec.
     return subprocess.Popen([sys.executable, "-m", "cell.run", "--objects", "4", "--seed", "3",
                              "--log-dir", str(tmp_path), *extra], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True, env=env)
+                            stderr=subprocess.DEVNULL, text=True, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def _wait_for_cycles(proc, n, timeout=240):

@@ -310,9 +310,7 @@ class CellRunner:
             if self.operator.stop_requested:
                 return "stopped by the operator"
             while self.operator.paused and not (self.operator.abort_requested or self.operator.stop_requested):
-                self.operator.wait(0.1)  # paused between cycles: nothing moves
-                for hook in self.tick_hooks:
-                    hook(self)
+                self._idle(0.1)  # paused between cycles: nothing moves
             if self.operator.abort_requested:
                 return "aborted by the operator"
             o = self.run_cycle(cycle)
@@ -347,6 +345,12 @@ class CellRunner:
             if consecutive >= cfg.max_consecutive_failures:
                 return f"{consecutive} consecutive failed cycles"
         return f"reached max cycles ({cfg.max_cycles})"
+
+    def _idle(self, seconds: float) -> None:
+        """Wait for an operator command or ``seconds``, then let the tick hooks (the console) see the cell."""
+        self.operator.wait(seconds)
+        for hook in self.tick_hooks:
+            hook(self)
 
     # -- recovery ------------------------------------------------------------------------------------------
     def recover_from_fault(self, reason: str) -> tuple[bool, str]:
@@ -390,9 +394,7 @@ class CellRunner:
                 return False, f"{reason}; the operator ended the run instead of recovering"
             if time.monotonic() > deadline:
                 return False, f"{reason}; no recovery confirmation within {self.cfg.cycle.recovery_timeout_s:.0f} s"
-            self.operator.wait(0.1)
-            for hook in self.tick_hooks:
-                hook(self)
+            self._idle(0.1)
         # The controller refuses the unlock for 5 s after the stop: retry until it accepts or time runs out.
         last = ""
         while True:
@@ -435,9 +437,7 @@ class CellRunner:
                 return None, f"the arm gave up reconnecting: {st.message}"
             if time.monotonic() > deadline or self.operator.abort_requested or self.operator.stop_requested:
                 return None, f"not reconnected within {self.cfg.cycle.reconnect_wait_s:.0f} s"
-            self.operator.wait(0.2)
-            for hook in self.tick_hooks:
-                hook(self)
+            self._idle(0.2)
 
     def _back_out_of_bin(self, timeout_s: float = 30.0) -> tuple[bool, str]:
         """If the TCP is over the bin and below the lift height, move straight up first (the next cycle's

@@ -42,15 +42,11 @@ def check_devices(cfg: CellConfig, backend) -> tuple[list[str], list[Check], boo
         lines.append(f"[{role}] {getattr(dev, 'name', role)}")
         try:
             dev.connect()
-        except CellError as err:
+        except Exception as err:  # noqa: BLE001 - ours or an SDK's own exception: report it, never a traceback
             reachable = False
-            checks.append(Check(role, "connect", False, str(err)))
-            lines.append(f"  connect FAILED: {err}")
-            continue
-        except Exception as err:  # noqa: BLE001 - an SDK's own exception: report it, never a traceback
-            reachable = False
-            checks.append(Check(role, "connect", False, f"{type(err).__name__}: {err}"))
-            lines.append(f"  connect FAILED: {type(err).__name__}: {err}")
+            why = str(err) if isinstance(err, CellError) else f"{type(err).__name__}: {err}"
+            checks.append(Check(role, "connect", False, why))
+            lines.append(f"  connect FAILED: {why}")
             continue
         try:
             for k, v in dev.info().items():

@@ -158,7 +158,9 @@ def _save_atomic(obj, path: Path) -> None:
 def train(kind: str, data: str, val: str | None, out: str | Path, epochs: int | None = None,
           batch: int | None = None, lr: float | None = None, seed: int = 0, device: str = "cpu",
           max_samples: int | None = None, restart: bool = False, n_points: int = 1024, argv: list[str] | None = None,
-          progress: bool = True) -> dict:
+          progress: bool = True, pos_weight: float | None = None) -> dict:
+    """Train one network (module doc). ``pos_weight``: the positive class's weight in the score loss; None =
+    the data's negative/positive ratio, capped at ``MAX_POS_WEIGHT``."""
     from tqdm import tqdm
 
     from perception.weights import save_weights
@@ -190,9 +192,14 @@ def train(kind: str, data: str, val: str | None, out: str | Path, epochs: int | 
     opt = (torch.optim.SGD(model.parameters(), lr=lr, momentum=0.9) if kind == "pga"
            else torch.optim.Adam(model.parameters(), lr=lr, betas=(0.9, 0.999)))
     pos_frac = float(np.mean(y))
-    pos_weight = torch.tensor(min(MAX_POS_WEIGHT, (1 - pos_frac) / max(pos_frac, 1e-6)), device=dev)
+    if pos_weight is not None and not (0 < pos_weight <= MAX_POS_WEIGHT):
+        raise CellError(f"--pos-weight must be in (0, {MAX_POS_WEIGHT}], got {pos_weight}")
+    auto_weight = min(MAX_POS_WEIGHT, (1 - pos_frac) / max(pos_frac, 1e-6))
+    pos_weight = torch.tensor(auto_weight if pos_weight is None else float(pos_weight), device=dev)
     run_key = {"kind": kind, "data": str(data), "samples": int(len(x)), "batch": batch, "lr": lr, "seed": seed,
                "hparams": hp}
+    if abs(float(pos_weight) - auto_weight) > 1e-9:  # older checkpoints (automatic weight) keep their key
+        run_key["pos_weight"] = round(float(pos_weight), 6)
     ckpt = out / "checkpoint.pt"
     start, history, train_s = 0, [], 0.0
     if ckpt.exists() and not restart:
@@ -294,12 +301,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=None, help="CPU threads for torch")
     p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in --out")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--pos-weight", type=float, default=None,
+                   help=f"weight of positive labels in the score loss (default: negatives/positives, at most "
+                        f"{MAX_POS_WEIGHT})")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
         card = train(args.kind, args.data, args.val, args.out, args.epochs, args.batch, args.lr, args.seed,
-                     args.device, args.max_samples, args.restart, args.points, argv=argv, progress=not args.no_progress)
+                     args.device, args.max_samples, args.restart, args.points, argv=argv, progress=not args.no_progress,
+                     pos_weight=args.pos_weight)
     except CellError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

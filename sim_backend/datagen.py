@@ -468,14 +468,54 @@ def _new_manifest(spec: DatagenSpec, split) -> dict:
     }
 
 
-def _check_same(manifest: dict, spec: DatagenSpec, out: Path, split) -> None:
+#: Sections of the cell configuration that shape a data set (the scene, the camera, the labelling rules).
+DATA_SECTIONS = ("bin", "camera", "gripper", "perception", "sim")
+#: Fields of those sections that only the run-time planners or the real devices' drivers read.
+RUNTIME_FIELDS = {
+    "perception": ("pga_model", "contact_model", "score_threshold", "refine_learned"),
+    "camera": ("serial", "recording", "preset", "fps", "loop_recording", "timeout_s"),
+    "gripper": ("model", "host", "port", "modbus_unit", "timeout_s", "motion_timeout_s", "activation_timeout_s",
+                "speed"),
+}
+
+
+def data_differences(old: dict, new: dict) -> list[str]:
+    """The fields in which two data sets' configurations (:meth:`DatagenSpec.content_dict`) differ in a way that
+    can change the data: the spec's own fields and the cell sections of :data:`DATA_SECTIONS`, less the
+    run-time fields of :data:`RUNTIME_FIELDS`. A field that one side lacks (configuration added after the data
+    set was made) counts only when the other side sets it to something other than its default."""
+    defaults = CellConfig().model_dump(mode="json")
+    diff = sorted(k for k in set(old) | set(new) if k != "cell" and old.get(k) != new.get(k))
+    cell_old, cell_new = old.get("cell", {}), new.get("cell", {})
+    for section in DATA_SECTIONS:
+        o, n, dflt = cell_old.get(section, {}), cell_new.get(section, {}), defaults.get(section, {})
+        for f in sorted(set(o) | set(n)):
+            if f in RUNTIME_FIELDS.get(section, ()):
+                continue
+            if f in o and f in n:
+                if o[f] != n[f]:
+                    diff.append(f"cell.{section}.{f}")
+            elif (o if f in o else n)[f] != dflt.get(f, object()):
+                diff.append(f"cell.{section}.{f}")
+    return diff
+
+
+def _check_same(manifest: dict, spec: DatagenSpec, out: Path, split) -> DatagenSpec:
+    """The spec to resume or extend ``out`` with: ``spec`` itself, or, when the two differ only in configuration
+    that does not shape the data (a newer cell config with more sections, another model path), the data set's
+    own recorded configuration with ``spec``'s scene count, so that new shards match the old ones exactly."""
     if manifest.get("object_split", {}).get("fingerprint") != split.fingerprint():
         raise ConfigError(f"{out} was made with another object split (another pybullet_data or splits.py); its "
                           "shards cannot be extended with this one: use a new --out directory")
     if manifest["fingerprint"] == spec.fingerprint():
-        return
+        return spec
     old, new = manifest.get("config", {}), spec.content_dict()
-    diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+    diff = data_differences(old, new) if old else ["config"]
+    if not diff:
+        recorded = DatagenSpec.from_dict({**old, "scenes": spec.scenes})
+        if recorded.fingerprint() == manifest["fingerprint"]:
+            return recorded
+        diff = ["config"]
     raise ConfigError(f"{out} holds a data set made with another configuration (differs in: {', '.join(diff)}); "
                       "use a new --out directory, or the same options as before to resume or extend it")
 
@@ -556,7 +596,7 @@ def run_datagen(spec: DatagenSpec, out: Path | str, workers: int | None = None, 
     if manifest is None:
         manifest = _new_manifest(spec, split)
     else:
-        _check_same(manifest, spec, out, split)
+        spec = _check_same(manifest, spec, out, split)
     manifest["scenes_requested"] = spec.scenes
     manifest["shards_total"] = spec.n_shards
     ds.remove_stale_tmp(out)

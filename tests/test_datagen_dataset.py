@@ -155,6 +155,34 @@ def test_another_configuration_in_the_same_directory_is_refused(pga_dir):
         run_datagen(_spec("pga", collision_checks=False), pga_dir, workers=1, progress=False)
 
 
+def test_a_data_set_made_under_an_older_config_is_extended_with_its_own_recorded_config(tmp_path):
+    from cell.config import CellConfig
+
+    # As if made before the real-device options existed: those fields absent, another model path, another
+    # run-time section. None of it shapes the data, so extending goes on, with the recorded configuration.
+    cell = CellConfig().model_dump(mode="json")
+    for f in ("preset", "fps", "serial"):
+        cell["camera"].pop(f)
+    cell["perception"].pop("max_candidates")  # added later, at its default now
+    cell.pop("safety")
+    old_spec = _spec("pga", scenes=2, cell=cell)
+    run_datagen(old_spec, tmp_path, workers=1, progress=False)
+    before = _stat(tmp_path)
+    today = CellConfig().with_overrides(perception={"contact_model": "elsewhere.pt"}, cycle={"tick_hz": 50.0})
+    m = run_datagen(_spec("pga", scenes=4, cell=today.model_dump(mode="json")), tmp_path, workers=1,
+                    progress=False)
+    assert m["fingerprint"] == old_spec.fingerprint() and m["scenes"] == 4 and m["complete"]
+    assert {k: v for k, v in _stat(tmp_path).items() if k in before} == before
+    # A field that shapes the data still refuses, and is named.
+    wider = CellConfig().with_overrides(gripper={"max_width": 0.12}).model_dump(mode="json")
+    with pytest.raises(ConfigError, match="cell.gripper.max_width"):
+        run_datagen(_spec("pga", scenes=4, cell=wider), tmp_path, workers=1, progress=False)
+    # So does a field added later but set away from its default.
+    fewer = CellConfig().with_overrides(perception={"max_candidates": 10}).model_dump(mode="json")
+    with pytest.raises(ConfigError, match="cell.perception.max_candidates"):
+        run_datagen(_spec("pga", scenes=4, cell=fewer), tmp_path, workers=1, progress=False)
+
+
 def test_reader_refuses_a_directory_without_manifest(tmp_path):
     with pytest.raises(ds.DatasetError, match="manifest"):
         ds.open_dataset(tmp_path)

@@ -8,7 +8,9 @@ turned into features by ``o_pointnet.point_features`` and scored by O-PointNet (
 Points with score > ``perception.score_threshold`` become grasps by eqs. (1)-(4): ``p`` the point, ``w`` the
 upper edge of its best width class (the paper takes the centre; a too-narrow opening lands a finger on the
 object), ``b`` the inward surface normal of the cloud tilted toward horizontal within its friction cone
-(:func:`planning.grasps.flattest_baseline`), ``a`` from (3)-(4).
+(:func:`planning.grasps.flattest_baseline`), ``a`` from (3)-(4). With ``perception.refine_learned`` (the
+default) each grasp's pose is then corrected from the depth image (:mod:`planning.refine`): pads below the rim
+instead of on it, closing across the object, the opening at least the measured rim-to-rim width.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from cell.errors import InputError
 from cell.types import BinGeometry, ContactStage, PGAStage, PGATile, PlanResult, RGBDFrame
 from planning.grasps import flattest_baseline, reconstruct
 from planning.planner import bin_cloud_stage, plan_in_two_steps
+from planning.refine import refine_grasps
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -142,6 +145,8 @@ class LearnedPlanner:
                     uniq.append(i)
             b = flattest_baseline(-nrm[uniq], pc.friction)
             grasps.extend(reconstruct(pts[uniq], b, centres[wcls[k][uniq]], score[k][uniq], tile_index=index))
+        if pc.refine_learned:
+            grasps = list(refine_grasps(grasps, pgas.bin_points, bin.floor_z, self.cfg.gripper))
         self.last_select_s = time.perf_counter() - t1
         reason = ""
         if not grasps:

@@ -46,6 +46,12 @@ def test_learned_planner_finds_a_grasp_on_a_lone_object():
     assert np.linalg.norm(g.center[:2] - pos[:2]) < 0.08
     assert 0 < g.width <= cfg.gripper.max_width
     assert result.timings.total_s > 0
+    # Refined from the depth image (the default): every candidate closes horizontally, approached from above.
+    assert result.candidates
+    assert all(abs(c.baseline[2]) < 1e-9 and c.approach[2] == -1.0 for c in result.candidates)
+    # The paper-literal pose (refinement off) keeps the tilted baselines of the cloud normals.
+    literal = LearnedPlanner(cfg.with_overrides(perception={"refine_learned": False})).plan(frame, cfg.bin.geometry())
+    assert any(abs(c.baseline[2]) > 1e-3 for c in literal.candidates)
 
 
 def test_missing_weights_name_the_file_and_the_fix(tmp_path):

@@ -1,0 +1,144 @@
+"""Grasp-pose refinement from the 2.5D view, for grasps made from one learned contact point.
+
+O-PointNet says *where* a first contact lies and which width class its grasp has; eqs. (1)-(4) then put the pads
+at that point's height with an opening of that class. Measured in the sim (``docs/planners.md``), that pose fails
+in two ways that the depth image alone can correct:
+
+- the positive points a camera above the bin sees on an object's side are its **rim**: the top edge. Pads
+  centred there hold only the upper few millimetres of the object (on rounded tops a chord of 5-15 mm) and slip
+  off when they close;
+- the opening is the upper edge of a 11 mm width class, so a finger lands on an object that is wider along the
+  closing line than its class.
+
+:func:`refine_grasps` keeps the learned contact's position in the plane, its baseline's horizontal direction and
+its score, and measures along the closing line, in the bin's cloud, the **height profile** ``z(t)`` (highest
+point within ``PROFILE_RADIUS`` of ``p + t b``):
+
+1. **Far rim**: the first ``t > 0`` where the surface falls more than ``MIN_DROP`` below the contact. No fall
+   within the stroke → the object is too wide here: the grasp is dropped.
+2. **Depth**: the fall on both outer sides (just behind ``p`` and just past the far rim) bounds how far below
+   the rim the pads can go: ``depth = clip(min(drop / 2, drop - FINGER_TIP_CLEARANCE), 0, MAX_DEPTH)``, the rule
+   of the geometric planner's rim contacts (:mod:`perception.edge_contacts`).
+3. **Pose**: pads at the contact's height less ``depth``, closing horizontally along ``b``; the opening is the
+   larger of the learned width and the measured rim-to-rim distance, and the grasp is centred on the object
+   (between the two rims), so both fingers arrive together.
+
+Dropped as well: points with nothing falling away within ``EDGE_RADIUS`` (not a rim), grasps whose pads cannot
+go at least ``MIN_DEPTH`` below the rim (no room for a finger tip beside the object) and objects narrower than
+``MIN_WIDTH`` between the rims. The swept-volume check of the selection still follows. Disabled with
+``perception.refine_learned = false`` (the paper-literal pose, for comparison).
+
+Measured (``python -m sim_backend.bench --planner learned --objects-split test --rounds 30 --workers 1``, seed
+0, first 30 rounds of Table I): 47.5 % success without refinement, 60.5 % with it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from cell.config import GripperConfig
+from cell.types import Grasp
+from perception.edge_contacts import EDGE_RADIUS, FINGER_TIP_CLEARANCE, MAX_DEPTH, MIN_DEPTH, MIN_DROP
+
+__all__ = ["refine_grasps", "height_profile"]
+
+#: Radius (m) in the plane within which bin-cloud points make the profile's height at one sample.
+PROFILE_RADIUS = 0.003
+#: Step (m) of the profile along the closing line.
+PROFILE_STEP = 0.002
+#: Nearest neighbours (within EDGE_RADIUS) looked at to find a rim's direction, and how many must be lower.
+RIM_NEIGHBOURS = 96
+MIN_LOWER = 3
+#: Narrowest object (m) the profile accepts between the rims.
+MIN_WIDTH = 0.008
+#: Where (m) behind the contact and past the far rim the outer falls are measured.
+OUTER = (0.003, 0.009)
+
+
+def height_profile(tree: cKDTree, z: np.ndarray, origins: np.ndarray, dirs: np.ndarray, t: np.ndarray,
+                   floor_z: float) -> np.ndarray:
+    """(K, T) highest cloud height within :data:`PROFILE_RADIUS` of ``origins[k] + t[j] * dirs[k]`` (plane
+    coordinates); ``floor_z`` where no point is that close (a hole in the view counts as low)."""
+    xy = origins[:, None, :] + t[None, :, None] * dirs[:, None, :]
+    flat = xy.reshape(-1, 2)
+    dist, idx = tree.query(flat, k=8, distance_upper_bound=PROFILE_RADIUS)
+    found = np.isfinite(dist)
+    zz = np.where(found, z[np.minimum(idx, len(z) - 1)], -np.inf).max(axis=1)
+    zz = np.where(np.isfinite(zz), zz, floor_z)
+    return np.maximum(zz, floor_z).reshape(xy.shape[:2])
+
+
+def rim_axes(tree: cKDTree, scene: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(axes (K,2), ok (K,))``: per contact, the horizontal direction in which the surface around it falls
+    away, pointing *into* the object (away from the lower side). It is the principal axis of the offsets to
+    the neighbours (within ``EDGE_RADIUS``) lower by more than ``MIN_DROP``, so a thin ridge that falls on both
+    sides gives the axis across it. ``ok`` is False where nothing falls away (not a rim)."""
+    dist, idx = tree.query(P[:, :2], k=RIM_NEIGHBOURS, distance_upper_bound=EDGE_RADIUS)
+    found = np.isfinite(dist)
+    j = np.minimum(idx, len(scene) - 1)
+    off = scene[j, :2] - P[:, None, :2]
+    lower = found & (scene[j, 2] < P[:, None, 2] - MIN_DROP)
+    wgt = lower.astype(float)
+    C = np.einsum("kn,kni,knj->kij", wgt, off, off)
+    mean = np.einsum("kn,kni->ki", wgt, off)
+    _, vec = np.linalg.eigh(C)
+    axis = vec[:, :, 1]  # largest eigenvalue's eigenvector
+    sign = np.where((axis * mean).sum(axis=1) > 0, -1.0, 1.0)
+    ok = lower.sum(axis=1) >= MIN_LOWER
+    return axis * sign[:, None], ok
+
+
+def refine_grasps(grasps: tuple[Grasp, ...] | list[Grasp], scene_points: np.ndarray, floor_z: float,
+                  gripper: GripperConfig) -> tuple[Grasp, ...]:
+    """The refined grasps (module doc), in the input order; grasps the profile rules out are dropped."""
+    grasps = list(grasps)
+    scene = np.asarray(scene_points, dtype=np.float64).reshape(-1, 3)
+    if not grasps or len(scene) == 0:
+        return ()
+    P = np.stack([g.contact for g in grasps])
+    W = np.array([g.width for g in grasps])
+    tree = cKDTree(scene[:, :2])
+    bh, rim = rim_axes(tree, scene, P)
+    idx = np.flatnonzero(rim)
+    P, bh, W = P[idx], bh[idx], W[idx]
+    if len(P) == 0:
+        return ()
+    w_max = gripper.max_width
+    step = PROFILE_STEP
+    t = np.arange(-EDGE_RADIUS - OUTER[1], w_max + OUTER[1] + step, step)
+    prof = height_profile(tree, scene[:, 2], P[:, :2], bh, t, floor_z)
+    pz = P[:, 2]
+    low = prof < (pz - MIN_DROP)[:, None]
+    j0 = int(np.argmin(np.abs(t)))  # the sample at the contact
+    fwd = low[:, j0:]
+    back = low[:, :j0 + 1][:, ::-1]
+    has = fwd.any(axis=1) & back.any(axis=1)
+    t_far = t[j0 + fwd.argmax(axis=1)] - step / 2
+    t_near = t[j0 - back.argmax(axis=1)] + step / 2
+    width = t_far - t_near
+
+    def outer_max(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        band = (t[None, :] >= lo[:, None]) & (t[None, :] <= hi[:, None])
+        m = np.where(band, prof, -np.inf).max(axis=1)
+        return np.where(np.isfinite(m), m, floor_z)
+
+    beside = np.maximum(outer_max(t_near - OUTER[1], t_near - OUTER[0]), outer_max(t_far + OUTER[0], t_far + OUTER[1]))
+    drop = pz - beside
+    depth = np.clip(np.minimum(drop / 2, drop - FINGER_TIP_CLEARANCE), 0.0, MAX_DEPTH)
+    ok = has & (depth >= MIN_DEPTH) & (width >= max(gripper.min_width, MIN_WIDTH)) \
+        & (width <= w_max - gripper.finger_thickness / 2)
+    out: list[Grasp] = []
+    for k in np.flatnonzero(ok):
+        cz = pz[k] - depth[k]
+        # The object must stand at the pads' height all the way between the rims (not two objects with a gap).
+        inner = (t > t_near[k]) & (t < t_far[k])
+        if inner.any() and prof[k, inner].min() < cz:
+            continue
+        opening = float(min(max(W[k], width[k]), w_max))
+        b = np.array([bh[k, 0], bh[k, 1], 0.0])
+        centre = np.array([P[k, 0], P[k, 1], cz]) + 0.5 * (t_near[k] + t_far[k]) * b
+        g = grasps[idx[k]]
+        out.append(Grasp(contact=centre - 0.5 * opening * b, width=opening, approach=np.array([0.0, 0.0, -1.0]),
+                         baseline=b, score=g.score, tile_index=g.tile_index))
+    return tuple(out)

@@ -76,60 +76,69 @@ def _voxel_thin(points: np.ndarray, voxel: float) -> np.ndarray:
     if len(points) == 0:
         return points
     keys = np.floor(points / voxel).astype(np.int64)
-    _, first = np.unique(keys, axis=0, return_index=True)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]  # one integer per voxel
+    _, first = np.unique(flat, return_index=True)
     return points[np.sort(first)]
 
 
+def obstacle_cloud(scene_points: np.ndarray, bin: BinGeometry, voxel: float = 0.005) -> np.ndarray:
+    """The scene points the sweep tests (float32): those below the bin's top plane + 5 cm (above it the gripper
+    is out of the bin; objects taller than the walls are caught below it anyway), one per ``voxel`` (m)."""
+    scene = np.asarray(scene_points, dtype=np.float64).reshape(-1, 3)
+    return _voxel_thin(scene[scene[:, 2] <= bin.top_z + 0.05], voxel).astype(np.float32)
+
+
 def sweep_collisions(grasps: tuple[Grasp, ...] | list[Grasp], scene_points: np.ndarray, bin: BinGeometry,
-                     gripper: GripperConfig, tolerance: float = 0.002, voxel: float = 0.005) -> np.ndarray:
+                     gripper: GripperConfig, tolerance: float = 0.002, voxel: float = 0.005,
+                     obstacles: np.ndarray | None = None) -> np.ndarray:
     """(K,) bool: True where the gripper, swept along grasp k's approach to it, meets an obstacle point.
 
     ``tolerance`` shrinks the boxes a little (m) so sensor noise on the contact surface itself does not count;
-    the scene is thinned to one point per ``voxel`` (m) first. Vectorised over grasps in chunks (float32).
+    the scene is thinned to one point per ``voxel`` (m) first (:func:`obstacle_cloud`; pass its result as
+    ``obstacles`` to check several batches against one scene). Vectorised over grasps in chunks (float32).
     """
     K = len(grasps)
     hit = np.zeros(K, dtype=bool)
     if K == 0:
         return hit
-    scene = np.asarray(scene_points, dtype=np.float64).reshape(-1, 3)
-    # Above the rim the gripper is out of the bin (objects taller than the walls are caught below it anyway).
-    scene = _voxel_thin(scene[scene[:, 2] <= bin.top_z + 0.05], voxel)
+    scene = obstacle_cloud(scene_points, bin, voxel) if obstacles is None else obstacles
     walls = bin_obstacle_points(bin)
     centres = np.array([g.center for g in grasps], dtype=np.float32)
     rots = np.array([g.rotation for g in grasps], dtype=np.float32)  # (K, 3, 3), columns b, a x b, a
     boxes = np.array([gripper_boxes(gripper, g.width) for g in grasps], dtype=np.float32)  # (K, 3, 2, 3)
-    for obstacles, grow in ((scene.astype(np.float32), -tolerance), (walls.astype(np.float32), BIN_MARGIN)):
+    for obs, grow in ((scene, -tolerance), (walls.astype(np.float32), BIN_MARGIN)):
         grown = boxes.copy()
         grown[:, :, 0] -= grow
         grown[:, :, 1] += grow
-        hit |= _any_inside(obstacles, centres, rots, grown, gripper, bin)
+        hit |= _any_inside(obs, centres, rots, grown, gripper, bin)
     return hit
 
 
 def _any_inside(obstacles: np.ndarray, centres: np.ndarray, rots: np.ndarray, boxes: np.ndarray,
                 gripper: GripperConfig, bin: BinGeometry) -> np.ndarray:
+    """(K,) True where an obstacle point lies inside one of grasp k's boxes (grasp frame ``R^T (p - c)``).
+    Each grasp tests only the obstacles inside its boxes' world-frame bounding box."""
     K = len(centres)
     hit = np.zeros(K, dtype=bool)
     if len(obstacles) == 0:
         return hit
-    # Only obstacles near the approach column of the grasp can be inside a box: prefilter on xy distance.
-    half_span = max(gripper.palm_width, gripper.max_width) / 2 + gripper.finger_thickness
-    reach = np.float32(np.tan(np.radians(MAX_TILT_DEG)) * (bin.wall_height + 0.05)
-                       + np.hypot(half_span, gripper.palm_thickness))
-    chunk = max(1, 2_000_000 // max(len(obstacles), 1))
-    for s0 in range(0, K, chunk):
-        sl = slice(s0, min(K, s0 + chunk))
-        c = centres[sl]
-        near = (np.abs(obstacles[None, :, :2] - c[:, None, :2]).max(axis=2) <= reach).any(axis=0)
-        obs = obstacles[near]
-        if len(obs) == 0:
+    # The 8 corners of each box, in the world: c + R corner.
+    sel = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+    corners = np.stack([boxes[:, :, sel[:, d], d] for d in range(3)], axis=-1)  # (K, 3, 8, 3)
+    world = np.einsum("kij,kbnj->kbni", rots, corners) + centres[:, None, None, :]
+    lo_w = world.reshape(K, -1, 3).min(axis=1)
+    hi_w = world.reshape(K, -1, 3).max(axis=1)
+    for k in range(K):
+        near = np.all((obstacles >= lo_w[k]) & (obstacles <= hi_w[k]), axis=1)
+        if not near.any():
             continue
-        local = np.einsum("knj,kji->kni", obs[None, :, :] - c[:, None, :], rots[sl])  # R^T (p - c)
+        local = (obstacles[near] - centres[k]) @ rots[k]  # R^T (p - c), row-wise
         for b in range(3):
-            lo = boxes[sl, b, 0][:, None, :]
-            hi = boxes[sl, b, 1][:, None, :]
-            inside = np.all((local >= lo) & (local <= hi), axis=2)
-            hit[sl] |= inside.any(axis=1)
+            if np.all((local >= boxes[k, b, 0]) & (local <= boxes[k, b, 1]), axis=1).any():
+                hit[k] = True
+                break
     return hit
 
 
@@ -138,9 +147,10 @@ def first_clear(ranked: tuple[Grasp, ...] | list[Grasp], scene_points: np.ndarra
     """The first ``n`` grasps of ``ranked`` (in order) whose swept gripper is free, checking ``chunk`` at a time
     so that a long candidate list costs only as much as the grasps that will actually be tried."""
     out: list[Grasp] = []
+    obstacles = obstacle_cloud(scene_points, bin) if len(ranked) else None
     for s0 in range(0, len(ranked), chunk):
         part = list(ranked[s0:s0 + chunk])
-        blocked = sweep_collisions(part, scene_points, bin, gripper)
+        blocked = sweep_collisions(part, scene_points, bin, gripper, obstacles=obstacles)
         out.extend(g for g, b in zip(part, blocked) if not b)
         if len(out) >= n:
             break

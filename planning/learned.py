@@ -26,9 +26,11 @@ from cell.errors import InputError
 from cell.types import BinGeometry, ContactStage, PGAStage, PGATile, PlanResult, RGBDFrame
 from planning.grasps import flattest_baseline, reconstruct
 from planning.planner import bin_cloud_stage, plan_in_two_steps
-from planning.refine import refine_grasps
+from planning.refine import refine_contacts
 
 ROOT = Path(__file__).resolve().parents[1]
+#: Refined grasps kept per plan (the highest; see :func:`planning.refine.refine_contacts`).
+REFINE_KEEP = 50
 
 
 def model_path(p: str) -> Path:
@@ -130,12 +132,10 @@ class LearnedPlanner:
         # object, one too narrow lands a finger on it.
         centres = (width_centres(self.w_max, self.contact_net.n_width_bins)
                    + 0.5 * self.w_max / self.contact_net.n_width_bins)
-        grasps = []
+        rows: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         seen: set[tuple[int, ...]] = set()
         for k, (index, pts, nrm) in enumerate(clouds):
             pos = np.flatnonzero(score[k] > pc.score_threshold)
-            if pos.size == 0:
-                continue
             # Resampling repeats points of sparse clouds (and tiles overlap): one grasp per distinct point.
             uniq = []
             for i in pos:
@@ -143,10 +143,18 @@ class LearnedPlanner:
                 if key not in seen:
                     seen.add(key)
                     uniq.append(i)
-            b = flattest_baseline(-nrm[uniq], pc.friction)
-            grasps.extend(reconstruct(pts[uniq], b, centres[wcls[k][uniq]], score[k][uniq], tile_index=index))
-        if pc.refine_learned:
-            grasps = list(refine_grasps(grasps, pgas.bin_points, bin.floor_z, self.cfg.gripper))
+            if uniq:
+                rows.append((pts[uniq], -nrm[uniq], centres[wcls[k][uniq]], score[k][uniq],
+                             np.full(len(uniq), index)))
+        grasps: tuple = ()
+        if rows:
+            P, inward, W, S, T = (np.concatenate(c) for c in zip(*rows))
+            if pc.refine_learned:
+                # Only as many as the selection can use: it ranks by height and tries a few.
+                ref = refine_contacts(P, W, pgas.bin_points, bin.floor_z, self.cfg.gripper, keep=REFINE_KEEP)
+                grasps = reconstruct(ref.contacts, ref.baselines, ref.widths, S[ref.rows], tile_index=T[ref.rows])
+            else:
+                grasps = reconstruct(P, flattest_baseline(inward, pc.friction), W, S, tile_index=T)
         self.last_select_s = time.perf_counter() - t1
         reason = ""
         if not grasps:

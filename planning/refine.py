@@ -34,6 +34,8 @@ Measured (``python -m sim_backend.bench --planner learned --objects-split test -
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -41,10 +43,12 @@ from cell.config import GripperConfig
 from cell.types import Grasp
 from perception.edge_contacts import EDGE_RADIUS, FINGER_TIP_CLEARANCE, MAX_DEPTH, MIN_DEPTH, MIN_DROP
 
-__all__ = ["refine_grasps", "height_profile"]
+__all__ = ["Refined", "refine_contacts", "refine_grasps", "height_profile", "rim_axes"]
 
 #: Radius (m) in the plane within which bin-cloud points make the profile's height at one sample.
 PROFILE_RADIUS = 0.003
+#: Nearest points (within PROFILE_RADIUS) looked at per profile sample (the camera's pixels are ~2 mm apart).
+PROFILE_NEIGHBOURS = 4
 #: Step (m) of the profile along the closing line.
 PROFILE_STEP = 0.002
 #: Nearest neighbours (within EDGE_RADIUS) looked at to find a rim's direction, and how many must be lower.
@@ -58,11 +62,12 @@ OUTER = (0.003, 0.009)
 
 def height_profile(tree: cKDTree, z: np.ndarray, origins: np.ndarray, dirs: np.ndarray, t: np.ndarray,
                    floor_z: float) -> np.ndarray:
-    """(K, T) highest cloud height within :data:`PROFILE_RADIUS` of ``origins[k] + t[j] * dirs[k]`` (plane
+    """(K, T) highest height of the :data:`PROFILE_NEIGHBOURS` cloud points nearest to, and within
+    :data:`PROFILE_RADIUS` of, ``origins[k] + t[j] * dirs[k]`` (plane
     coordinates); ``floor_z`` where no point is that close (a hole in the view counts as low)."""
     xy = origins[:, None, :] + t[None, :, None] * dirs[:, None, :]
     flat = xy.reshape(-1, 2)
-    dist, idx = tree.query(flat, k=8, distance_upper_bound=PROFILE_RADIUS)
+    dist, idx = tree.query(flat, k=PROFILE_NEIGHBOURS, distance_upper_bound=PROFILE_RADIUS)
     found = np.isfinite(dist)
     zz = np.where(found, z[np.minimum(idx, len(z) - 1)], -np.inf).max(axis=1)
     zz = np.where(np.isfinite(zz), zz, floor_z)
@@ -89,21 +94,27 @@ def rim_axes(tree: cKDTree, scene: np.ndarray, P: np.ndarray) -> tuple[np.ndarra
     return axis * sign[:, None], ok
 
 
-def refine_grasps(grasps: tuple[Grasp, ...] | list[Grasp], scene_points: np.ndarray, floor_z: float,
-                  gripper: GripperConfig) -> tuple[Grasp, ...]:
-    """The refined grasps (module doc), in the input order; grasps the profile rules out are dropped."""
-    grasps = list(grasps)
-    scene = np.asarray(scene_points, dtype=np.float64).reshape(-1, 3)
-    if not grasps or len(scene) == 0:
-        return ()
-    P = np.stack([g.contact for g in grasps])
-    W = np.array([g.width for g in grasps])
-    tree = cKDTree(scene[:, :2])
+@dataclass(frozen=True)
+class Refined:
+    """Refined contacts, one row per kept input row: ``rows`` (indices into the input), ``contacts`` (K,3) (the
+    first pad's position), ``baselines`` (K,3) horizontal unit, ``widths`` (K,) openings, ``centres`` (K,3)."""
+
+    rows: np.ndarray
+    contacts: np.ndarray
+    baselines: np.ndarray
+    widths: np.ndarray
+    centres: np.ndarray
+
+
+def _refine_block(tree: cKDTree, scene: np.ndarray, floor_z: float, gripper: GripperConfig, P: np.ndarray,
+                  W: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(kept rows, contacts, baselines, widths, centres) of one block of contacts (module doc, steps 1-3)."""
     bh, rim = rim_axes(tree, scene, P)
     idx = np.flatnonzero(rim)
+    z3 = np.zeros((0, 3))
+    if len(idx) == 0:
+        return idx, z3, z3, np.zeros(0), z3
     P, bh, W = P[idx], bh[idx], W[idx]
-    if len(P) == 0:
-        return ()
     w_max = gripper.max_width
     step = PROFILE_STEP
     t = np.arange(-EDGE_RADIUS - OUTER[1], w_max + OUTER[1] + step, step)
@@ -114,7 +125,7 @@ def refine_grasps(grasps: tuple[Grasp, ...] | list[Grasp], scene_points: np.ndar
     fwd = low[:, j0:]
     back = low[:, :j0 + 1][:, ::-1]
     has = fwd.any(axis=1) & back.any(axis=1)
-    t_far = t[j0 + fwd.argmax(axis=1)] - step / 2
+    t_far = t[j0 + fwd.argmax(axis=1)] - step / 2  # each rim lies between a high sample and a low one
     t_near = t[j0 - back.argmax(axis=1)] + step / 2
     width = t_far - t_near
 
@@ -123,22 +134,65 @@ def refine_grasps(grasps: tuple[Grasp, ...] | list[Grasp], scene_points: np.ndar
         m = np.where(band, prof, -np.inf).max(axis=1)
         return np.where(np.isfinite(m), m, floor_z)
 
-    beside = np.maximum(outer_max(t_near - OUTER[1], t_near - OUTER[0]), outer_max(t_far + OUTER[0], t_far + OUTER[1]))
+    beside = np.maximum(outer_max(t_near - OUTER[1], t_near - OUTER[0]),
+                        outer_max(t_far + OUTER[0], t_far + OUTER[1]))
     drop = pz - beside
     depth = np.clip(np.minimum(drop / 2, drop - FINGER_TIP_CLEARANCE), 0.0, MAX_DEPTH)
-    ok = has & (depth >= MIN_DEPTH) & (width >= max(gripper.min_width, MIN_WIDTH)) \
+    cz = pz - depth
+    # The object must stand at the pads' height all the way between the rims (not two objects with a gap).
+    inner = (t[None, :] > t_near[:, None]) & (t[None, :] < t_far[:, None])
+    solid = np.where(inner, prof, np.inf).min(axis=1) >= cz
+    ok = has & solid & (depth >= MIN_DEPTH) & (width >= max(gripper.min_width, MIN_WIDTH)) \
         & (width <= w_max - gripper.finger_thickness / 2)
-    out: list[Grasp] = []
-    for k in np.flatnonzero(ok):
-        cz = pz[k] - depth[k]
-        # The object must stand at the pads' height all the way between the rims (not two objects with a gap).
-        inner = (t > t_near[k]) & (t < t_far[k])
-        if inner.any() and prof[k, inner].min() < cz:
-            continue
-        opening = float(min(max(W[k], width[k]), w_max))
-        b = np.array([bh[k, 0], bh[k, 1], 0.0])
-        centre = np.array([P[k, 0], P[k, 1], cz]) + 0.5 * (t_near[k] + t_far[k]) * b
-        g = grasps[idx[k]]
-        out.append(Grasp(contact=centre - 0.5 * opening * b, width=opening, approach=np.array([0.0, 0.0, -1.0]),
-                         baseline=b, score=g.score, tile_index=g.tile_index))
-    return tuple(out)
+    k = np.flatnonzero(ok)
+    B = np.zeros((len(k), 3))
+    B[:, :2] = bh[k]
+    opening = np.minimum(np.maximum(W[k], width[k]), w_max)
+    centre = np.column_stack([P[k, :2], cz[k]]) + (0.5 * (t_near[k] + t_far[k]))[:, None] * B
+    return idx[k], centre - 0.5 * opening[:, None] * B, B, opening, centre
+
+
+def refine_contacts(points: np.ndarray, widths: np.ndarray, scene_points: np.ndarray, floor_z: float,
+                    gripper: GripperConfig, keep: int | None = None, block: int = 64) -> Refined:
+    """Refine first contacts ``points`` (N,3) with learned openings ``widths`` (N,) (module doc).
+
+    With ``keep``, only as many contacts are refined as it takes to be sure of the ``keep`` refined grasps with
+    the highest centres (the selection ranks by centre height, and a refined centre never lies above its
+    contact): contacts go highest first, ``block`` at a time, until the next contact is lower than the
+    ``keep``-th best centre. Rows come back in the input order."""
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    W = np.asarray(widths, dtype=np.float64).reshape(-1)
+    scene = np.asarray(scene_points, dtype=np.float64).reshape(-1, 3)
+    z3 = np.zeros((0, 3))
+    if len(P) == 0 or len(scene) == 0:
+        return Refined(np.zeros(0, dtype=np.int64), z3, z3, np.zeros(0), z3)
+    tree = cKDTree(scene[:, :2])
+    order = np.argsort(-P[:, 2], kind="stable")
+    parts = []
+    best: np.ndarray = np.zeros(0)
+    for s0 in range(0, len(order), block):
+        rows = order[s0:s0 + block]
+        if keep is not None and len(best) >= keep and P[rows[0], 2] < best[keep - 1]:
+            break
+        r, c, b, w, ctr = _refine_block(tree, scene, floor_z, gripper, P[rows], W[rows])
+        parts.append((rows[r], c, b, w, ctr))
+        best = np.sort(np.concatenate([best, ctr[:, 2]]))[::-1]
+    rows = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0, dtype=np.int64)
+    srt = np.argsort(rows, kind="stable")
+    cat = (lambda i: np.concatenate([p[i] for p in parts])[srt]) if parts else (lambda i: z3)
+    return Refined(rows[srt], cat(1), cat(2), np.concatenate([p[3] for p in parts])[srt] if parts else np.zeros(0),
+                   cat(4))
+
+
+def refine_grasps(grasps: tuple[Grasp, ...] | list[Grasp], scene_points: np.ndarray, floor_z: float,
+                  gripper: GripperConfig, keep: int | None = None) -> tuple[Grasp, ...]:
+    """The refined grasps (module doc), in the input order; grasps the profile rules out are dropped."""
+    grasps = list(grasps)
+    if not grasps:
+        return ()
+    ref = refine_contacts(np.stack([g.contact for g in grasps]), np.array([g.width for g in grasps]),
+                          scene_points, floor_z, gripper, keep=keep)
+    down = np.array([0.0, 0.0, -1.0])
+    return tuple(Grasp(contact=c, width=float(w), approach=down, baseline=b, score=grasps[r].score,
+                       tile_index=grasps[r].tile_index)
+                 for r, c, b, w in zip(ref.rows, ref.contacts, ref.baselines, ref.widths))

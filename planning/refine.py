@@ -1,7 +1,7 @@
 """Grasp-pose refinement from the 2.5D view, for grasps made from one learned contact point.
 
 O-PointNet says *where* a first contact lies and which width class its grasp has; eqs. (1)-(4) then put the pads
-at that point's height with an opening of that class. Measured in the sim (``docs/planners.md``), that pose fails
+at that point's height with an opening of that class. Measured in the sim (README, *Training*), that pose fails
 in two ways that the depth image alone can correct:
 
 - the positive points a camera above the bin sees on an object's side are its **rim**: the top edge. Pads
@@ -10,18 +10,22 @@ in two ways that the depth image alone can correct:
 - the opening is the upper edge of a 11 mm width class, so a finger lands on an object that is wider along the
   closing line than its class.
 
-:func:`refine_grasps` keeps the learned contact's position in the plane, its baseline's horizontal direction and
-its score, and measures along the closing line, in the bin's cloud, the **height profile** ``z(t)`` (highest
-point within ``PROFILE_RADIUS`` of ``p + t b``):
+:func:`refine_contacts` (and :func:`refine_grasps` on :class:`Grasp` objects) keeps the learned contact's
+position in the plane, its opening as a lower bound and its score, and measures the rest in the bin's cloud:
 
-1. **Far rim**: the first ``t > 0`` where the surface falls more than ``MIN_DROP`` below the contact. No fall
-   within the stroke → the object is too wide here: the grasp is dropped.
-2. **Depth**: the fall on both outer sides (just behind ``p`` and just past the far rim) bounds how far below
-   the rim the pads can go: ``depth = clip(min(drop / 2, drop - FINGER_TIP_CLEARANCE), 0, MAX_DEPTH)``, the rule
-   of the geometric planner's rim contacts (:mod:`perception.edge_contacts`).
-3. **Pose**: pads at the contact's height less ``depth``, closing horizontally along ``b``; the opening is the
-   larger of the learned width and the measured rim-to-rim distance, and the grasp is centred on the object
-   (between the two rims), so both fingers arrive together.
+1. **Closing direction**: the principal axis of the offsets from the contact to its neighbours (within
+   ``EDGE_RADIUS``) that lie more than ``MIN_DROP`` lower: the direction in which the surface falls away, across
+   a thin ridge too (:func:`rim_axes`). The cloud normal of a rim point is too noisy for it.
+2. **Rims**: along that axis, the **height profile** ``z(t)`` (:func:`height_profile`: the highest of the nearest
+   cloud points within ``PROFILE_RADIUS`` of ``p + t b``); the near and the far rim are where it first falls more
+   than ``MIN_DROP`` below the contact, behind and ahead of it. No fall within the stroke → too wide: dropped.
+3. **Depth**: the fall beside both rims (the highest point 3-9 mm outside each) bounds how far below the rim the
+   pads can go: ``depth = clip(min(drop / 2, drop - FINGER_TIP_CLEARANCE), 0, MAX_DEPTH)``, the rule of the
+   geometric planner's rim contacts (:mod:`perception.edge_contacts`).
+4. **Pose**: pads at the contact's height less ``depth``, closing horizontally along the axis (approach straight
+   down, eqs. 3-4 for a horizontal baseline), centred between the rims so both fingers arrive together; the
+   opening is the larger of the learned width and the rim-to-rim distance. The object must stand at least at the
+   pads' height all the way between the rims (one object, not two with a gap).
 
 Dropped as well: points with nothing falling away within ``EDGE_RADIUS`` (not a rim), grasps whose pads cannot
 go at least ``MIN_DEPTH`` below the rim (no room for a finger tip beside the object) and objects narrower than
@@ -29,7 +33,9 @@ go at least ``MIN_DEPTH`` below the rim (no room for a finger tip beside the obj
 ``perception.refine_learned = false`` (the paper-literal pose, for comparison).
 
 Measured (``python -m sim_backend.bench --planner learned --objects-split test --rounds 30 --workers 1``, seed
-0, first 30 rounds of Table I): 47.5 % success without refinement, 60.5 % with it.
+0, first 30 rounds of Table I, session-1 networks): 47.5 % success without refinement, 60.5 % with it. Measuring
+the fall where the fingers go (8-20 mm out) instead of 3-9 mm out put the pads deeper but scored 55.5 % against
+56.5 % with more collisions (30 rounds, retrained networks), so the band stays close to the rim.
 """
 
 from __future__ import annotations

@@ -33,7 +33,8 @@ go at least ``MIN_DEPTH`` below the rim (no room for a finger tip beside the obj
 ``perception.refine_learned = false`` (the paper-literal pose, for comparison).
 
 Measured (``python -m sim_backend.bench --planner learned --objects-split test --rounds 30 --workers 1``, seed
-0, first 30 rounds of Table I, session-1 networks): 47.5 % success without refinement, 60.5 % with it. Measuring
+0, first 30 rounds of Table I, session-1 networks): 47.5 % success without refinement (those rounds of session
+2's run), 60.5 % with it. Measuring
 the fall where the fingers go (8-20 mm out) instead of 3-9 mm out put the pads deeper but scored 55.5 % against
 56.5 % with more collisions (30 rounds, retrained networks), so the band stays close to the rim.
 """

@@ -172,9 +172,13 @@ class CellRunner:
             self._logged_frame = frame
         contacts = self.bb.contacts
         pgas = self.bb.pgas
-        key = (id(pgas), id(contacts), id(self.bb.ranked))
-        if pgas is not None and key != self._logged_plan and (contacts is not None or self.bb.failure is not None
-                                                              or self.bb.ranked is not None):
+        # The objects themselves, compared by identity and held so that they live: an id() of a freed object can
+        # come back for the next cycle's result, and that plan would never be logged.
+        key = (pgas, contacts, self.bb.ranked)
+        last = self._logged_plan
+        unseen = last is None or any(a is not b for a, b in zip(key, last))
+        if pgas is not None and unseen and (contacts is not None or self.bb.failure is not None
+                                            or self.bb.ranked is not None):
             self._log_plan(cycle)
             self._logged_plan = key
         if changed or self.tick_count % 5 == 0:  # a tree change too: a protective stop lands on /robot/state

@@ -22,8 +22,6 @@ from cell.types import BinGeometry, Grasp
 FINGER_TIP = 0.006
 #: How far back along the approach the sweep is checked (m): beyond it the arm is above the bin.
 SWEEP_BACK = 0.30
-#: Largest tilt of an approach from the vertical (deg): the 60-120 deg baseline rule allows 30.
-MAX_TILT_DEG = 35.0
 #: Sampling step of the wall and floor obstacle points (m); the floor finer, finger tips come close to it.
 WALL_STEP = 0.008
 FLOOR_STEP = 0.004
@@ -112,12 +110,11 @@ def sweep_collisions(grasps: tuple[Grasp, ...] | list[Grasp], scene_points: np.n
         grown = boxes.copy()
         grown[:, :, 0] -= grow
         grown[:, :, 1] += grow
-        hit |= _any_inside(obs, centres, rots, grown, gripper, bin)
+        hit |= _any_inside(obs, centres, rots, grown)
     return hit
 
 
-def _any_inside(obstacles: np.ndarray, centres: np.ndarray, rots: np.ndarray, boxes: np.ndarray,
-                gripper: GripperConfig, bin: BinGeometry) -> np.ndarray:
+def _any_inside(obstacles: np.ndarray, centres: np.ndarray, rots: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """(K,) True where an obstacle point lies inside one of grasp k's boxes (grasp frame ``R^T (p - c)``).
     Each grasp tests only the obstacles inside its boxes' world-frame bounding box."""
     K = len(centres)

@@ -77,8 +77,7 @@ def height_profile(tree: cKDTree, z: np.ndarray, origins: np.ndarray, dirs: np.n
     dist, idx = tree.query(flat, k=PROFILE_NEIGHBOURS, distance_upper_bound=PROFILE_RADIUS)
     found = np.isfinite(dist)
     zz = np.where(found, z[np.minimum(idx, len(z) - 1)], -np.inf).max(axis=1)
-    zz = np.where(np.isfinite(zz), zz, floor_z)
-    return np.maximum(zz, floor_z).reshape(xy.shape[:2])
+    return np.maximum(zz, floor_z).reshape(xy.shape[:2])  # no point that close (-inf) reads as the floor
 
 
 def rim_axes(tree: cKDTree, scene: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -104,23 +103,22 @@ def rim_axes(tree: cKDTree, scene: np.ndarray, P: np.ndarray) -> tuple[np.ndarra
 @dataclass(frozen=True)
 class Refined:
     """Refined contacts, one row per kept input row: ``rows`` (indices into the input), ``contacts`` (K,3) (the
-    first pad's position), ``baselines`` (K,3) horizontal unit, ``widths`` (K,) openings, ``centres`` (K,3)."""
+    first pad's position), ``baselines`` (K,3) horizontal unit, ``widths`` (K,) openings."""
 
     rows: np.ndarray
     contacts: np.ndarray
     baselines: np.ndarray
     widths: np.ndarray
-    centres: np.ndarray
 
 
 def _refine_block(tree: cKDTree, scene: np.ndarray, floor_z: float, gripper: GripperConfig, P: np.ndarray,
                   W: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(kept rows, contacts, baselines, widths, centres) of one block of contacts (module doc, steps 1-3)."""
+    """(kept rows, contacts, baselines, widths, centre heights) of one block of contacts (module doc)."""
     bh, rim = rim_axes(tree, scene, P)
     idx = np.flatnonzero(rim)
     z3 = np.zeros((0, 3))
     if len(idx) == 0:
-        return idx, z3, z3, np.zeros(0), z3
+        return idx, z3, z3, np.zeros(0), np.zeros(0)
     P, bh, W = P[idx], bh[idx], W[idx]
     w_max = gripper.max_width
     step = PROFILE_STEP
@@ -156,7 +154,7 @@ def _refine_block(tree: cKDTree, scene: np.ndarray, floor_z: float, gripper: Gri
     B[:, :2] = bh[k]
     opening = np.minimum(np.maximum(W[k], width[k]), w_max)
     centre = np.column_stack([P[k, :2], cz[k]]) + (0.5 * (t_near[k] + t_far[k]))[:, None] * B
-    return idx[k], centre - 0.5 * opening[:, None] * B, B, opening, centre
+    return idx[k], centre - 0.5 * opening[:, None] * B, B, opening, cz[k]
 
 
 def refine_contacts(points: np.ndarray, widths: np.ndarray, scene_points: np.ndarray, floor_z: float,
@@ -170,25 +168,25 @@ def refine_contacts(points: np.ndarray, widths: np.ndarray, scene_points: np.nda
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     W = np.asarray(widths, dtype=np.float64).reshape(-1)
     scene = np.asarray(scene_points, dtype=np.float64).reshape(-1, 3)
-    z3 = np.zeros((0, 3))
+    empty = Refined(np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
     if len(P) == 0 or len(scene) == 0:
-        return Refined(np.zeros(0, dtype=np.int64), z3, z3, np.zeros(0), z3)
+        return empty
     tree = cKDTree(scene[:, :2])
     order = np.argsort(-P[:, 2], kind="stable")
     parts = []
-    best: np.ndarray = np.zeros(0)
+    best: np.ndarray = np.zeros(0)  # refined centre heights so far, highest first
     for s0 in range(0, len(order), block):
         rows = order[s0:s0 + block]
         if keep is not None and len(best) >= keep and P[rows[0], 2] < best[keep - 1]:
             break
-        r, c, b, w, ctr = _refine_block(tree, scene, floor_z, gripper, P[rows], W[rows])
-        parts.append((rows[r], c, b, w, ctr))
-        best = np.sort(np.concatenate([best, ctr[:, 2]]))[::-1]
-    rows = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0, dtype=np.int64)
+        r, c, b, w, cz = _refine_block(tree, scene, floor_z, gripper, P[rows], W[rows])
+        parts.append((rows[r], c, b, w))
+        best = np.sort(np.concatenate([best, cz]))[::-1]
+    rows, contacts, baselines, widths = (np.concatenate(x) for x in zip(*parts))
+    if len(rows) == 0:
+        return empty
     srt = np.argsort(rows, kind="stable")
-    cat = (lambda i: np.concatenate([p[i] for p in parts])[srt]) if parts else (lambda i: z3)
-    return Refined(rows[srt], cat(1), cat(2), np.concatenate([p[3] for p in parts])[srt] if parts else np.zeros(0),
-                   cat(4))
+    return Refined(rows[srt], contacts[srt], baselines[srt], widths[srt])
 
 
 def refine_grasps(grasps: tuple[Grasp, ...] | list[Grasp], scene_points: np.ndarray, floor_z: float,

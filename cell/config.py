@@ -158,8 +158,11 @@ class PerceptionConfig(_Section):
     free_radius: float = Field(0.03, gt=0.0, le=0.1, description="free sphere around contacts (labels), m")
     score_threshold: float = Field(0.5, gt=0.0, lt=1.0, description="O-PointNet point score threshold")
     max_candidates: int = Field(400, ge=1, description="contact candidates kept per tile (speed bound)")
-    refine_learned: bool = Field(True, description="learned planner: pads below the rim and opening from the "
-                                 "depth profile (planning/refine.py); false = the paper's pose at the contact")
+    refine_learned: bool = Field(True, description="learned planner: grasps are the rim couples of the depth image "
+                                 "near O-PointNet's positive points (perception/edge_contacts.py); false = the "
+                                 "paper's eqs. 1-4 at each point")
+    next_pgas: bool = Field(True, description="learned planner: when the top-k PGAs give no grasp clear of "
+                            "collisions, search the next k PGAs (PGAs-Net score >= 0.5), and so on")
     cloud_points: int = Field(1024, ge=64, le=8192, description="points per PGA cloud fed to O-PointNet")
     pga_model: str = Field("perception/models/pgas_net.pt", description="PGAs-Net weights (relative: to the repo)")
     contact_model: str = Field("perception/models/o_pointnet.pt", description="O-PointNet weights")

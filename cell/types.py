@@ -344,8 +344,10 @@ class PGAStage:
 
 @dataclass(frozen=True, eq=False)
 class ContactStage:
-    """Result of step 2: grasp candidates reconstructed from the contacts found in the selected tiles."""
+    """Result of step 2: grasp candidates reconstructed from the contacts found in the selected tiles.
+    ``searched``: the tiles step 2 looked in when a planner goes past the selected ones (empty: the selected)."""
 
     candidates: tuple[Grasp, ...]
     contacts_s: float = 0.0
     reason: str = ""
+    searched: tuple[int, ...] = ()

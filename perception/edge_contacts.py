@@ -101,10 +101,20 @@ def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry) -> tuple[np.nd
 
 
 def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray, bin: BinGeometry,
-                       cfg: PerceptionConfig, gripper: GripperConfig) -> ContactSet:
+                       cfg: PerceptionConfig, gripper: GripperConfig, near: np.ndarray | None = None,
+                       near_radius: float = 0.004) -> ContactSet:
     """Antipodal contacts on the sides below the rims in ``tile`` (module doc), best first, at most
-    ``cfg.max_candidates``. ``scene_points``: the bin's cloud (floor cropped), what the fingers must avoid."""
+    ``cfg.max_candidates``. ``scene_points``: the bin's cloud (floor cropped), what the fingers must avoid.
+    With ``near`` ((M, 3) points), only rims within ``near_radius`` of one of them in the plane make contacts
+    (the learned planner passes O-PointNet's positive points)."""
     pts, out, drop = rim_points(frame, tile, bin)
+    if near is not None:
+        near = np.asarray(near, dtype=np.float64).reshape(-1, 3)
+        if len(near) == 0 or len(pts) == 0:
+            return ContactSet.empty()
+        dist, _ = cKDTree(near[:, :2]).query(pts[:, :2], distance_upper_bound=near_radius)
+        close = np.isfinite(dist)
+        pts, out, drop = pts[close], out[close], drop[close]
     depth = np.minimum(np.minimum(drop / 2, drop - FINGER_TIP_CLEARANCE), MAX_DEPTH)
     keep = depth >= MIN_DEPTH
     pts, out, depth = pts[keep], out[keep], depth[keep]

@@ -23,7 +23,7 @@ import numpy as np
 from cell.errors import InputError
 from cell.types import Grasp
 
-__all__ = ["VERTICAL_TOL", "approach_from_baseline", "baseline_angle_deg", "reconstruct"]
+__all__ = ["VERTICAL_TOL", "approach_from_baseline", "baseline_angle_deg", "grasp_key", "reconstruct"]
 
 #: A baseline whose horizontal component (after normalising) is shorter than this is "vertical": no approach.
 #: sin(angle to z) < 1e-3, i.e. within about 0.057 degrees of +z or -z.
@@ -138,3 +138,9 @@ def flattest_baseline(inward: np.ndarray, friction: float) -> np.ndarray:
     out[ok, :2] = d[ok] * np.cos(new[ok])[:, None]
     out[ok, 2] = np.sin(new[ok])
     return out
+
+
+def grasp_key(g: Grasp) -> tuple[int, ...]:
+    """A grasp's contact (0.1 mm) and baseline (1e-3) rounded: equal keys are the same grasp found twice
+    (overlapping tiles see the same contacts)."""
+    return tuple(np.round(g.contact / 1e-4).astype(int)) + tuple(np.round(g.baseline / 1e-3).astype(int))

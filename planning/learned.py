@@ -5,32 +5,55 @@ network input by ``pga_rule.tile_input`` exactly as in training, are scored by P
 top-k tiles with confidence >= 0.5 go on. Step 2: each tile's single-view cloud (``perception.cloud.tile_cloud``,
 the outlier filter included) is resampled to ``perception.cloud_points`` points by farthest-point sampling,
 turned into features by ``o_pointnet.point_features`` and scored by O-PointNet (both tiles in one batch).
-Points with score > ``perception.score_threshold`` become grasps by eqs. (1)-(4): ``p`` the point, ``w`` the
-upper edge of its best width class (the paper takes the centre; a too-narrow opening lands a finger on the
-object), ``b`` the inward surface normal of the cloud tilted toward horizontal within its friction cone
-(:func:`planning.grasps.flattest_baseline`), ``a`` from (3)-(4). With ``perception.refine_learned`` (the
-default) each grasp's pose is then corrected from the depth image (:mod:`planning.refine`): pads below the rim
-instead of on it, closing across the object, the opening at least the measured rim-to-rim width.
+Points with score > ``perception.score_threshold`` (the positives) become grasps in one of two ways:
+
+- ``perception.refine_learned`` (the default): the **rim couples near the positives**. A positive point says
+  that a valid contact lies within the labels' radius (eq. 5, 5 mm) of it. The rims of the depth image within
+  that radius of a positive are paired into antipodal couples by the rule of
+  :mod:`perception.edge_contacts` (friction cones, 60-120 degree baseline, solid between the pads, room for
+  the finger tips below the rim): pads below the rim, closing across the object, the opening the measured
+  width. A grasp's score is the lower of its two contacts' nearest positive scores. The network decides
+  *where* to grasp; the depth image gives the pose, which the single view shows better than one point's
+  normal does (README, *Training*: the literal pose below picked 47.5 % in the sim, the rim couples ~77 %).
+- otherwise the paper's eqs. (1)-(4) at each positive point: ``p`` the point, ``w`` the upper edge of its best
+  width class (the paper takes the centre; a too-narrow opening lands a finger on the object), ``b`` the inward
+  surface normal of the cloud tilted toward horizontal within its friction cone
+  (:func:`planning.grasps.flattest_baseline`), ``a`` from (3)-(4).
+
+With ``perception.next_pgas`` (the default), when none of the grasps from the top-k PGAs lies in the approach
+region and passes the swept-gripper check, the next k tiles of PGAs-Net's ranking (score >= 0.5) are searched,
+and so on: the best two areas of a bin can hold nothing the gripper can take while other objects can be taken.
 """
 
 from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from cell.config import CellConfig
 from cell.errors import InputError
-from cell.types import BinGeometry, ContactStage, PGAStage, PGATile, PlanResult, RGBDFrame
-from planning.grasps import flattest_baseline, reconstruct
+from cell.types import BinGeometry, ContactStage, Grasp, PGAStage, PGATile, PlanResult, RGBDFrame
+from planning.collision import first_clear
+from planning.grasps import flattest_baseline, grasp_key, reconstruct
 from planning.planner import bin_cloud_stage, plan_in_two_steps
-from planning.refine import refine_contacts
+from planning.selection import select_grasps
 
 ROOT = Path(__file__).resolve().parents[1]
-#: Refined grasps kept per plan (the highest; see :func:`planning.refine.refine_contacts`).
-REFINE_KEEP = 50
+
+
+class _Scored(NamedTuple):
+    """One tile's O-PointNet input cloud (resampled points, normals) and its outputs per point."""
+
+    tile: PGATile
+    points: np.ndarray
+    normals: np.ndarray
+    scores: np.ndarray
+    width_classes: np.ndarray
 
 
 def model_path(p: str) -> Path:
@@ -99,16 +122,15 @@ class LearnedPlanner:
                         reason=reason)
 
     # -- step 2 ---------------------------------------------------------------------------------------------
-    def detect_contacts(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage) -> ContactStage:
+    def _score(self, frame: RGBDFrame, bin: BinGeometry, tiles) -> tuple[list[_Scored], list[int]]:
+        """O-PointNet on the tiles' clouds (one batch): per tile its resampled cloud, normals, point scores and
+        width classes; and the tiles too sparse to score."""
         from perception import cloud
-        from perception.o_pointnet import check_cloud, point_features, width_centres
+        from perception.o_pointnet import check_cloud, point_features
 
         pc = self.cfg.perception
-        t0 = time.perf_counter()
-        if not pgas.selected:
-            return ContactStage((), reason=pgas.reason or "no potential grasp area selected")
         batch, clouds, sparse = [], [], []
-        for tile in pgas.selected:
+        for tile in tiles:
             try:
                 tc = cloud.tile_cloud(frame, tile, bin, pc)
             except InputError:
@@ -117,50 +139,117 @@ class LearnedPlanner:
             idx = resample(pc.cloud_points, np.asarray(tc.points))
             pts, nrm = np.asarray(tc.points)[idx], np.asarray(tc.normals)[idx]
             batch.append(point_features(pts, nrm, bin.floor_z))
-            clouds.append((tile.index, pts, nrm))
+            clouds.append((tile, pts, nrm))
         if not batch:
-            return ContactStage((), contacts_s=time.perf_counter() - t0,
-                                reason=f"tiles {sparse} had too few points for O-PointNet")
+            return [], sparse
         x = check_cloud(np.stack(batch), self.contact_net.in_features)
         with torch.inference_mode():
             s, w = self.contact_net(x.to(self.device))
             score = torch.sigmoid(s).cpu().numpy()
             wcls = w.argmax(-1).cpu().numpy()
-        contacts_s = time.perf_counter() - t0
-        t1 = time.perf_counter()
+        return [_Scored(t, p, n, score[k], wcls[k]) for k, (t, p, n) in enumerate(clouds)], sparse
+
+    def _grasps(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage, scored: list[_Scored]) -> list[Grasp]:
+        """Grasps from the positive points of scored tiles: rim couples near them (``refine_learned``) or the
+        paper's eqs. (1)-(4) at each point."""
+        from perception.contact_labels import LABEL_RADIUS
+        from perception.edge_contacts import find_edge_contacts
+        from perception.o_pointnet import width_centres
+
+        pc = self.cfg.perception
+        thr = pc.score_threshold
+        pos = [(t, t_pts[sc > thr], nrm[sc > thr], sc[sc > thr], wc[sc > thr]) for t, t_pts, nrm, sc, wc in scored]
+        pos = [p for p in pos if len(p[1])]
+        if not pos:
+            return []
+        if pc.refine_learned:
+            # A positive point says a valid contact lies within the labels' radius (eq. 5): the rims there.
+            P = np.concatenate([p[1] for p in pos])
+            S = np.concatenate([p[3] for p in pos])
+            tree = cKDTree(P[:, :2])
+            tiles = [p[0] for p in pos]
+            if tiles[0].index < 0:  # the ablation's whole-bin cloud: its rims are paired tile by tile
+                from perception.pga_rule import make_tiles
+
+                tiles = list(make_tiles(frame.intrinsics, frame.T_base_camera, bin, pc))
+            out: list[Grasp] = []
+            seen: set[tuple[int, ...]] = set()
+            for tile in tiles:
+                cs = find_edge_contacts(frame, tile, pgas.bin_points, bin, pc, self.cfg.gripper, near=P,
+                                        near_radius=LABEL_RADIUS)
+                if len(cs.points) == 0:
+                    continue
+                _, i = tree.query(cs.points[:, :2])
+                _, j = tree.query(cs.partners[:, :2])
+                for g in reconstruct(cs.points, cs.baselines, cs.widths, np.minimum(S[i], S[j]),
+                                     tile_index=tile.index):
+                    key = grasp_key(g)  # overlapping tiles find the same couples: keep each once
+                    if key not in seen:
+                        seen.add(key)
+                        out.append(g)
+            return out
         # The upper edge of the predicted width class: an opening a little too wide still closes on the
         # object, one too narrow lands a finger on it.
-        centres = (width_centres(self.w_max, self.contact_net.n_width_bins)
-                   + 0.5 * self.w_max / self.contact_net.n_width_bins)
-        rows: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        edges = (width_centres(self.w_max, self.contact_net.n_width_bins)
+                 + 0.5 * self.w_max / self.contact_net.n_width_bins)
+        rows = []
         seen: set[tuple[int, ...]] = set()
-        for k, (index, pts, nrm) in enumerate(clouds):
-            pos = np.flatnonzero(score[k] > pc.score_threshold)
+        for tile, pts, nrm, sc, wc in pos:
             # Resampling repeats points of sparse clouds (and tiles overlap): one grasp per distinct point.
             uniq = []
-            for i in pos:
-                key = tuple(np.round(pts[i] / 1e-4).astype(int))
+            for i, p in enumerate(pts):
+                key = tuple(np.round(p / 1e-4).astype(int))
                 if key not in seen:
                     seen.add(key)
                     uniq.append(i)
             if uniq:
-                rows.append((pts[uniq], -nrm[uniq], centres[wcls[k][uniq]], score[k][uniq],
-                             np.full(len(uniq), index)))
-        grasps: tuple = ()
-        if rows:
-            P, inward, W, S, T = (np.concatenate(c) for c in zip(*rows))
-            if pc.refine_learned:
-                # Only as many as the selection can use: it ranks by height and tries a few.
-                ref = refine_contacts(P, W, pgas.bin_points, bin.floor_z, self.cfg.gripper, keep=REFINE_KEEP)
-                grasps = reconstruct(ref.contacts, ref.baselines, ref.widths, S[ref.rows], tile_index=T[ref.rows])
-            else:
-                grasps = reconstruct(P, flattest_baseline(inward, pc.friction), W, S, tile_index=T)
-        self.last_select_s = time.perf_counter() - t1
+                rows.append((pts[uniq], -nrm[uniq], edges[wc[uniq]], sc[uniq], np.full(len(uniq), tile.index)))
+        P, inward, W, S, T = (np.concatenate(c) for c in zip(*rows))
+        return list(reconstruct(P, flattest_baseline(inward, pc.friction), W, S, tile_index=T))
+
+    def _groups(self, pgas: PGAStage) -> list[tuple[PGATile, ...]]:
+        """The selected PGAs, then (with ``perception.next_pgas``) the further tiles PGAs-Net scores >= 0.5, best
+        first, ``top_k`` at a time."""
+        groups = [pgas.selected]
+        if self.cfg.perception.next_pgas and self.use_pga:
+            chosen = {t.index for t in pgas.selected}
+            rest = sorted((t for t in pgas.tiles if t.score >= 0.5 and t.index not in chosen),
+                          key=lambda t: (-t.score, t.index))
+            k = self.cfg.perception.top_k
+            groups += [tuple(rest[i:i + k]) for i in range(0, len(rest), k)]
+        return groups
+
+    def detect_contacts(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage) -> ContactStage:
+        """O-PointNet on the selected PGAs and the grasps its positive points make. When none of them is inside
+        the approach region and clear of the swept-gripper check, the next PGAs are searched (``next_pgas``):
+        a bin whose best two areas hold nothing the gripper can take still has other objects."""
+        pc = self.cfg.perception
+        if not pgas.selected:
+            return ContactStage((), reason=pgas.reason or "no potential grasp area selected")
+        t0 = time.perf_counter()
+        net_s = 0.0
+        grasps: list[Grasp] = []
+        searched: list[int] = []
+        sparse: list[int] = []
+        groups = self._groups(pgas)
+        for n, group in enumerate(groups):
+            t1 = time.perf_counter()
+            scored, thin = self._score(frame, bin, group)
+            net_s += time.perf_counter() - t1
+            searched += [t.index for t in group]
+            sparse += thin
+            found = self._grasps(frame, bin, pgas, scored)
+            grasps += found
+            if n + 1 == len(groups) or first_clear(select_grasps(found, bin), pgas.bin_points, bin,
+                                                    self.cfg.gripper, 1):
+                break
+        self.last_select_s = time.perf_counter() - t0 - net_s
         reason = ""
         if not grasps:
-            reason = f"O-PointNet found no contact above {pc.score_threshold} with a usable baseline in tiles " \
-                     f"{[t.index for t in pgas.selected]}"
-        return ContactStage(tuple(grasps), contacts_s=contacts_s, reason=reason)
+            reason = f"O-PointNet found no contact above {pc.score_threshold} that makes a grasp in tiles {searched}"
+            if sparse:
+                reason += f" (tiles {sparse} had too few points)"
+        return ContactStage(tuple(grasps), contacts_s=net_s, reason=reason, searched=tuple(searched))
 
     def plan(self, frame: RGBDFrame, bin: BinGeometry) -> PlanResult:
         return plan_in_two_steps(self, self.cfg, frame, bin)

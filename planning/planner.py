@@ -27,7 +27,7 @@ from cell.config import CellConfig
 from cell.errors import ConfigError, InputError
 from cell.types import BinGeometry, ContactStage, Grasp, PGAStage, PGATile, PlanResult, PlanTimings, RGBDFrame
 from planning.collision import first_clear
-from planning.grasps import reconstruct
+from planning.grasps import grasp_key, reconstruct
 from planning.selection import select_grasps
 
 __all__ = [
@@ -191,7 +191,7 @@ class GeometricPlanner:
                     n_wide += 1
                     continue
                 # Overlapping tiles see the same contacts: keep a grasp once (from the better tile, first).
-                key = tuple(np.round(g.contact / 1e-4).astype(int)) + tuple(np.round(g.baseline / 1e-3).astype(int))
+                key = grasp_key(g)
                 if key not in seen:
                     seen.add(key)
                     candidates.append(g)

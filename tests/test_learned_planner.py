@@ -46,12 +46,49 @@ def test_learned_planner_finds_a_grasp_on_a_lone_object():
     assert np.linalg.norm(g.center[:2] - pos[:2]) < 0.08
     assert 0 < g.width <= cfg.gripper.max_width
     assert result.timings.total_s > 0
-    # Refined from the depth image (the default): every candidate closes horizontally, approached from above.
+    # The default pose: rim couples of the depth image near O-PointNet's positives, both pads within the
+    # labels' 5 mm radius of a positive point (in the plane) and below the object's top.
+    from perception.contact_labels import LABEL_RADIUS
+
     assert result.candidates
-    assert all(abs(c.baseline[2]) < 1e-9 and c.approach[2] == -1.0 for c in result.candidates)
-    # The paper-literal pose (refinement off) keeps the tilted baselines of the cloud normals.
+    scored, _ = planner._score(frame, cfg.bin.geometry(), [t for t in result.tiles if t.index in result.selected_tiles])
+    pos = np.concatenate([s.points[s.scores > cfg.perception.score_threshold] for s in scored])
+    for c in result.candidates:
+        for pad in (c.contact, c.contact + c.width * c.baseline):
+            assert np.min(np.linalg.norm(pos[:, :2] - pad[:2], axis=1)) <= LABEL_RADIUS + 1e-9
+    # The paper-literal pose (refinement off): one grasp per positive point, on it, tilted like its normal.
     literal = LearnedPlanner(cfg.with_overrides(perception={"refine_learned": False})).plan(frame, cfg.bin.geometry())
     assert any(abs(c.baseline[2]) > 1e-3 for c in literal.candidates)
+    assert all(np.min(np.linalg.norm(pos - c.contact, axis=1)) < 1e-6 for c in literal.candidates)
+
+
+def test_next_pgas_are_searched_when_the_top_ones_give_no_grasp(monkeypatch):
+    from planning.learned import LearnedPlanner
+    from sim_backend.backend import make_sim_backend
+
+    cfg = CellConfig().with_overrides(sim={"objects": 6, "seed": 1})
+    be = make_sim_backend(cfg)
+    try:
+        frame = be.camera.capture()
+    finally:
+        be.world.close()
+    bin = cfg.bin.geometry()
+    planner = LearnedPlanner(cfg)
+    stage = planner.find_pgas(frame, bin)
+    ranked = [t.index for t in sorted((t for t in stage.tiles if t.score >= 0.5), key=lambda t: (-t.score, t.index))]
+    assert len(ranked) >= 6 and tuple(ranked[:2]) == tuple(t.index for t in stage.selected)
+    # The top two PGAs give nothing (as when everything there is blocked): the next two are searched.
+    real = planner._grasps
+    monkeypatch.setattr(planner, "_grasps", lambda f, b, p, scored: [] if {s.tile.index for s in scored} == set(ranked[:2])
+                        else real(f, b, p, scored))
+    cs = planner.detect_contacts(frame, bin, stage)
+    assert cs.searched[:2] == tuple(ranked[:2]) and len(cs.searched) >= 4 and cs.candidates
+    assert {c.tile_index for c in cs.candidates} <= set(cs.searched[2:])
+    # Without next_pgas only the selected PGAs are searched.
+    only = LearnedPlanner(cfg.with_overrides(perception={"next_pgas": False}))
+    monkeypatch.setattr(only, "_grasps", lambda *a: [])
+    cs = only.detect_contacts(frame, bin, stage)
+    assert cs.searched == tuple(ranked[:2]) and not cs.candidates and "O-PointNet found no contact" in cs.reason
 
 
 def test_missing_weights_name_the_file_and_the_fix(tmp_path):

@@ -1,0 +1,59 @@
+"""Rim couples from the 2.5D view (perception/edge_contacts.py) on an exact render of a box, and their
+restriction to rims near given points (what the learned planner passes: O-PointNet's positives)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cell.config import BinConfig, CameraConfig, GripperConfig, PerceptionConfig, default_intrinsics
+from cell.types import PGATile, RGBDFrame
+from perception.cloud import crop_to_bin, depth_to_points
+from perception.edge_contacts import EDGE_RADIUS, find_edge_contacts
+from perception.synthetic import Box, render_depth, top_down_pose
+
+BIN = BinConfig().geometry()
+CFG = PerceptionConfig()
+GRIP = GripperConfig()
+# A 40 mm wide (x), 130 mm long (y: too long for the 110 mm stroke), 40 mm tall box at the bin's centre, seen from 1 m above.
+X0, X1, TOP = 0.68, 0.72, 0.04
+
+
+def _scene():
+    intr = default_intrinsics(CameraConfig())
+    T = top_down_pose(0.7, 0.0, 1.0)
+    depth = render_depth(intr, T, 0.0, boxes=(Box((X0, -0.065, 0.0), (X1, 0.065, TOP)),))
+    frame = RGBDFrame(np.zeros((intr.height, intr.width, 3), np.uint8), depth, intr, T, 0.0)
+    pts, _ = depth_to_points(depth, intr, T)
+    tile = PGATile(index=0, row0=180, col0=260, row1=300, col1=380, score=1.0, n_couples=10)
+    return frame, tile, pts[crop_to_bin(pts, BIN)]
+
+
+def test_box_is_gripped_across_its_width_below_the_rims():
+    frame, tile, scene = _scene()
+    cs = find_edge_contacts(frame, tile, scene, BIN, CFG, GRIP)
+    assert len(cs) > 10
+    # Across x, pads 10-20 mm below the top. A rim is a top pixel with a lower one within EDGE_RADIUS, so the
+    # contacts lie on the top's outer 8 mm band: the width is at most the box's 40 mm and at least 24 mm.
+    assert np.all(np.abs(cs.baselines[:, 0]) > 0.95)
+    assert np.all((cs.widths > 0.024) & (cs.widths <= 0.0405))
+    assert np.all((cs.points[:, 2] <= TOP - 0.01) & (cs.points[:, 2] >= TOP - 0.0201))
+    x = cs.points[:, 0]
+    assert np.all(((x >= X0 - 0.0005) & (x <= X0 + EDGE_RADIUS)) | ((x <= X1 + 0.0005) & (x >= X1 - EDGE_RADIUS)))
+
+
+def test_near_points_keep_only_the_rims_close_to_them():
+    frame, tile, scene = _scene()
+    full = find_edge_contacts(frame, tile, scene, BIN, CFG, GRIP)
+    # Points on both long rims around y = 0.02: only couples with both contacts within 5 mm of them remain.
+    y = np.linspace(0.015, 0.025, 5)
+    near = np.concatenate([np.column_stack([np.full(5, x), y, np.full(5, TOP)]) for x in (X0, X1)])
+    cs = find_edge_contacts(frame, tile, scene, BIN, CFG, GRIP, near=near, near_radius=0.005)
+    assert 0 < len(cs) < len(full)
+    for p in (cs.points, cs.partners):
+        d = np.linalg.norm(p[:, None, :2] - near[None, :, :2], axis=-1).min(axis=1)
+        assert np.all(d <= 0.005 + 1e-9)
+    # The couples it keeps are couples of the unrestricted search (same rule, fewer rims).
+    assert np.all(np.abs(cs.baselines[:, 0]) > 0.95) and np.all((cs.widths > 0.024) & (cs.widths <= 0.0405))
+    # Near one rim only: no partner on the other side is close to a point, so no couple at all.
+    assert len(find_edge_contacts(frame, tile, scene, BIN, CFG, GRIP, near=near[:5])) == 0
+    assert len(find_edge_contacts(frame, tile, scene, BIN, CFG, GRIP, near=np.zeros((0, 3)))) == 0

@@ -85,7 +85,9 @@ class DetectContacts(py_trees.behaviour.Behaviour):
         self.bb.contacts = stage
         if not stage.candidates:
             return fail(self, self.bb, OutcomeKind.NO_GRASP, stage.reason or "no valid contact in the PGAs")
-        self.feedback_message = f"{len(stage.candidates)} candidates"
+        more = len(stage.searched) - len(self.bb.pgas.selected)
+        self.feedback_message = f"{len(stage.candidates)} candidates" + (
+            f" (the top PGAs gave no clear grasp: {more} more searched)" if more > 0 else "")
         return Status.SUCCESS
 
 

@@ -130,23 +130,33 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
     pairs = cKDTree(c[:, :2]).query_pairs(wmax, output_type="ndarray")
     if len(pairs) == 0:
         return ContactSet.empty()
-    # Both orientations: either point may be the first contact.
-    I = np.concatenate([pairs[:, 0], pairs[:, 1]])
-    J = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    # The tests below do not depend on which contact is the first (the two cones swap with the direction, the
+    # samples between the contacts and the two pads are the same), except the baseline window, which is kept per
+    # orientation: they run once per unordered pair, and both orientations are made at the end.
+    I, J = pairs[:, 0], pairs[:, 1]
     d = c[J] - c[I]
-    dist = np.linalg.norm(d, axis=1)
-    d /= np.maximum(dist, 1e-12)[:, None]
-    dh = d[:, :2] / np.maximum(np.linalg.norm(d[:, :2], axis=1), 1e-12)[:, None]
+    dist = np.sqrt(np.einsum("ij,ij->i", d, d))
+    hxy = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
     cos_a = math.cos(math.atan(cfg.friction))
-    cp = -(dh * out[I, :2]).sum(axis=1)
-    cq = (dh * out[J, :2]).sum(axis=1)
+    cp = -(d[:, 0] * out[I, 0] + d[:, 1] * out[I, 1]) / hxy
+    cq = (d[:, 0] * out[J, 0] + d[:, 1] * out[J, 1]) / hxy
+    dz = d[:, 2] / np.maximum(dist, 1e-12)
     dz_lo = math.cos(math.radians(cfg.baseline_angle_max_deg))
     dz_hi = math.cos(math.radians(cfg.baseline_angle_min_deg))
-    ok = (dist >= wmin) & (dist <= wmax) & (cp >= cos_a) & (cq >= cos_a) & (d[:, 2] >= dz_lo) & (d[:, 2] <= dz_hi)
-    I, J, d, dist, cp, cq = I[ok], J[ok], d[ok], dist[ok], cp[ok], cq[ok]
+    # The baseline window, per orientation (the same for both with the default 60-120 degrees).
+    fw = (dz >= dz_lo) & (dz <= dz_hi)
+    bw = (-dz >= dz_lo) & (-dz <= dz_hi)
+    ok = (dist >= wmin) & (dist <= wmax) & (cp >= cos_a) & (cq >= cos_a) & (fw | bw)
+    I, J, d, dist, cp, cq, fw, bw = I[ok], J[ok], d[ok], dist[ok], cp[ok], cq[ok], fw[ok], bw[ok]
     if I.size == 0:
         return ContactSet.empty()
+    d /= dist[:, None]
     scene = np.asarray(scene_points, dtype=np.float64).reshape(-1, 3)
+    off = gripper.finger_thickness / 2 + gripper.approach_clearance
+    # Only the scene around the couples matters (samples between the contacts, columns above the pads).
+    reach = off + gripper.finger_width / 2 + 0.005
+    box_lo, box_hi = c[:, :2].min(axis=0) - reach, c[:, :2].max(axis=0) + reach
+    scene = scene[np.all((scene[:, :2] >= box_lo) & (scene[:, :2] <= box_hi), axis=1)]
     if scene.shape[0] == 0:
         return ContactSet.empty()
     tree = cKDTree(scene[:, :2])
@@ -158,17 +168,21 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
         found = np.isfinite(dd)
         zs = np.where(found, scene[np.minimum(idx, len(scene) - 1), 2], -np.inf)
         solid &= zs >= zmin
-    I, J, d, dist, cp, cq = I[solid], J[solid], d[solid], dist[solid], cp[solid], cq[solid]
+    I, J, d, dist, cp, cq, fw, bw = I[solid], J[solid], d[solid], dist[solid], cp[solid], cq[solid], fw[solid], bw[solid]
     if I.size == 0:
         return ContactSet.empty()
-    off = gripper.finger_thickness / 2 + gripper.approach_clearance
     pad_p = c[I] - d * off
     pad_q = c[J] + d * off
     radius = gripper.finger_width / 2 - COLUMN_TOL
     free = ~_blocked_pads(pad_p, scene, radius) & ~_blocked_pads(pad_q, scene, radius)
     free &= bin.contains_xy(pad_p[:, :2], gripper.finger_thickness)
     free &= bin.contains_xy(pad_q[:, :2], gripper.finger_thickness)
-    I, J, d, dist, cp, cq = I[free], J[free], d[free], dist[free], cp[free], cq[free]
+    # Both orientations: (I, J) with direction d, and (J, I) with -d, whose cones are the other way round.
+    valid = np.concatenate([free & fw, free & bw])
+    I, J = np.concatenate([I, J])[valid], np.concatenate([J, I])[valid]
+    d = np.concatenate([d, -d])[valid]
+    dist = np.concatenate([dist, dist])[valid]
+    cp, cq = np.concatenate([cp, cq])[valid], np.concatenate([cq, cp])[valid]
     if I.size == 0:
         return ContactSet.empty()
     worst = np.minimum(cp, cq)

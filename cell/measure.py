@@ -18,6 +18,7 @@ import numpy as np
 
 from cell.config import load_config
 from cell.errors import CellError
+from planning.planner import DEFAULT_PLANNER
 
 
 def measure(config: Path | None, seeds: list[int], objects: int, planner: str, log_dir: Path | None) -> dict:
@@ -78,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m cell.measure", description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
     p.add_argument("--objects", type=int, default=10)
-    p.add_argument("--planner", default="geometric")
+    p.add_argument("--planner", default=DEFAULT_PLANNER)
     p.add_argument("--config", type=Path, default=None)
     p.add_argument("--log-dir", type=Path, default=None, help="keep the MCAP files here (default: discarded)")
     p.add_argument("--json", type=Path, default=None, help="write the figures as JSON")

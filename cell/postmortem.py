@@ -35,6 +35,7 @@ import numpy as np
 
 from cell.errors import CellError, InputError
 from cell.mcap_read import LoggedMessage, read_log
+from planning.planner import DEFAULT_PLANNER
 
 __all__ = ["CycleLog", "RunLog", "cycle_report", "load_run", "main", "replay", "summarize"]
 
@@ -636,7 +637,7 @@ def compare_grasps(logged, replayed) -> tuple[bool, dict[str, float]]:
     return same, {"centre_m": dc, "approach_deg": da, "baseline_deg": db, "width_m": dw}
 
 
-def replay(run: RunLog, planner_name: str = "geometric", cycles: list[int] | None = None,
+def replay(run: RunLog, planner_name: str = DEFAULT_PLANNER, cycles: list[int] | None = None,
            baseline: str | None = None) -> dict[str, Any]:
     """Run ``planner_name`` on every logged capture (or ``cycles``) and compare its choice with the reference:
     the logged choice, or with ``baseline`` the choice of that planner replayed on the same frames (a regression
@@ -733,7 +734,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--cycle", type=int, default=None, help="everything about cycle N, with pictures")
     p.add_argument("--plots", action="store_true", help="PNG plots of timings and outcomes over the run")
     p.add_argument("--replay", action="store_true", help="run today's planner on the logged frames and compare")
-    p.add_argument("--planner", default="geometric", help="the planner --replay runs (default geometric)")
+    p.add_argument("--planner", default=DEFAULT_PLANNER, help=f"the planner --replay runs (default {DEFAULT_PLANNER})")
     p.add_argument("--baseline", default=None, metavar="PLANNER",
                    help="with --replay: compare against this planner replayed on the same frames, not the log")
     p.add_argument("--out", type=Path, default=None, help="where PNGs go (default: RUN-postmortem/ beside the file)")

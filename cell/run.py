@@ -19,6 +19,7 @@ import structlog
 from cell.config import CellConfig, load_config
 from cell.errors import CellError, ConfigError
 from cell.types import CycleTimings, OutcomeKind, PickOutcome, PlanTimings
+from planning.planner import DEFAULT_PLANNER, planner_names
 
 #: A cycle that has not finished after this many ticks is stopped as a hung tree.
 MAX_TICKS_PER_CYCLE = 20000
@@ -108,7 +109,7 @@ def build_config(args: argparse.Namespace) -> CellConfig:
 class CellRunner:
     """Owns the backend, planner, tree and recorder of one run; ticks the tree cycle by cycle."""
 
-    def __init__(self, cfg: CellConfig, planner_name: str = "geometric", echo=print, recorder=None,
+    def __init__(self, cfg: CellConfig, planner_name: str = DEFAULT_PLANNER, echo=print, recorder=None,
                  backend=None, planner_timeout_s: float = 30.0, operator=None, interactive: bool = False):
         import py_trees
 
@@ -510,7 +511,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--objects", type=int, default=None, help="sim: objects dropped into the bin")
     p.add_argument("--seed", type=int, default=None, help="sim: seed of the scene and the noise")
     p.add_argument("--max-cycles", type=int, default=None, help="stop after this many cycles")
-    p.add_argument("--planner", default="geometric", help="geometric (default) or module:callable")
+    p.add_argument("--planner", default=DEFAULT_PLANNER, help=f"{', '.join(planner_names())} or module:callable "
+                   f"(default {DEFAULT_PLANNER})")
     p.add_argument("--summary", type=Path, default=None, help="write the final summary as JSON here")
     p.add_argument("--log-dir", default=None, help="directory of the MCAP files (default logs/)")
     p.add_argument("--no-depth-noise", action="store_true", help="sim: perfect depth")

@@ -26,6 +26,7 @@ import structlog
 
 from cell.errors import CellError, ConfigError
 from cell.types import OutcomeKind
+from planning.planner import DEFAULT_PLANNER
 
 
 def rss_mb() -> float:
@@ -231,7 +232,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--fault-rate", type=float, default=0.05, help="probability per cycle of one injected fault")
     p.add_argument("--faults", nargs="*", default=None,
                    help="faults drawn by the rate (default: every recoverable one, docs/faults.md)")
-    p.add_argument("--planner", default="geometric")
+    p.add_argument("--planner", default=DEFAULT_PLANNER)
     p.add_argument("--config", type=Path, default=None, help="TOML config (its [sim], [cycle] ... apply)")
     p.add_argument("--log-dir", type=Path, default=Path("logs"), help="MCAP folder (default logs/)")
     p.add_argument("--rotate-mb", type=float, default=100.0, help="start a new MCAP file past this size")

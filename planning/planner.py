@@ -33,6 +33,7 @@ from planning.selection import select_grasps
 __all__ = [
     "Planner",
     "StagedPlanner",
+    "DEFAULT_PLANNER",
     "GeometricPlanner",
     "make_planner",
     "as_staged",
@@ -43,6 +44,8 @@ __all__ = [
     "OBJECT_HEIGHT",
 ]
 
+#: The planner the cell's commands use unless told otherwise (``--planner``).
+DEFAULT_PLANNER = "geometric"
 #: Grasps that ``plan`` returns (clear of collisions, best first); the tree takes as many as it may try.
 CLEAR_GRASPS = 3
 #: A frame with a smaller fraction of valid depth pixels is not planned on.

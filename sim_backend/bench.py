@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from cell.errors import CellError, ConfigError
-from planning.planner import PLANNER_FAILED
+from planning.planner import DEFAULT_PLANNER, PLANNER_FAILED
 
 #: Failed attempts in a row that end a round (the VGN/GIGA rule).
 CONSECUTIVE_FAILURES = 2
@@ -45,7 +45,7 @@ STAGES = ("cloud_s", "pga_s", "contacts_s", "grasps_s", "total_s")
 
 @dataclass(frozen=True)
 class BenchSetting:
-    planner: str = "geometric"
+    planner: str = DEFAULT_PLANNER
     objects: int = 10
     rounds: int = 100
     seed: int = 0
@@ -417,7 +417,8 @@ def fig7_plot(folders: list[Path], out: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim_backend.bench", description=__doc__.splitlines()[0])
-    p.add_argument("--planner", default="geometric", help="geometric, topdown, learned or package.module:callable")
+    p.add_argument("--planner", default=DEFAULT_PLANNER,
+                   help=f"geometric, topdown, learned or package.module:callable (default {DEFAULT_PLANNER})")
     p.add_argument("--objects", type=int, default=10)
     p.add_argument("--rounds", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)

@@ -45,7 +45,7 @@ __all__ = [
 ]
 
 #: The planner the cell's commands use unless told otherwise (``--planner``).
-DEFAULT_PLANNER = "geometric"
+DEFAULT_PLANNER = "learned"
 #: Grasps that ``plan`` returns (clear of collisions, best first); the tree takes as many as it may try.
 CLEAR_GRASPS = 3
 #: A frame with a smaller fraction of valid depth pixels is not planned on.

@@ -33,7 +33,8 @@ def test_full_sim_run_of_five_objects(tmp_path, capsys):
     s = json.loads(summary_file.read_text())
     assert set(SUMMARY_KEYS) <= set(s)
     assert s["objects"] == 5
-    # This seeded scene is cleared by the geometric planner (measured: 5 of 5).
+    # This seeded scene is cleared by the default (learned) planner (measured: 5 of 5 in 8 attempts; the geometric
+    # planner: 5 of 5 too).
     assert s["picked"] >= 4
     assert s["attempts"] >= s["picked"]
     assert 0 < s["success_rate"] <= 1 and 0 <= s["collision_free_rate"] <= 1

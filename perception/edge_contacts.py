@@ -134,10 +134,14 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
     # samples between the contacts and the two pads are the same), except the baseline window, which is kept per
     # orientation: they run once per unordered pair, and both orientations are made at the end.
     I, J = pairs[:, 0], pairs[:, 1]
+    cos_a = math.cos(math.atan(cfg.friction))
+    # Necessary for both cones (each within atan(mu) of the direction): the outward directions differ from
+    # opposite by at most 2 atan(mu). A cheap cut before the exact tests (a small tolerance keeps it exact).
+    facing = out[I, 0] * out[J, 0] + out[I, 1] * out[J, 1] <= -math.cos(2 * math.atan(cfg.friction)) + 1e-9
+    I, J = I[facing], J[facing]
     d = c[J] - c[I]
     dist = np.sqrt(np.einsum("ij,ij->i", d, d))
     hxy = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
-    cos_a = math.cos(math.atan(cfg.friction))
     cp = -(d[:, 0] * out[I, 0] + d[:, 1] * out[I, 1]) / hxy
     cq = (d[:, 0] * out[J, 0] + d[:, 1] * out[J, 1]) / hxy
     dz = d[:, 2] / np.maximum(dist, 1e-12)
@@ -147,7 +151,7 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
     fw = (dz >= dz_lo) & (dz <= dz_hi)
     bw = (-dz >= dz_lo) & (-dz <= dz_hi)
     ok = (dist >= wmin) & (dist <= wmax) & (cp >= cos_a) & (cq >= cos_a) & (fw | bw)
-    I, J, d, dist, cp, cq, fw, bw = I[ok], J[ok], d[ok], dist[ok], cp[ok], cq[ok], fw[ok], bw[ok]
+    I, J, d, dist, cp, cq, fw, bw = (a[ok] for a in (I, J, d, dist, cp, cq, fw, bw))
     if I.size == 0:
         return ContactSet.empty()
     d /= dist[:, None]
@@ -160,25 +164,25 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
     if scene.shape[0] == 0:
         return ContactSet.empty()
     tree = cKDTree(scene[:, :2])
-    solid = np.ones(I.size, dtype=bool)
-    zmin = np.minimum(c[I, 2], c[J, 2])
-    for f in (0.25, 0.5, 0.75):
+    # Each test keeps the pairs that pass it, so the next runs on fewer (the middle sample cuts the most).
+    for f in (0.5, 0.25, 0.75):
         xy = c[I, :2] + f * (c[J, :2] - c[I, :2])
         dd, idx = tree.query(xy, distance_upper_bound=0.004)
-        found = np.isfinite(dd)
-        zs = np.where(found, scene[np.minimum(idx, len(scene) - 1), 2], -np.inf)
-        solid &= zs >= zmin
-    I, J, d, dist, cp, cq, fw, bw = I[solid], J[solid], d[solid], dist[solid], cp[solid], cq[solid], fw[solid], bw[solid]
+        zs = np.where(np.isfinite(dd), scene[np.minimum(idx, len(scene) - 1), 2], -np.inf)
+        solid = zs >= np.minimum(c[I, 2], c[J, 2])
+        I, J, d, dist, cp, cq, fw, bw = (a[solid] for a in (I, J, d, dist, cp, cq, fw, bw))
     if I.size == 0:
         return ContactSet.empty()
-    pad_p = c[I] - d * off
-    pad_q = c[J] + d * off
     radius = gripper.finger_width / 2 - COLUMN_TOL
-    free = ~_blocked_pads(pad_p, scene, radius) & ~_blocked_pads(pad_q, scene, radius)
-    free &= bin.contains_xy(pad_p[:, :2], gripper.finger_thickness)
-    free &= bin.contains_xy(pad_q[:, :2], gripper.finger_thickness)
+    for side in (-1.0, 1.0):  # the first contact's pad, then the partner's
+        pad = (c[I] if side < 0 else c[J]) + side * d * off
+        free = bin.contains_xy(pad[:, :2], gripper.finger_thickness)
+        free[free] = ~_blocked_pads(pad[free], scene, radius)
+        I, J, d, dist, cp, cq, fw, bw = (a[free] for a in (I, J, d, dist, cp, cq, fw, bw))
+        if I.size == 0:
+            return ContactSet.empty()
     # Both orientations: (I, J) with direction d, and (J, I) with -d, whose cones are the other way round.
-    valid = np.concatenate([free & fw, free & bw])
+    valid = np.concatenate([fw, bw])
     I, J = np.concatenate([I, J])[valid], np.concatenate([J, I])[valid]
     d = np.concatenate([d, -d])[valid]
     dist = np.concatenate([dist, dist])[valid]

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from cell.config import BinConfig, CameraConfig, GripperConfig, PerceptionConfig, default_intrinsics
+from cell.config import (BinConfig, CameraConfig, GripperConfig, PerceptionConfig,
+                         default_intrinsics)
 from cell.types import PGATile, RGBDFrame
 from perception.cloud import crop_to_bin, depth_to_points
 from perception.edge_contacts import EDGE_RADIUS, find_edge_contacts
@@ -14,7 +15,8 @@ from perception.synthetic import Box, render_depth, top_down_pose
 BIN = BinConfig().geometry()
 CFG = PerceptionConfig()
 GRIP = GripperConfig()
-# A 40 mm wide (x), 130 mm long (y: too long for the 110 mm stroke), 40 mm tall box at the bin's centre, seen from 1 m above.
+# A 40 mm wide (x), 130 mm long (y: too long for the 110 mm stroke), 40 mm tall box at the bin's centre, seen
+# from 1 m above.
 X0, X1, TOP = 0.68, 0.72, 0.04
 
 

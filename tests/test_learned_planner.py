@@ -51,7 +51,8 @@ def test_learned_planner_finds_a_grasp_on_a_lone_object():
     from perception.contact_labels import LABEL_RADIUS
 
     assert result.candidates
-    scored, _ = planner._score(frame, cfg.bin.geometry(), [t for t in result.tiles if t.index in result.selected_tiles])
+    selected = [t for t in result.tiles if t.index in result.selected_tiles]
+    scored, _ = planner._score(frame, cfg.bin.geometry(), selected)
     pos = np.concatenate([s.points[s.scores > cfg.perception.score_threshold] for s in scored])
     for c in result.candidates:
         for pad in (c.contact, c.contact + c.width * c.baseline):
@@ -79,7 +80,8 @@ def test_next_pgas_are_searched_when_the_top_ones_give_no_grasp(monkeypatch):
     assert len(ranked) >= 6 and tuple(ranked[:2]) == tuple(t.index for t in stage.selected)
     # The top two PGAs give nothing (as when everything there is blocked): the next two are searched.
     real = planner._grasps
-    monkeypatch.setattr(planner, "_grasps", lambda f, b, p, scored: [] if {s.tile.index for s in scored} == set(ranked[:2])
+    top2 = set(ranked[:2])
+    monkeypatch.setattr(planner, "_grasps", lambda f, b, p, scored: [] if {s.tile.index for s in scored} == top2
                         else real(f, b, p, scored))
     cs = planner.detect_contacts(frame, bin, stage)
     assert cs.searched[:2] == tuple(ranked[:2]) and len(cs.searched) >= 4 and cs.candidates

@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from cell.config import GripperConfig, PerceptionConfig
@@ -54,15 +55,17 @@ def _grid_points(frame: RGBDFrame, box: tuple[int, int, int, int]) -> np.ndarray
     mask = np.zeros((K.height, K.width), dtype=bool)
     mask[r0:r1, c0:c1] = True
     pts, pix = depth_to_points(frame.depth, K, frame.T_base_camera, mask)
-    grid = np.full((K.height * K.width, 3), np.nan, dtype=np.float64)
-    grid[pix] = pts
-    return grid.reshape(K.height, K.width, 3)[r0:r1, c0:c1]
+    h, w = r1 - r0, c1 - c0
+    grid = np.full((h * w, 3), np.nan, dtype=np.float64)
+    grid[(pix // K.width - r0) * w + (pix % K.width - c0)] = pts
+    return grid.reshape(h, w, 3)
 
 
 def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rim pixels of the tile: (points (M,3), outward directions (M,3) horizontal unit, drop heights (M,))."""
     K = frame.intrinsics
-    depth_c = float(np.nanmedian(np.where(frame.depth > 0, frame.depth, np.nan))) if np.any(frame.depth > 0) else 1.0
+    valid = frame.depth[frame.depth > 0]
+    depth_c = float(np.median(valid)) if valid.size else 1.0
     k = max(1, int(round(EDGE_RADIUS * K.fx / max(depth_c, 1e-3))))
     r0 = max(tile.row0 - k, 0)
     c0 = max(tile.col0 - k, 0)
@@ -71,20 +74,31 @@ def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry) -> tuple[np.nd
     P = _grid_points(frame, (r0, r1, c0, c1))
     h, w = P.shape[:2]
     z = P[..., 2]
-    acc = np.zeros((h, w, 2))
+    offsets = [(dv, du) for dv in range(-k, k + 1) for du in range(-k, k + 1)
+               if not (dv == 0 and du == 0) and dv * dv + du * du <= k * k]
+    # The lowest neighbour in the disc (invalid pixels never count as lower) gives the drop, and says which
+    # pixels are rims at all; the outward direction is then summed over the rim pixels only.
+    zf = np.where(np.isfinite(z), z, np.inf)
+    foot = np.zeros((2 * k + 1, 2 * k + 1), dtype=bool)
+    for dv, du in offsets:
+        foot[k + dv, k + du] = True
+    lowest = ndimage.minimum_filter(zf, footprint=foot, mode="constant", cval=np.inf)
+    with np.errstate(invalid="ignore"):
+        cand = np.isfinite(z) & (lowest - z < -MIN_DROP)
+    rr, cc = np.nonzero(cand)
     drop = np.zeros((h, w))
+    drop[rr, cc] = z[rr, cc] - lowest[rr, cc]
+    acc = np.zeros((h, w, 2))
     pad = np.full((h + 2 * k, w + 2 * k, 3), np.nan)
     pad[k:k + h, k:k + w] = P
+    pc = P[rr, cc]
+    sub = np.zeros((len(rr), 2))
     with np.errstate(invalid="ignore"):
-        for dv in range(-k, k + 1):
-            for du in range(-k, k + 1):
-                if (dv == 0 and du == 0) or dv * dv + du * du > k * k:
-                    continue
-                nb = pad[k + dv:k + dv + h, k + du:k + du + w]
-                dz = nb[..., 2] - z
-                lower = dz < -MIN_DROP
-                acc += np.where(lower[..., None], nb[..., :2] - P[..., :2], 0.0)
-                drop = np.where(lower, np.maximum(drop, -dz), drop)
+        for dv, du in offsets:
+            nb = pad[rr + k + dv, cc + k + du]
+            lower = nb[:, 2] - pc[:, 2] < -MIN_DROP
+            sub += np.where(lower[:, None], nb[:, :2] - pc[:, :2], 0.0)
+    acc[rr, cc] = sub
     # Only rims inside the tile itself (the margin was there to see the drops).
     inside = np.zeros((h, w), dtype=bool)
     inside[tile.row0 - r0:tile.row1 - r0, tile.col0 - c0:tile.col1 - c0] = True

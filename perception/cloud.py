@@ -86,16 +86,43 @@ def depth_to_points(depth: np.ndarray, intrinsics: CameraIntrinsics, T_base_came
     z = d[pixel]
     x = rx[pixel] * z
     y = ry[pixel] * z
+    return _to_base(T, x, y, z), pixel
+
+
+def _to_base(T: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """(N, 3) float32 base-frame points of camera-frame coordinates (float32 arithmetic, one column at a time)."""
     R = T[:3, :3].astype(np.float32)
     t = T[:3, 3].astype(np.float32)
-    points = np.empty((pixel.size, 3), dtype=np.float32)
+    points = np.empty((z.size, 3), dtype=np.float32)
     for k in range(3):
         col = R[k, 0] * x
         col += R[k, 1] * y
         col += R[k, 2] * z
         col += t[k]
         points[:, k] = col
-    return points, pixel
+    return points
+
+
+def depth_to_grid(depth: np.ndarray, intrinsics: CameraIntrinsics, T_base_camera: np.ndarray,
+                  box: tuple[int, int, int, int]) -> np.ndarray:
+    """The base-frame points of an image box ``(row0, row1, col0, col1)`` as an (h, w, 3) float64 grid, NaN where
+    the depth is invalid: :func:`depth_to_points`'s arithmetic (the same float32 values), on the box only."""
+    r0, r1, c0, c1 = box
+    h, w = intrinsics.height, intrinsics.width
+    depth = np.asarray(depth)
+    if depth.shape != (h, w):
+        raise InputError(f"depth image is {depth.shape}, intrinsics say {(h, w)}")
+    T = check_transform(T_base_camera, "T_base_camera")
+    rx, ry = _pixel_rays(intrinsics)
+    d = depth.astype(np.float32, copy=False)[r0:r1, c0:c1]
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(d) & (d > 0)
+    z = d[valid]
+    x = rx.reshape(h, w)[r0:r1, c0:c1][valid] * z
+    y = ry.reshape(h, w)[r0:r1, c0:c1][valid] * z
+    grid = np.full(d.shape + (3,), np.nan, dtype=np.float64)
+    grid[valid] = _to_base(T, x, y, z)
+    return grid
 
 
 def _project(points_base: np.ndarray, intrinsics: CameraIntrinsics, T_base_camera: np.ndarray

@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 
 from cell.config import GripperConfig, PerceptionConfig
 from cell.types import BinGeometry, PGATile, RGBDFrame
-from perception.cloud import depth_to_points
+from perception.cloud import depth_to_grid
 from perception.contacts_rule import COLUMN_TOL, WIDTH_MARGIN, ContactSet, _blocked_pads
 
 #: Neighbourhood (m) in which a rim pixel looks for the drop beside it.
@@ -50,15 +50,7 @@ MAX_RIM_POINTS = 800
 
 def _grid_points(frame: RGBDFrame, box: tuple[int, int, int, int]) -> np.ndarray:
     """(h, w, 3) base-frame points of the image box, NaN where the depth is invalid."""
-    r0, r1, c0, c1 = box
-    K = frame.intrinsics
-    mask = np.zeros((K.height, K.width), dtype=bool)
-    mask[r0:r1, c0:c1] = True
-    pts, pix = depth_to_points(frame.depth, K, frame.T_base_camera, mask)
-    h, w = r1 - r0, c1 - c0
-    grid = np.full((h * w, 3), np.nan, dtype=np.float64)
-    grid[(pix // K.width - r0) * w + (pix % K.width - c0)] = pts
-    return grid.reshape(h, w, 3)
+    return depth_to_grid(frame.depth, frame.intrinsics, frame.T_base_camera, box)
 
 
 def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

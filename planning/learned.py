@@ -14,7 +14,8 @@ Points with score > ``perception.score_threshold`` (the positives) become grasps
   the finger tips below the rim): pads below the rim, closing across the object, the opening the measured
   width. A grasp's score is the lower of its two contacts' nearest positive scores. The network decides
   *where* to grasp; the depth image gives the pose, which the single view shows better than one point's
-  normal does (README, *Training*: the literal pose below picked 47.5 % in the sim, the rim couples ~77 %).
+  normal does (README, *Training*: on the Table I benchmark the literal pose below picked 47.5 % of its attempts
+  on 30 rounds, the rim couples 79.0 % on 100).
 - otherwise the paper's eqs. (1)-(4) at each positive point: ``p`` the point, ``w`` the upper edge of its best
   width class (the paper takes the centre; a too-narrow opening lands a finger on the object), ``b`` the inward
   surface normal of the cloud tilted toward horizontal within its friction cone

@@ -8,7 +8,7 @@ over the run, faults: fault cycles, safety stops seen on /robot/state, warnings 
   PGA tiles and their scores, the candidate grasps and the chosen one drawn; the robot's TCP path (from the
   base->tcp transforms logged with /robot/state).
 - ``--plots``: PNG plots of the stage timings and the outcomes over the run in ``--out``.
-- ``--replay``: runs today's planner (``--planner``, default geometric) on the frames logged in the run, with the
+- ``--replay``: runs today's planner (``--planner``, default the learned one) on the frames logged in the run, with the
   run's own config, and reports each cycle where its choice differs from the logged one (a regression check
   after retraining or a planner change); ``--baseline OLD`` compares with planner OLD replayed on the same
   frames instead (the log keeps depth in millimetres, so a sim run's own planner can differ from its log).

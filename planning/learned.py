@@ -158,17 +158,19 @@ class LearnedPlanner:
         from perception.o_pointnet import width_centres
 
         pc = self.cfg.perception
-        thr = pc.score_threshold
-        pos = [(t, t_pts[sc > thr], nrm[sc > thr], sc[sc > thr], wc[sc > thr]) for t, t_pts, nrm, sc, wc in scored]
-        pos = [p for p in pos if len(p[1])]
+        pos = []  # per tile, its positive points only
+        for s in scored:
+            m = s.scores > pc.score_threshold
+            if m.any():
+                pos.append(_Scored(s.tile, s.points[m], s.normals[m], s.scores[m], s.width_classes[m]))
         if not pos:
             return []
         if pc.refine_learned:
             # A positive point says a valid contact lies within the labels' radius (eq. 5): the rims there.
-            P = np.concatenate([p[1] for p in pos])
-            S = np.concatenate([p[3] for p in pos])
+            P = np.concatenate([p.points for p in pos])
+            S = np.concatenate([p.scores for p in pos])
             tree = cKDTree(P[:, :2])
-            tiles = [p[0] for p in pos]
+            tiles = [p.tile for p in pos]
             if tiles[0].index < 0:  # the ablation's whole-bin cloud: its rims are paired tile by tile
                 from perception.pga_rule import make_tiles
 

@@ -48,7 +48,9 @@ def _wait(dev, timeout_s: float = 10.0, every=None):
 
 @pytest.fixture(scope="module")
 def emu():
-    with URControllerEmulator(HOST_MAIN) as e:
+    # A stop's safety mode reaches the receive stream 0.2 s after the control stream shows the script halted,
+    # as two RTDE streams of a loaded controller can: the backend must still report the stop by its name.
+    with URControllerEmulator(HOST_MAIN, safety_report_lag_s=0.2) as e:
         yield e
 
 
@@ -191,6 +193,28 @@ def test_protective_stop_during_a_move_then_the_5_s_rule_then_recovery(arm, emu)
     arm.move_joints(q0, 1.0, 2.0)
     assert _wait(arm).status is MotionStatus.SUCCEEDED
     assert _until(lambda: np.allclose(arm.state().joints, q0, rtol=0, atol=1e-6))
+
+
+def test_a_script_stopped_without_a_safety_stop_is_reported_as_stopped_and_recovered(arm, emu):
+    # Someone presses stop on the pendant (here: the dashboard's `stop`) during a move; the safety mode stays
+    # normal, so after the backend's short wait for a late safety mode the move fails as a stopped script.
+    import socket
+
+    q0 = arm.state().joints
+    arm.move_joints(q0 + np.array([0.5, 0, 0, 0, 0, 0]), speed=0.3, accel=1.0)
+    time.sleep(0.2)
+    with socket.create_connection((HOST_MAIN, 29999), timeout=5.0) as s:
+        s.recv(1024)   # the dashboard's banner
+        s.sendall(b"stop\n")
+        assert b"Stopped" in s.recv(1024)
+    t_stop = time.monotonic()
+    p = _wait(arm)
+    assert p.status is MotionStatus.FAILED and "control script stopped" in p.message, p.message
+    assert "recover()" in p.message and time.monotonic() - t_stop >= 0.5   # the grace was waited, not skipped
+    assert arm.state().safety is SafetyStatus.NORMAL
+    arm.recover()
+    arm.move_joints(q0, 1.0, 2.0)
+    assert _wait(arm).status is MotionStatus.SUCCEEDED
 
 
 def test_emergency_stop_is_reported_and_recover_refuses_with_the_reason(arm, emu):

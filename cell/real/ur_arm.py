@@ -70,6 +70,10 @@ UR_SAFETY_MODES: dict[int, tuple[SafetyStatus, str, str]] = {
 }
 _SAFEGUARD_MODES = (5, 12, 13)
 _PROTECTIVE_STOP = 3
+#: How long a stopped control script with a normal safety mode is watched before it is reported as stopped
+#: (host seconds; half of it must also pass in the receive stream's controller time), so that a protective
+#: stop is reported by its name rather than as "the control script stopped".
+_SCRIPT_STOP_GRACE_S = 0.5
 
 _RETIRED: list = []   # SDK clients whose destructor would abort the process (see the module docstring)
 
@@ -131,6 +135,10 @@ class _Target:
     value: np.ndarray         # q (6,) or T_base_tcp (4, 4)
     op_before: int            # async operation id before the move was sent
     t_sent: float
+    #: (host monotonic, RTDE receive timestamp) when the control script was first seen stopped with the safety
+    #: mode still normal: the control and receive interfaces read separate RTDE streams, so the stop that ended
+    #: the script can reach the safety mode a few samples later.
+    script_stop_seen: tuple[float, float] | None = None
 
 
 class URArm(Arm):
@@ -481,6 +489,14 @@ class URArm(Arm):
                 self._fail(f"the controller never started the {tgt.kind} move: {self._why_refused(c)}")
                 return self._status
             if not c.control.isProgramRunning():
+                now, ts = time.monotonic(), float(c.receive.getTimestamp())
+                if tgt.script_stop_seen is None:
+                    tgt.script_stop_seen = (now, ts)
+                t0, ts0 = tgt.script_stop_seen
+                waited = now - t0
+                if waited < _SCRIPT_STOP_GRACE_S or (ts - ts0 < _SCRIPT_STOP_GRACE_S / 2
+                                                     and waited < 4 * _SCRIPT_STOP_GRACE_S):
+                    return self._status   # the receive stream may not show the safety stop yet
                 self._fail(f"the {tgt.kind} move ended with the control script stopped: {self._why_refused(c)}")
                 return self._status
             ok, detail = self._reached(c, tgt)

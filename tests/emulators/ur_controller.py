@@ -204,6 +204,9 @@ class EmulatorOptions:
     q_start: tuple[float, ...] = (1.571, -1.5, 1.5, -1.571, -1.571, 0.0)
     unlock_delay_s: float = 5.0
     remote_control: bool = True
+    #: A stop's safety mode reaches the data packages this long after the stop halted the script (seconds):
+    #: ur-rtde's control and receive interfaces read separate RTDE streams, which can disagree for a few samples.
+    safety_report_lag_s: float = 0.0
 
 
 @dataclass
@@ -261,14 +264,17 @@ class _Controller:
         T = self.kin.fk(q) @ self.tcp
         T2 = self.kin.fk(q + 0.002 * qd) @ self.tcp
         tcp_speed = [*((T2[:3, 3] - T[:3, 3]) / 0.002), 0.0, 0.0, 0.0]
-        bits = 1 << BIT_NORMAL if self.safety_mode == SAFETY_NORMAL else 0
-        if self.safety_mode == SAFETY_PROTECTIVE_STOP:
+        sm = self.safety_mode
+        if sm != SAFETY_NORMAL and t < self.safety_since + self.opts.safety_report_lag_s:
+            sm = SAFETY_NORMAL   # the stop has halted the script, its safety mode is not in the stream yet
+        bits = 1 << BIT_NORMAL if sm == SAFETY_NORMAL else 0
+        if sm == SAFETY_PROTECTIVE_STOP:
             bits |= 1 << BIT_PROTECTIVE
-        if self.safety_mode == SAFETY_ROBOT_EMERGENCY_STOP:
+        if sm == SAFETY_ROBOT_EMERGENCY_STOP:
             bits |= (1 << BIT_ROBOT_ESTOP) | (1 << BIT_ESTOP)
         status = (1 if self.robot_mode == ROBOT_MODE_RUNNING else 0) | (2 if self.runtime == RUNTIME_PLAYING else 0)
         return {"timestamp": t - self.t_boot, "q": q, "qd": qd, "tcp": _pose_vec(T), "tcp_speed": tcp_speed,
-                "robot_mode": self.robot_mode, "safety_mode": self.safety_mode, "safety_bits": bits,
+                "robot_mode": self.robot_mode, "safety_mode": sm, "safety_bits": bits,
                 "runtime": self.runtime, "status_bits": status, "out_int": list(self.out_int),
                 "out_double": list(self.out_double), "din": self.digital_in, "dout": self.digital_out,
                 "payload": self.payload, "cog": list(self.payload_cog)}

@@ -8,6 +8,7 @@ along the optical axis). Depth images are metric (metres, float32) with 0 meanin
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -171,15 +172,18 @@ class Grasp:
     tile_index: int = -1
 
     def __post_init__(self) -> None:
+        # Planners make hundreds of grasps per frame: the checks use array methods, not numpy's wrappers.
         for name in ("contact", "approach", "baseline"):
-            v = np.asarray(getattr(self, name), dtype=float)
-            if v.shape != (3,) or not np.all(np.isfinite(v)):
+            v = np.array(getattr(self, name), dtype=float)   # a copy, made read-only
+            if v.shape != (3,) or not np.isfinite(v).all():
                 raise InputError(f"grasp {name} must be a finite 3-vector, got {v!r}")
-            object.__setattr__(self, name, _as_readonly(v))
-        if not (np.isfinite(self.width) and self.width >= 0):
+            v.setflags(write=False)
+            object.__setattr__(self, name, v)
+        if not (math.isfinite(self.width) and self.width >= 0):
             raise InputError(f"grasp width must be finite and >= 0, got {self.width}")
         for name in ("approach", "baseline"):
-            n = float(np.linalg.norm(getattr(self, name)))
+            v = getattr(self, name)
+            n = math.sqrt(float(v @ v))
             if abs(n - 1.0) > 1e-6:
                 raise InputError(f"grasp {name} must be unit length, got norm {n:.6f}")
         if abs(float(self.approach @ self.baseline)) > 1e-6:

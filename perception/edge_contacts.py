@@ -53,12 +53,20 @@ def _grid_points(frame: RGBDFrame, box: tuple[int, int, int, int]) -> np.ndarray
     return depth_to_grid(frame.depth, frame.intrinsics, frame.T_base_camera, box)
 
 
-def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rim pixels of the tile: (points (M,3), outward directions (M,3) horizontal unit, drop heights (M,))."""
-    K = frame.intrinsics
+def rim_radius_px(frame: RGBDFrame) -> int:
+    """``EDGE_RADIUS`` in pixels at the frame's median valid depth (one value per frame: compute it once when
+    several tiles of a frame are searched)."""
     valid = frame.depth[frame.depth > 0]
     depth_c = float(np.median(valid)) if valid.size else 1.0
-    k = max(1, int(round(EDGE_RADIUS * K.fx / max(depth_c, 1e-3))))
+    return max(1, int(round(EDGE_RADIUS * frame.intrinsics.fx / max(depth_c, 1e-3))))
+
+
+def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry, k: int | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rim pixels of the tile: (points (M,3), outward directions (M,3) horizontal unit, drop heights (M,)).
+    ``k``: the neighbourhood radius in pixels, :func:`rim_radius_px` when not given."""
+    K = frame.intrinsics
+    k = rim_radius_px(frame) if k is None else int(k)
     r0 = max(tile.row0 - k, 0)
     c0 = max(tile.col0 - k, 0)
     r1 = min(tile.row1 + k, K.height)
@@ -108,12 +116,13 @@ def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry) -> tuple[np.nd
 
 def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray, bin: BinGeometry,
                        cfg: PerceptionConfig, gripper: GripperConfig, near: np.ndarray | None = None,
-                       near_radius: float = 0.004) -> ContactSet:
+                       near_radius: float = 0.004, rim_px: int | None = None) -> ContactSet:
     """Antipodal contacts on the sides below the rims in ``tile`` (module doc), best first, at most
     ``cfg.max_candidates``. ``scene_points``: the bin's cloud (floor cropped), what the fingers must avoid.
     With ``near`` ((M, 3) points), only rims within ``near_radius`` of one of them in the plane make contacts
-    (the learned planner passes O-PointNet's positive points)."""
-    pts, out, drop = rim_points(frame, tile, bin)
+    (the learned planner passes O-PointNet's positive points). ``rim_px``: :func:`rim_radius_px` of the frame,
+    when the caller has it."""
+    pts, out, drop = rim_points(frame, tile, bin, rim_px)
     if near is not None:
         near = np.asarray(near, dtype=np.float64).reshape(-1, 3)
         if len(near) == 0 or len(pts) == 0:
@@ -143,7 +152,8 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
     cos_a = math.cos(math.atan(cfg.friction))
     # Necessary for both cones (each within atan(mu) of the direction): the outward directions differ from
     # opposite by at most 2 atan(mu). A cheap cut before the exact tests (a small tolerance keeps it exact).
-    facing = out[I, 0] * out[J, 0] + out[I, 1] * out[J, 1] <= -math.cos(2 * math.atan(cfg.friction)) + 1e-9
+    ox, oy = out[:, 0].copy(), out[:, 1].copy()   # contiguous columns: the pair lists are long
+    facing = ox[I] * ox[J] + oy[I] * oy[J] <= -math.cos(2 * math.atan(cfg.friction)) + 1e-9
     I, J = I[facing], J[facing]
     d = c[J] - c[I]
     dist = np.sqrt(np.einsum("ij,ij->i", d, d))

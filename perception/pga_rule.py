@@ -86,14 +86,14 @@ def make_tiles(intrinsics: CameraIntrinsics, T_base_camera: np.ndarray, bin: Bin
     hc = half * intrinsics.fx / z
     hr = half * intrinsics.fy / z
     h, w = intrinsics.height, intrinsics.width
-    tiles = []
-    for i in range(pts.shape[0]):
-        row0 = int(np.clip(round(v[i] - hr[i]), 0, h))
-        row1 = int(np.clip(round(v[i] + hr[i]), 0, h))
-        col0 = int(np.clip(round(u[i] - hc[i]), 0, w))
-        col1 = int(np.clip(round(u[i] + hc[i]), 0, w))
-        tiles.append(PGATile(index=i, row0=row0, col0=col0, row1=row1, col1=col1, score=0.0, n_couples=0))
-    return tuple(tiles)
+    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(v))):
+        raise InputError("the bin's tiles do not project into the image: check the camera's intrinsics and "
+                         "T_base_camera")
+    # Rounded half to even (as Python's round), then clipped to the image.
+    rows0, rows1 = (np.clip(np.rint(x), 0, h).astype(int).tolist() for x in (v - hr, v + hr))
+    cols0, cols1 = (np.clip(np.rint(x), 0, w).astype(int).tolist() for x in (u - hc, u + hc))
+    return tuple(PGATile(index=i, row0=rows0[i], col0=cols0[i], row1=rows1[i], col1=cols1[i], score=0.0,
+                         n_couples=0) for i in range(pts.shape[0]))
 
 
 def union_box(tiles: tuple[PGATile, ...] | list[PGATile]) -> tuple[int, int, int, int]:

@@ -116,7 +116,8 @@ def sweep_collisions(grasps: tuple[Grasp, ...] | list[Grasp], scene_points: np.n
 
 def _any_inside(obstacles: np.ndarray, centres: np.ndarray, rots: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """(K,) True where an obstacle point lies inside one of grasp k's boxes (grasp frame ``R^T (p - c)``).
-    Each grasp tests only the obstacles inside its boxes' world-frame bounding box."""
+    Each grasp tests only the obstacles inside its boxes' world-frame bounding box (found by a binary search
+    on the obstacles sorted by x)."""
     K = len(centres)
     hit = np.zeros(K, dtype=bool)
     if len(obstacles) == 0:
@@ -127,11 +128,19 @@ def _any_inside(obstacles: np.ndarray, centres: np.ndarray, rots: np.ndarray, bo
     world = np.einsum("kij,kbnj->kbni", rots, corners) + centres[:, None, None, :]
     lo_w = world.reshape(K, -1, 3).min(axis=1)
     hi_w = world.reshape(K, -1, 3).max(axis=1)
+    order = np.argsort(obstacles[:, 0], kind="stable")
+    xs = obstacles[order, 0]
+    starts = np.searchsorted(xs, lo_w[:, 0], side="left")
+    ends = np.searchsorted(xs, hi_w[:, 0], side="right")
     for k in range(K):
-        near = np.all((obstacles >= lo_w[k]) & (obstacles <= hi_w[k]), axis=1)
+        if ends[k] <= starts[k]:
+            continue
+        cand = obstacles[order[starts[k]:ends[k]]]
+        near = ((cand[:, 1] >= lo_w[k, 1]) & (cand[:, 1] <= hi_w[k, 1])
+                & (cand[:, 2] >= lo_w[k, 2]) & (cand[:, 2] <= hi_w[k, 2]))
         if not near.any():
             continue
-        local = (obstacles[near] - centres[k]) @ rots[k]  # R^T (p - c), row-wise
+        local = (cand[near] - centres[k]) @ rots[k]  # R^T (p - c), row-wise
         for b in range(3):
             if np.all((local >= boxes[k, b, 0]) & (local <= boxes[k, b, 1]), axis=1).any():
                 hit[k] = True
@@ -139,16 +148,56 @@ def _any_inside(obstacles: np.ndarray, centres: np.ndarray, rots: np.ndarray, bo
     return hit
 
 
+class SweptClearance:
+    """The swept-gripper check against one scene, with each grasp's answer kept: the planner's early stop,
+    its final selection and the tree's clearance check ask about the same grasps of the same frame.
+
+    ``scene_points`` is treated as immutable (the planners' bin clouds are read-only arrays)."""
+
+    def __init__(self, scene_points: np.ndarray, bin: BinGeometry, gripper: GripperConfig):
+        self.scene_points, self.bin, self.gripper = scene_points, bin, gripper
+        self._obstacles: np.ndarray | None = None
+        self._blocked: dict[bytes, bool] = {}
+
+    def matches(self, scene_points: np.ndarray, bin: BinGeometry, gripper: GripperConfig) -> bool:
+        return scene_points is self.scene_points and bin == self.bin and gripper == self.gripper
+
+    @staticmethod
+    def _key(g: Grasp) -> bytes:
+        return (np.asarray(g.center, dtype=float).tobytes() + np.asarray(g.rotation, dtype=float).tobytes()
+                + np.float64(g.width).tobytes())
+
+    def first_clear(self, ranked: tuple[Grasp, ...] | list[Grasp], n: int, chunk: int = 8) -> tuple[Grasp, ...]:
+        """The first ``n`` grasps of ``ranked`` (in order) whose swept gripper is free, checking ``chunk`` at a
+        time so that a long candidate list costs only as much as the grasps that will actually be tried."""
+        out: list[Grasp] = []
+        s0 = 0
+        while s0 < len(ranked) and len(out) < n:
+            part = list(ranked[s0:s0 + chunk])
+            s0 += chunk
+            keys = [self._key(g) for g in part]
+            todo = [i for i, k in enumerate(keys) if k not in self._blocked]
+            if todo:
+                if self._obstacles is None:
+                    self._obstacles = obstacle_cloud(self.scene_points, self.bin)
+                hit = sweep_collisions([part[i] for i in todo], self.scene_points, self.bin, self.gripper,
+                                       obstacles=self._obstacles)
+                for i, h in zip(todo, hit):
+                    self._blocked[keys[i]] = bool(h)
+            out.extend(g for g, k in zip(part, keys) if not self._blocked[k])
+        return tuple(out[:n])
+
+
+#: The last scene's checks (one entry: a new bin cloud replaces it).
+_LAST: list[SweptClearance] = []
+
+
 def first_clear(ranked: tuple[Grasp, ...] | list[Grasp], scene_points: np.ndarray, bin: BinGeometry,
                 gripper: GripperConfig, n: int, chunk: int = 8) -> tuple[Grasp, ...]:
-    """The first ``n`` grasps of ``ranked`` (in order) whose swept gripper is free, checking ``chunk`` at a time
-    so that a long candidate list costs only as much as the grasps that will actually be tried."""
-    out: list[Grasp] = []
-    obstacles = obstacle_cloud(scene_points, bin) if len(ranked) else None
-    for s0 in range(0, len(ranked), chunk):
-        part = list(ranked[s0:s0 + chunk])
-        blocked = sweep_collisions(part, scene_points, bin, gripper, obstacles=obstacles)
-        out.extend(g for g, b in zip(part, blocked) if not b)
-        if len(out) >= n:
-            break
-    return tuple(out[:n])
+    """The first ``n`` grasps of ``ranked`` (in order) whose swept gripper is free (:class:`SweptClearance`).
+    Asked again about the same ``scene_points`` array, it reuses the answers it already has."""
+    last = _LAST[0] if _LAST else None
+    if last is None or not last.matches(scene_points, bin, gripper):
+        last = SweptClearance(scene_points, bin, gripper)
+        _LAST[:] = [last]
+    return last.first_clear(ranked, n, chunk)

@@ -154,7 +154,7 @@ class LearnedPlanner:
         """Grasps from the positive points of scored tiles: rim couples near them (``refine_learned``) or the
         paper's eqs. (1)-(4) at each point."""
         from perception.contact_labels import LABEL_RADIUS
-        from perception.edge_contacts import find_edge_contacts
+        from perception.edge_contacts import find_edge_contacts, rim_radius_px
         from perception.o_pointnet import width_centres
 
         pc = self.cfg.perception
@@ -177,9 +177,10 @@ class LearnedPlanner:
                 tiles = list(make_tiles(frame.intrinsics, frame.T_base_camera, bin, pc))
             out: list[Grasp] = []
             seen: set[tuple[int, ...]] = set()
+            rim_px = rim_radius_px(frame)
             for tile in tiles:
                 cs = find_edge_contacts(frame, tile, pgas.bin_points, bin, pc, self.cfg.gripper, near=P,
-                                        near_radius=LABEL_RADIUS)
+                                        near_radius=LABEL_RADIUS, rim_px=rim_px)
                 if len(cs.points) == 0:
                     continue
                 _, i = tree.query(cs.points[:, :2])

@@ -123,6 +123,7 @@ def bin_cloud_stage(frame: RGBDFrame, bin: BinGeometry) -> tuple[PGAStage | None
                     "camera's view of the bin and its depth range")
     points, _ = cloud.depth_to_points(frame.depth, frame.intrinsics, frame.T_base_camera)
     bin_points = np.asarray(points)[np.asarray(cloud.crop_to_bin(points, bin), dtype=bool)]
+    bin_points.setflags(write=False)   # shared by the stages (the clearance checks keep answers per cloud)
     # Away from the walls: their inner faces, seen obliquely, stand above the floor too.
     n_obj = int(np.count_nonzero((bin_points[:, 2] > bin.floor_z + OBJECT_HEIGHT)
                                  & bin.contains_xy(bin_points[:, :2], WALL_MARGIN)))
@@ -172,10 +173,12 @@ class GeometricPlanner:
         pcfg, gcfg = self.cfg.perception, self.cfg.gripper
         t0 = time.perf_counter()
         found, sparse = [], []
+        rim_px = edge_contacts.rim_radius_px(frame)
         for tile in pgas.selected:
             # Two rules: antipodal pairs on the cloud's own normals (sides the camera sees), and pairs on the
             # sides below object rims inferred from the 2.5D view (sides it does not see).
-            found.append((tile.index, edge_contacts.find_edge_contacts(frame, tile, pgas.bin_points, bin, pcfg, gcfg)))
+            found.append((tile.index, edge_contacts.find_edge_contacts(frame, tile, pgas.bin_points, bin, pcfg, gcfg,
+                                                                            rim_px=rim_px)))
             try:
                 tc = cloud.tile_cloud(frame, tile, bin, pcfg)
             except InputError:

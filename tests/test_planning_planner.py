@@ -61,7 +61,7 @@ class FakePerception:
         contacts = types.ModuleType("perception.contacts_rule")
         edge = types.ModuleType("perception.edge_contacts")
 
-        def find_edge_contacts(frame, tile, scene_points, bin, cfg, gripper):
+        def find_edge_contacts(frame, tile, scene_points, bin, cfg, gripper, rim_px=None):
             fp.calls.append(("find_edge_contacts", tile.index))
             z3 = np.zeros((0, 3))
             return SimpleNamespace(points=z3, baselines=z3, widths=np.zeros(0), scores=np.zeros(0), partners=z3)
@@ -118,6 +118,7 @@ class FakePerception:
             setattr(pga, name, fn)
         contacts.find_contacts = find_contacts
         edge.find_edge_contacts = find_edge_contacts
+        edge.rim_radius_px = lambda frame: 3
         for name, mod in (("cloud", cloud), ("pga_rule", pga), ("contacts_rule", contacts), ("edge_contacts", edge)):
             monkeypatch.setitem(sys.modules, f"perception.{name}", mod)
             monkeypatch.setattr(perception, name, mod, raising=False)

@@ -1,0 +1,94 @@
+"""The swept-gripper check (planning/collision.py): what blocks a grasp, the box search against a brute-force
+one, and the answers :func:`first_clear` keeps for one bin cloud."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from cell.config import CellConfig
+from cell.types import Grasp
+from planning import collision
+
+CFG = CellConfig()
+BIN = CFG.bin.geometry()
+GRIP = CFG.gripper
+
+
+def _box_surface(lo, hi, step=0.004) -> np.ndarray:
+    """Points on the faces of an axis-aligned box (what a camera-and-sides cloud of it would hold)."""
+    axes = [np.arange(a, b + 1e-9, step) for a, b in zip(lo, hi)]
+    X, Y, Z = np.meshgrid(*axes, indexing="ij")
+    P = np.column_stack([X.ravel(), Y.ravel(), Z.ravel()])
+    on_face = np.zeros(len(P), dtype=bool)
+    for d in range(3):
+        on_face |= np.isclose(P[:, d], lo[d]) | np.isclose(P[:, d], axes[d][-1])
+    return P[on_face].astype(np.float32)
+
+
+def _top_down(x: float, width: float, z: float = 0.03) -> Grasp:
+    """A vertical grasp closing along base x, centred at (x, 0, z)."""
+    b = np.array([1.0, 0.0, 0.0])
+    return Grasp(contact=np.array([x - width / 2, 0.0, z]), width=width, approach=np.array([0.0, 0.0, -1.0]),
+                 baseline=b)
+
+
+def test_a_lone_box_is_clear_and_a_neighbour_in_a_finger_path_blocks_it():
+    box = _box_surface((0.68, -0.02, 0.0), (0.72, 0.02, 0.05))   # 4 cm across x, 5 cm tall
+    g = _top_down(0.70, 0.04)
+    assert not collision.sweep_collisions([g], box, BIN, GRIP)[0]
+    # A neighbour 3 cm away stands where the +x finger comes down (its inner face is 8 mm beyond the contact).
+    neighbour = _box_surface((0.73, -0.02, 0.0), (0.76, 0.02, 0.06))
+    assert collision.sweep_collisions([g], np.concatenate([box, neighbour]), BIN, GRIP)[0]
+    # The same box at 10 cm leaves the finger's path free.
+    far = neighbour + np.array([0.07, 0.0, 0.0], dtype=np.float32)
+    assert not collision.sweep_collisions([g], np.concatenate([box, far]), BIN, GRIP)[0]
+    # Too narrow an opening puts a finger into the box itself.
+    assert collision.sweep_collisions([_top_down(0.70, 0.02)], box, BIN, GRIP)[0]
+    # Next to a wall the finger meets the wall.
+    wall_x = BIN.center[0] + BIN.size_x / 2
+    assert collision.sweep_collisions([_top_down(wall_x - 0.03, 0.04)], np.zeros((0, 3)), BIN, GRIP)[0]
+
+
+def test_the_box_search_agrees_with_testing_every_point():
+    rng = np.random.default_rng(3)
+    obstacles = (rng.uniform([0.5, -0.15, 0.0], [0.9, 0.15, 0.2], size=(3000, 3))).astype(np.float32)
+    K = 40
+    rots = Rotation.random(K, random_state=7).as_matrix().astype(np.float32)
+    centres = rng.uniform([0.55, -0.1, 0.02], [0.85, 0.1, 0.1], size=(K, 3)).astype(np.float32)
+    widths = rng.uniform(0.0, GRIP.max_width, size=K)
+    boxes = np.array([collision.gripper_boxes(GRIP, w) for w in widths], dtype=np.float32)
+    boxes[:, :, 0, 2] = np.maximum(boxes[:, :, 0, 2], -0.08)   # shorter sweeps, so that some grasps are free
+    got = collision._any_inside(obstacles, centres, rots, boxes)
+    want = np.zeros(K, dtype=bool)
+    for k in range(K):
+        local = (obstacles - centres[k]) @ rots[k]
+        want[k] = any(np.all((local >= boxes[k, b, 0]) & (local <= boxes[k, b, 1]), axis=1).any() for b in range(3))
+    assert 0 < want.sum() < K   # both answers occur
+    np.testing.assert_array_equal(got, want)
+
+
+def test_first_clear_keeps_the_order_and_asks_once_per_grasp_of_one_cloud(monkeypatch):
+    box = _box_surface((0.68, -0.02, 0.0), (0.72, 0.02, 0.05))
+    scene = np.concatenate([box, _box_surface((0.73, -0.02, 0.0), (0.76, 0.02, 0.06))])
+    scene.setflags(write=False)
+    blocked, free1, free2 = _top_down(0.70, 0.04), _top_down(0.62, 0.02, 0.01), _top_down(0.58, 0.02, 0.01)
+    asked: list[int] = []
+    real = collision.sweep_collisions
+
+    def counting(grasps, *a, **kw):
+        asked.append(len(grasps))
+        return real(grasps, *a, **kw)
+
+    monkeypatch.setattr(collision, "sweep_collisions", counting)
+    ranked = [blocked, free1, free2]
+    assert collision.first_clear(ranked, scene, BIN, GRIP, 2) == (free1, free2)
+    assert collision.first_clear(ranked, scene, BIN, GRIP, 1) == (free1,)
+    assert asked == [3]   # the second call reused the three answers
+    # Another cloud (even with equal values) is checked afresh.
+    assert collision.first_clear(ranked, scene.copy(), BIN, GRIP, 1) == (free1,)
+    assert asked == [3, 3]
+    # A different gripper too.
+    wide = GRIP.model_copy(update={"finger_thickness": 0.03})
+    collision.first_clear(ranked, scene, BIN, wide, 1)
+    assert len(asked) == 3

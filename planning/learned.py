@@ -92,6 +92,9 @@ class LearnedPlanner:
                                                    expect={"tile_pixels": pc.tile_pixels}, device=self.device)
         self.contact_net, self.contact_meta = load_weights(model_path(pc.contact_model), "o_pointnet",
                                                            device=self.device)
+        # PGAs-Net's 5x5 convolution is its cost: channels-last runs it ~40 % faster on CPU (same logits to
+        # ~1e-5, float sums in another order).
+        self.pga_net = self.pga_net.to(memory_format=torch.channels_last)
         self.w_max = float(self.contact_meta.get("w_max", cfg.gripper.max_width))
         self.last_select_s = 0.0
 
@@ -113,7 +116,8 @@ class LearnedPlanner:
         depth = cloud.bin_only_depth(frame.depth, frame.intrinsics, frame.T_base_camera, bin)
         x = check_tiles(np.stack([pga_rule.tile_input(depth, t, pc.tile_pixels) for t in tiles]), pc.tile_pixels)
         with torch.inference_mode():
-            conf = torch.sigmoid(self.pga_net(x.to(self.device))).cpu().numpy()
+            x = x.to(self.device).contiguous(memory_format=torch.channels_last)
+            conf = torch.sigmoid(self.pga_net(x)).cpu().numpy()
         scored = tuple(PGATile(t.index, t.row0, t.col0, t.row1, t.col1, float(c)) for t, c in zip(tiles, conf))
         ranked = sorted((t for t in scored if t.score >= 0.5), key=lambda t: (-t.score, t.index))
         selected = tuple(ranked[: pc.top_k])

@@ -151,15 +151,16 @@ def _pixel_box(u: np.ndarray, v: np.ndarray, intrinsics: CameraIntrinsics) -> tu
 
 
 def bin_pixel_box(intrinsics: CameraIntrinsics, T_base_camera: np.ndarray, bin: BinGeometry,
-                  margin: float = 0.0) -> tuple[int, int, int, int]:
+                  margin: float = 0.0, above_top: float = 0.0) -> tuple[int, int, int, int]:
     """``(row0, row1, col0, col1)``, half-open and clipped to the image: the box covering the bin's inner
-    rectangle (shrunk by ``margin`` m on every side) projected at floor height and at top height."""
+    rectangle (shrunk by ``margin`` m on every side) projected at floor height and at top height (plus
+    ``above_top`` m). Every point of that prism in front of the camera projects into the box."""
     hx, hy = bin.size_x / 2 - margin, bin.size_y / 2 - margin
     if hx <= 0 or hy <= 0:
         raise InputError(f"margin {margin} m leaves nothing of a {bin.size_x} x {bin.size_y} m bin")
     cx, cy = bin.center[0], bin.center[1]
     corners = np.array([[cx + sx * hx, cy + sy * hy, z]
-                        for sx in (-1, 1) for sy in (-1, 1) for z in (bin.floor_z, bin.top_z)])
+                        for sx in (-1, 1) for sy in (-1, 1) for z in (bin.floor_z, bin.top_z + above_top)])
     u, v, _ = _project(corners, intrinsics, T_base_camera)
     return _pixel_box(u, v, intrinsics)
 
@@ -290,29 +291,37 @@ def tile_cloud(frame: RGBDFrame, tile: PGATile, bin: BinGeometry, cfg: Perceptio
 
 
 def bin_only_depth(depth: np.ndarray, intrinsics: CameraIntrinsics, T_base_camera: np.ndarray, bin: BinGeometry,
-                   margin: float = 0.005) -> np.ndarray:
+                   margin: float = 0.005, box: tuple[int, int, int, int] | None = None) -> np.ndarray:
     """The depth image with everything that is not inside the bin (its walls, their rims, the world around it)
     replaced by the depth of the bin's floor plane along the same pixel ray.
 
     Step 1's contour rule looks for depth edges: without this, a wall's rim (1 cm thick, 15 cm above the floor)
     is a perfect "antipodal couple". Invalid pixels stay invalid. Pixels whose point lies outside the inner
     rectangle shrunk by ``margin``, or below the floor, are replaced.
+
+    ``box`` ``(row0, row1, col0, col1)``: only the pixels the caller will read (its tiles' union); the image
+    is 0 (no return) outside it, and the same as without ``box`` inside it.
     """
     depth = np.asarray(depth, dtype=np.float32)
     h, w = intrinsics.height, intrinsics.width
     if depth.shape != (h, w):
         raise InputError(f"depth image is {depth.shape}, intrinsics say {(h, w)}")
     T = check_transform(T_base_camera, "T_base_camera")
+    mask = None
+    if box is not None:
+        r0, r1, c0, c1 = (int(b) for b in box)
+        mask = np.zeros((h, w), dtype=bool)
+        mask[max(r0, 0):max(r1, 0), max(c0, 0):max(c1, 0)] = True
+    pts, pix = depth_to_points(depth, intrinsics, T, mask=mask)
+    outside = ~bin.contains_xy(pts[:, :2], margin) | (pts[:, 2] < bin.floor_z - 0.01)
+    out = depth.copy().reshape(-1) if mask is None else np.where(mask, depth, np.float32(0.0)).reshape(-1)
+    repl = pix[outside]
+    # The camera depth of the floor plane along each replaced pixel's ray: base-frame z of the ray (x, y, 1)
+    # per unit of camera depth, then the depth at which it meets the floor.
     rx, ry = _pixel_rays(intrinsics)
     R, o = T[:3, :3], T[:3, 3]
-    # Base-frame z of the ray (x, y, 1) per unit of camera depth, and the camera depth of the floor plane.
-    dz = R[2, 0] * rx + R[2, 1] * ry + R[2, 2]
+    dz = R[2, 0] * rx[repl] + R[2, 1] * ry[repl] + R[2, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        floor_depth = ((bin.floor_z - o[2]) / dz).astype(np.float32).reshape(h, w)
-    pts, pix = depth_to_points(depth, intrinsics, T)
-    outside = ~bin.contains_xy(pts[:, :2], margin) | (pts[:, 2] < bin.floor_z - 0.01)
-    out = depth.copy().reshape(-1)
-    repl = pix[outside]
-    fd = floor_depth.reshape(-1)[repl]
+        fd = ((bin.floor_z - o[2]) / dz).astype(np.float32)
     out[repl] = np.where(np.isfinite(fd) & (fd > 0), fd, 0.0)
     return out.reshape(h, w)

@@ -113,7 +113,8 @@ class LearnedPlanner:
             whole = PGATile(index=-1, row0=r0, col0=c0, row1=r1, col1=c1, score=1.0)
             return PGAStage((whole,), (whole,), bin_points, cloud_s=cloud_s, pga_s=time.perf_counter() - t0)
         tiles = pga_rule.make_tiles(frame.intrinsics, frame.T_base_camera, bin, pc)
-        depth = cloud.bin_only_depth(frame.depth, frame.intrinsics, frame.T_base_camera, bin)
+        depth = cloud.bin_only_depth(frame.depth, frame.intrinsics, frame.T_base_camera, bin,
+                                     box=pga_rule.union_box(tiles))   # PGAs-Net reads the tiles only
         x = check_tiles(np.stack([pga_rule.tile_input(depth, t, pc.tile_pixels) for t in tiles]), pc.tile_pixels)
         with torch.inference_mode():
             x = x.to(self.device).contiguous(memory_format=torch.channels_last)

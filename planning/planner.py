@@ -121,7 +121,16 @@ def bin_cloud_stage(frame: RGBDFrame, bin: BinGeometry) -> tuple[PGAStage | None
     if not np.any(np.isfinite(sub) & (sub > 0)):
         return stop(f"no valid depth in the bin's image region (rows {r0}-{r1}, cols {c0}-{c1}): check the "
                     "camera's view of the bin and its depth range")
-    points, _ = cloud.depth_to_points(frame.depth, frame.intrinsics, frame.T_base_camera)
+    # Only pixels that can see the crop's prism (floor to top + ABOVE_TOP_LIMIT) are back-projected: the same
+    # points in the same order as from the whole image, for a fraction of the work.
+    try:
+        b0, b1, b2, b3 = cloud.bin_pixel_box(frame.intrinsics, frame.T_base_camera, bin,
+                                             above_top=cloud.ABOVE_TOP_LIMIT)
+        mask = np.zeros(frame.depth.shape, dtype=bool)
+        mask[max(b0 - 1, 0):b1 + 1, max(b2 - 1, 0):b3 + 1] = True
+    except InputError:   # the prism's top reaches behind the camera: the whole image
+        mask = None
+    points, _ = cloud.depth_to_points(frame.depth, frame.intrinsics, frame.T_base_camera, mask=mask)
     bin_points = np.asarray(points)[np.asarray(cloud.crop_to_bin(points, bin), dtype=bool)]
     bin_points.setflags(write=False)   # shared by the stages (the clearance checks keep answers per cloud)
     # Away from the walls: their inner faces, seen obliquely, stand above the floor too.

@@ -11,6 +11,7 @@ from cell.types import BinGeometry, CameraIntrinsics, PGATile, RGBDFrame
 from perception.cloud import (
     TileCloud,
     _pixel_rays,
+    bin_only_depth,
     bin_pixel_box,
     crop_to_bin,
     depth_to_points,
@@ -107,6 +108,30 @@ def test_bin_pixel_box_is_clipped_and_checks_the_pose():
     looking_up = np.diag([1.0, 1.0, 1.0, 1.0])
     with pytest.raises(InputError):
         bin_pixel_box(K, looking_up, BIN)
+
+
+def test_bin_only_depth_replaces_the_outside_and_a_box_computes_only_its_pixels():
+    # A wall-like box straddles the bin's +x edge (x 0.78-0.82 m, bin inner edge at 0.8 m), one box lies inside.
+    wall = Box((0.78, -0.05, 0.0), (0.82, 0.25, 0.15))
+    inner = Box((0.45, 0.05, 0.0), (0.55, 0.15, 0.05))
+    depth = render_depth(K, T_ABOVE_BIN, 0.0, boxes=(wall, inner))
+    depth[200:205, 300:305] = 0.0   # a hole inside the bin stays a hole
+    full = bin_only_depth(depth, K, T_ABOVE_BIN, BIN)
+    pts, pix = depth_to_points(depth, K, T_ABOVE_BIN)
+    outside = ~BIN.contains_xy(pts[:, :2], 0.005)
+    assert outside.any() and (~outside).any()
+    # Inside the bin nothing changes; outside, the wall's top is replaced by the (farther) floor plane.
+    np.testing.assert_array_equal(full.reshape(-1)[pix[~outside]], depth.reshape(-1)[pix[~outside]])
+    assert np.all(full.reshape(-1)[pix[outside]] >= depth.reshape(-1)[pix[outside]] - 1e-6)
+    assert np.any(full.reshape(-1)[pix[outside]] > depth.reshape(-1)[pix[outside]] + 0.1)
+    assert np.all(full[200:205, 300:305] == 0.0)
+    box = (150, 330, 280, 600)   # crosses the bin's edge and holds the hole
+    part = bin_only_depth(depth, K, T_ABOVE_BIN, BIN, box=box)
+    r0, r1, c0, c1 = box
+    np.testing.assert_array_equal(part[r0:r1, c0:c1], full[r0:r1, c0:c1])
+    inside = np.zeros(depth.shape, dtype=bool)
+    inside[r0:r1, c0:c1] = True
+    assert np.all(part[~inside] == 0.0)
 
 
 def test_crop_to_bin():
@@ -214,3 +239,23 @@ def test_tile_cloud_of_empty_floor_raises():
     tile = PGATile(index=3, row0=200, col0=280, row1=280, col1=360, score=0.0)
     with pytest.raises(InputError, match="tile 3"):
         tile_cloud(_frame(depth, intr, T), tile, BinConfig().geometry(), PerceptionConfig())
+
+
+def test_the_planners_bin_cloud_is_the_whole_images_crop():
+    # planning.planner.bin_cloud_stage back-projects only the pixels that can see the crop's prism: the points
+    # must be exactly those of the whole image's crop, in the same order, tall objects at the bin's edge too.
+    from planning.planner import bin_cloud_stage
+
+    intr = default_intrinsics(CameraConfig())
+    T = top_down_pose(0.7, 0.0, 1.0)
+    bin_ = BinConfig().geometry()   # inner edge at x = 1.0 m
+    tall = Box((0.93, -0.05, 0.0), (0.99, 0.05, bin_.top_z + 0.25))   # 10 cm above the walls' top, at the edge
+    other = Box((0.55, -0.1, 0.0), (0.65, 0.0, 0.06))
+    depth = render_depth(intr, T, 0.0, boxes=(tall, other), noise_std=0.001, rng=np.random.default_rng(1))
+    done, pts, _ = bin_cloud_stage(_frame(depth, intr, T), bin_)
+    assert done is None
+    all_pts, _ = depth_to_points(depth, intr, T)
+    want = all_pts[crop_to_bin(all_pts, bin_)]
+    assert np.any(want[:, 2] > bin_.top_z + 0.2)   # the tall box's top is in the crop
+    np.testing.assert_array_equal(pts, want)
+    assert not pts.flags.writeable

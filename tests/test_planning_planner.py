@@ -77,7 +77,7 @@ class FakePerception:
         def crop_to_bin(points, bin, margin=0.0, min_height=0.003):
             return bin.contains_xy(points[:, :2], margin) & (points[:, 2] >= bin.floor_z + min_height)
 
-        def bin_pixel_box(intrinsics, T_base_camera, bin, margin=0.0):
+        def bin_pixel_box(intrinsics, T_base_camera, bin, margin=0.0, above_top=0.0):
             return fp.box
 
         def bin_only_depth(depth, intrinsics, T_base_camera, bin, margin=0.005):
@@ -114,6 +114,7 @@ class FakePerception:
                              bin_only_depth=bin_only_depth,
                              tile_cloud=tile_cloud).items():
             setattr(cloud, name, fn)
+        cloud.ABOVE_TOP_LIMIT = 0.3
         for name, fn in dict(make_tiles=make_tiles, score_tiles=score_tiles, top_tiles=top_tiles).items():
             setattr(pga, name, fn)
         contacts.find_contacts = find_contacts

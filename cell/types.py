@@ -8,6 +8,7 @@ along the optical axis). Depth images are metric (metres, float32) with 0 meanin
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -189,14 +190,20 @@ class Grasp:
         if abs(float(self.approach @ self.baseline)) > 1e-6:
             raise InputError("grasp approach must be perpendicular to its baseline")
 
-    @property
+    # Computed once (the fields are frozen) and read-only: selection, ranking and the clearance check read them
+    # for every candidate.
+    @functools.cached_property
     def center(self) -> np.ndarray:
-        return self.contact + 0.5 * self.width * self.baseline
+        c = self.contact + 0.5 * self.width * self.baseline
+        c.setflags(write=False)
+        return c
 
-    @property
+    @functools.cached_property
     def rotation(self) -> np.ndarray:
         a, b = self.approach, self.baseline
-        return np.column_stack([b, np.cross(a, b), a])
+        R = np.column_stack([b, np.cross(a, b), a])
+        R.setflags(write=False)
+        return R
 
     @property
     def T_base_grasp(self) -> np.ndarray:

@@ -1,7 +1,8 @@
-"""``python -m planning.latency --planner learned|geometric|... [--frames N] [--objects K] [--threads T]``: how long
-a planner takes from a captured frame to its chosen grasp, per stage (p50 / p95, wall), on seeded sim frames
-captured first (so the physics is not timed). The planner runs its whole ``plan``: step 1, step 2,
-reconstruction, the approach-region filter, ranking and the clearance check.
+"""``python -m planning.latency --planner learned|geometric|... [--frames N] [--objects K] [--threads T]
+[--repeats R]``: how long a planner takes from a captured frame to its chosen grasp, per stage (p50 / p95, wall),
+on seeded sim frames captured first (so the physics is not timed). The planner runs its whole ``plan``: step 1,
+step 2, reconstruction, the approach-region filter, ranking and the clearance check. ``best_wall`` is the p50 /
+p95 over frames of each frame's fastest of the R plans: on a shared host, the figure its load disturbs least.
 """
 
 from __future__ import annotations
@@ -34,7 +35,9 @@ def capture_frames(n: int, objects: int, seed: int):
     return frames
 
 
-def measure(planner_name: str, frames, warmup: int = 2) -> dict:
+def measure(planner_name: str, frames, warmup: int = 2, repeats: int = 1) -> dict:
+    """Per-stage p50/p95 over every plan (each frame planned ``repeats`` times, in turn), and ``best_wall``: the
+    p50/p95 over frames of each frame's fastest plan, which a shared, busy host disturbs least."""
     from cell.config import CellConfig
     from planning.planner import make_planner
 
@@ -44,16 +47,22 @@ def measure(planner_name: str, frames, warmup: int = 2) -> dict:
     for f in frames[:warmup]:
         planner.plan(f, bin_geom)
     rows, walls, found = [], [], 0
-    for f in frames:
-        t0 = time.perf_counter()
-        r = planner.plan(f, bin_geom)
-        walls.append(time.perf_counter() - t0)
-        rows.append(r.timings)
-        found += bool(r.grasps)
+    per_frame = np.zeros((max(1, repeats), len(frames)))
+    for r_i in range(max(1, repeats)):
+        for f_i, f in enumerate(frames):
+            t0 = time.perf_counter()
+            r = planner.plan(f, bin_geom)
+            per_frame[r_i, f_i] = time.perf_counter() - t0
+            walls.append(per_frame[r_i, f_i])
+            rows.append(r.timings)
+            found += bool(r.grasps) if r_i == 0 else 0
     out = {st: {"p50": float(np.percentile([getattr(t, st) for t in rows], 50)),
                 "p95": float(np.percentile([getattr(t, st) for t in rows], 95))} for st in STAGES}
     out["wall"] = {"p50": float(np.percentile(walls, 50)), "p95": float(np.percentile(walls, 95))}
+    best = per_frame.min(axis=0)
+    out["best_wall"] = {"p50": float(np.percentile(best, 50)), "p95": float(np.percentile(best, 95))}
     out["frames"] = len(frames)
+    out["repeats"] = max(1, repeats)
     out["frames_with_grasp"] = found
     out["planner"] = planner_name
     return out
@@ -66,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--objects", type=int, default=10)
     p.add_argument("--seed", type=int, default=100)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--repeats", type=int, default=1, help="plan every frame this many times (all runs count)")
     p.add_argument("--json", type=Path, default=None)
     a = p.parse_args(argv)
     if a.threads:
@@ -74,12 +84,13 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(a.threads)
     try:
         frames = capture_frames(a.frames, a.objects, a.seed)
-        r = measure(a.planner, frames)
+        r = measure(a.planner, frames, repeats=a.repeats)
     except CellError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    print(f"{a.planner}: {r['frames']} frames of {a.objects} objects, {r['frames_with_grasp']} with a grasp")
-    for st in (*STAGES, "wall"):
+    print(f"{a.planner}: {r['frames']} frames of {a.objects} objects, {r['frames_with_grasp']} with a grasp, "
+          f"each planned {r['repeats']} time(s)")
+    for st in (*STAGES, "wall", "best_wall"):
         print(f"  {st:<11s} p50 {r[st]['p50'] * 1000:7.1f} ms   p95 {r[st]['p95'] * 1000:7.1f} ms")
     if a.json:
         a.json.write_text(json.dumps(r, indent=2))

@@ -201,8 +201,9 @@ def test_a_script_stopped_without_a_safety_stop_is_reported_as_stopped_and_recov
     import socket
 
     q0 = arm.state().joints
-    arm.move_joints(q0 + np.array([0.5, 0, 0, 0, 0, 0]), speed=0.3, accel=1.0)
+    arm.move_joints(q0 + np.array([0.5, 0, 0, 0, 0, 0]), speed=0.2, accel=1.0)   # ~3 s: still moving at the stop
     time.sleep(0.2)
+    assert arm.poll().status is MotionStatus.RUNNING
     with socket.create_connection((HOST_MAIN, 29999), timeout=5.0) as s:
         s.recv(1024)   # the dashboard's banner
         s.sendall(b"stop\n")

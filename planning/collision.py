@@ -195,9 +195,12 @@ _LAST: list[SweptClearance] = []
 def first_clear(ranked: tuple[Grasp, ...] | list[Grasp], scene_points: np.ndarray, bin: BinGeometry,
                 gripper: GripperConfig, n: int, chunk: int = 8) -> tuple[Grasp, ...]:
     """The first ``n`` grasps of ``ranked`` (in order) whose swept gripper is free (:class:`SweptClearance`).
-    Asked again about the same ``scene_points`` array, it reuses the answers it already has."""
-    last = _LAST[0] if _LAST else None
-    if last is None or not last.matches(scene_points, bin, gripper):
-        last = SweptClearance(scene_points, bin, gripper)
-        _LAST[:] = [last]
-    return last.first_clear(ranked, n, chunk)
+    Asked again about the same read-only ``scene_points`` array (the planners' bin clouds are), it reuses the
+    answers it already has; a writable array could have changed since, and is checked afresh."""
+    if isinstance(scene_points, np.ndarray) and not scene_points.flags.writeable:
+        last = _LAST[0] if _LAST else None
+        if last is None or not last.matches(scene_points, bin, gripper):
+            last = SweptClearance(scene_points, bin, gripper)
+            _LAST[:] = [last]
+        return last.first_clear(ranked, n, chunk)
+    return SweptClearance(scene_points, bin, gripper).first_clear(ranked, n, chunk)

@@ -85,10 +85,16 @@ def test_first_clear_keeps_the_order_and_asks_once_per_grasp_of_one_cloud(monkey
     assert collision.first_clear(ranked, scene, BIN, GRIP, 2) == (free1, free2)
     assert collision.first_clear(ranked, scene, BIN, GRIP, 1) == (free1,)
     assert asked == [3]   # the second call reused the three answers
-    # Another cloud (even with equal values) is checked afresh.
-    assert collision.first_clear(ranked, scene.copy(), BIN, GRIP, 1) == (free1,)
+    # Another cloud (even with equal values) is checked afresh, and a writable one every time (it may change).
+    other = scene.copy()
+    other.setflags(write=False)
+    assert collision.first_clear(ranked, other, BIN, GRIP, 1) == (free1,)
     assert asked == [3, 3]
+    writable = scene.copy()
+    assert collision.first_clear(ranked, writable, BIN, GRIP, 1) == (free1,)
+    assert collision.first_clear(ranked, writable, BIN, GRIP, 1) == (free1,)
+    assert asked == [3, 3, 3, 3]
     # A different gripper too.
     wide = GRIP.model_copy(update={"finger_thickness": 0.03})
     collision.first_clear(ranked, scene, BIN, wide, 1)
-    assert len(asked) == 3
+    assert len(asked) == 5

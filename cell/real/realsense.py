@@ -329,13 +329,19 @@ class RealSenseCamera(Camera):
             pass
 
     def disconnect(self) -> None:
+        # The SDK's objects go in dependency order, none left for the garbage collector: the align block holds
+        # its last output frames, which belong to the pipeline's frame pool, so it goes while the pipeline still
+        # runs; then the pipeline stops; then the handles on its device (profile, playback).
         pipe, self._pipe = self._pipe, None
-        self._playback = None
+        self._align = None
         if pipe is not None:
             try:
                 pipe.stop()
             except RuntimeError:
                 pass
+        self._profile = None
+        self._playback = None
+        del pipe
 
     def info(self) -> dict[str, str]:
         return dict(self._info)

@@ -5,6 +5,7 @@ and the live path, which finds no camera on this machine."""
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -102,15 +103,34 @@ def test_loop_recording_plays_from_the_start_again(sim_frames, rec):
     assert same_pixel(again, sim_frames[1].depth).mean() < 0.5
 
 
+class _StalledPipeline:
+    """The SDK's pipeline as a stalled USB stream leaves it: every wait for a frameset comes back empty.
+    (Pausing a non-real-time playback mid-stream would stall it too, but that is fragile in librealsense itself,
+    realsenseai/librealsense#12518, and a crash there takes the whole test process with it.)"""
+
+    def __init__(self, pipe):
+        self._pipe = pipe
+
+    def try_wait_for_frames(self, timeout_ms: int):
+        time.sleep(timeout_ms / 1000)
+        return False, None
+
+    def __getattr__(self, name):
+        return getattr(self._pipe, name)
+
+
 def test_no_frame_within_the_timeout_is_a_camera_error(sim_frames, rec):
     cam = camera(rec, loop_recording=True)  # looping: the file never ends
     try:
         cam.connect()
-        cam._playback.pause()  # a stalled stream: frames stop coming
+        assert cam.capture().depth.shape == (480, 640)
+        live = cam._pipe
+        cam._pipe = _StalledPipeline(live)
+        t0 = time.monotonic()
         with pytest.raises(CameraError, match=r"no frame from .*scene.db3 within 0.20 s"):
-            for _ in range(20):  # what the pipeline queued before the pause comes first
-                cam.capture(timeout_s=0.2)
-        cam._playback.resume()
+            cam.capture(timeout_s=0.2)
+        assert 0.2 <= time.monotonic() - t0 < 2.0
+        cam._pipe = live
         assert cam.capture().depth.shape == (480, 640)  # and it reads again once frames come
     finally:
         cam.disconnect()

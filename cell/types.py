@@ -17,10 +17,15 @@ import numpy as np
 from cell.errors import InputError
 
 
-def _as_readonly(a: np.ndarray) -> np.ndarray:
-    a = np.array(a, copy=True)
+def _freeze(a: np.ndarray) -> np.ndarray:
+    """``a`` itself, made read-only."""
     a.setflags(write=False)
     return a
+
+
+def _as_readonly(a, dtype=None) -> np.ndarray:
+    """A read-only copy of ``a`` (as ``dtype`` when given)."""
+    return _freeze(np.array(a, dtype=dtype, copy=True))
 
 
 def check_transform(T: np.ndarray, name: str) -> np.ndarray:
@@ -175,10 +180,9 @@ class Grasp:
     def __post_init__(self) -> None:
         # Planners make hundreds of grasps per frame: the checks use array methods, not numpy's wrappers.
         for name in ("contact", "approach", "baseline"):
-            v = np.array(getattr(self, name), dtype=float)   # a copy, made read-only
+            v = _as_readonly(getattr(self, name), float)
             if v.shape != (3,) or not np.isfinite(v).all():
                 raise InputError(f"grasp {name} must be a finite 3-vector, got {v!r}")
-            v.setflags(write=False)
             object.__setattr__(self, name, v)
         if not (math.isfinite(self.width) and self.width >= 0):
             raise InputError(f"grasp width must be finite and >= 0, got {self.width}")
@@ -194,16 +198,12 @@ class Grasp:
     # for every candidate.
     @functools.cached_property
     def center(self) -> np.ndarray:
-        c = self.contact + 0.5 * self.width * self.baseline
-        c.setflags(write=False)
-        return c
+        return _freeze(self.contact + 0.5 * self.width * self.baseline)
 
     @functools.cached_property
     def rotation(self) -> np.ndarray:
         a, b = self.approach, self.baseline
-        R = np.column_stack([b, np.cross(a, b), a])
-        R.setflags(write=False)
-        return R
+        return _freeze(np.column_stack([b, np.cross(a, b), a]))
 
     @property
     def T_base_grasp(self) -> np.ndarray:

@@ -103,6 +103,15 @@ def _to_base(T: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.n
     return points
 
 
+def box_mask(intrinsics: CameraIntrinsics, box: tuple[int, int, int, int]) -> np.ndarray:
+    """(H, W) bool image, True inside the pixel box ``(row0, row1, col0, col1)`` (half-open, clipped to the
+    image): the ``mask`` of :func:`depth_to_points` for a box."""
+    r0, r1, c0, c1 = (int(b) for b in box)
+    mask = np.zeros((intrinsics.height, intrinsics.width), dtype=bool)
+    mask[max(r0, 0):max(r1, 0), max(c0, 0):max(c1, 0)] = True
+    return mask
+
+
 def depth_to_grid(depth: np.ndarray, intrinsics: CameraIntrinsics, T_base_camera: np.ndarray,
                   box: tuple[int, int, int, int]) -> np.ndarray:
     """The base-frame points of an image box ``(row0, row1, col0, col1)`` as an (h, w, 3) float64 grid, NaN where
@@ -307,11 +316,7 @@ def bin_only_depth(depth: np.ndarray, intrinsics: CameraIntrinsics, T_base_camer
     if depth.shape != (h, w):
         raise InputError(f"depth image is {depth.shape}, intrinsics say {(h, w)}")
     T = check_transform(T_base_camera, "T_base_camera")
-    mask = None
-    if box is not None:
-        r0, r1, c0, c1 = (int(b) for b in box)
-        mask = np.zeros((h, w), dtype=bool)
-        mask[max(r0, 0):max(r1, 0), max(c0, 0):max(c1, 0)] = True
+    mask = None if box is None else box_mask(intrinsics, box)
     pts, pix = depth_to_points(depth, intrinsics, T, mask=mask)
     outside = ~bin.contains_xy(pts[:, :2], margin) | (pts[:, 2] < bin.floor_z - 0.01)
     out = depth.copy().reshape(-1) if mask is None else np.where(mask, depth, np.float32(0.0)).reshape(-1)

@@ -48,11 +48,6 @@ MIN_DEPTH = 0.003
 MAX_RIM_POINTS = 800
 
 
-def _grid_points(frame: RGBDFrame, box: tuple[int, int, int, int]) -> np.ndarray:
-    """(h, w, 3) base-frame points of the image box, NaN where the depth is invalid."""
-    return depth_to_grid(frame.depth, frame.intrinsics, frame.T_base_camera, box)
-
-
 def rim_radius_px(frame: RGBDFrame) -> int:
     """``EDGE_RADIUS`` in pixels at the frame's median valid depth (one value per frame: compute it once when
     several tiles of a frame are searched)."""
@@ -71,7 +66,7 @@ def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry, k: int | None 
     c0 = max(tile.col0 - k, 0)
     r1 = min(tile.row1 + k, K.height)
     c1 = min(tile.col1 + k, K.width)
-    P = _grid_points(frame, (r0, r1, c0, c1))
+    P = depth_to_grid(frame.depth, K, frame.T_base_camera, (r0, r1, c0, c1))   # (h, w, 3), NaN where invalid
     h, w = P.shape[:2]
     z = P[..., 2]
     offsets = [(dv, du) for dv in range(-k, k + 1) for du in range(-k, k + 1)

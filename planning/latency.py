@@ -46,24 +46,27 @@ def measure(planner_name: str, frames, warmup: int = 2, repeats: int = 1) -> dic
     bin_geom = cfg.bin.geometry()
     for f in frames[:warmup]:
         planner.plan(f, bin_geom)
-    rows, walls, found = [], [], 0
-    per_frame = np.zeros((max(1, repeats), len(frames)))
-    for r_i in range(max(1, repeats)):
+    repeats = max(1, repeats)
+    rows = []
+    walls = np.zeros((repeats, len(frames)))   # s, per repeat and frame
+    with_grasp = np.zeros(len(frames), dtype=bool)
+    for r_i in range(repeats):
         for f_i, f in enumerate(frames):
             t0 = time.perf_counter()
             r = planner.plan(f, bin_geom)
-            per_frame[r_i, f_i] = time.perf_counter() - t0
-            walls.append(per_frame[r_i, f_i])
+            walls[r_i, f_i] = time.perf_counter() - t0
             rows.append(r.timings)
-            found += bool(r.grasps) if r_i == 0 else 0
-    out = {st: {"p50": float(np.percentile([getattr(t, st) for t in rows], 50)),
-                "p95": float(np.percentile([getattr(t, st) for t in rows], 95))} for st in STAGES}
-    out["wall"] = {"p50": float(np.percentile(walls, 50)), "p95": float(np.percentile(walls, 95))}
-    best = per_frame.min(axis=0)
-    out["best_wall"] = {"p50": float(np.percentile(best, 50)), "p95": float(np.percentile(best, 95))}
+            with_grasp[f_i] |= bool(r.grasps)
+
+    def pct(values) -> dict:
+        return {"p50": float(np.percentile(values, 50)), "p95": float(np.percentile(values, 95))}
+
+    out = {st: pct([getattr(t, st) for t in rows]) for st in STAGES}
+    out["wall"] = pct(walls.ravel())
+    out["best_wall"] = pct(walls.min(axis=0))
     out["frames"] = len(frames)
-    out["repeats"] = max(1, repeats)
-    out["frames_with_grasp"] = found
+    out["repeats"] = repeats
+    out["frames_with_grasp"] = int(with_grasp.sum())
     out["planner"] = planner_name
     return out
 

@@ -126,8 +126,7 @@ def bin_cloud_stage(frame: RGBDFrame, bin: BinGeometry) -> tuple[PGAStage | None
     try:
         b0, b1, b2, b3 = cloud.bin_pixel_box(frame.intrinsics, frame.T_base_camera, bin,
                                              above_top=cloud.ABOVE_TOP_LIMIT)
-        mask = np.zeros(frame.depth.shape, dtype=bool)
-        mask[max(b0 - 1, 0):b1 + 1, max(b2 - 1, 0):b3 + 1] = True
+        mask = cloud.box_mask(frame.intrinsics, (b0 - 1, b1 + 1, b2 - 1, b3 + 1))
     except InputError:   # the prism's top reaches behind the camera: the whole image
         mask = None
     points, _ = cloud.depth_to_points(frame.depth, frame.intrinsics, frame.T_base_camera, mask=mask)

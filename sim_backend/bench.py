@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from cell.errors import CellError, ConfigError
-from planning.planner import DEFAULT_PLANNER, PLANNER_FAILED
+from planning.planner import DEFAULT_PLANNER, PLANNER_FAILED, planner_names
 
 #: Failed attempts in a row that end a round (the VGN/GIGA rule).
 CONSECUTIVE_FAILURES = 2
@@ -418,7 +418,7 @@ def fig7_plot(folders: list[Path], out: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim_backend.bench", description=__doc__.splitlines()[0])
     p.add_argument("--planner", default=DEFAULT_PLANNER,
-                   help=f"geometric, topdown, learned or package.module:callable (default {DEFAULT_PLANNER})")
+                   help=f"{', '.join(planner_names())} or package.module:callable (default {DEFAULT_PLANNER})")
     p.add_argument("--objects", type=int, default=10)
     p.add_argument("--rounds", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)

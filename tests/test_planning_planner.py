@@ -115,6 +115,7 @@ class FakePerception:
                              tile_cloud=tile_cloud).items():
             setattr(cloud, name, fn)
         cloud.ABOVE_TOP_LIMIT = 0.3
+        cloud.box_mask = lambda intrinsics, box: None
         for name, fn in dict(make_tiles=make_tiles, score_tiles=score_tiles, top_tiles=top_tiles).items():
             setattr(pga, name, fn)
         contacts.find_contacts = find_contacts

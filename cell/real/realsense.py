@@ -341,7 +341,6 @@ class RealSenseCamera(Camera):
                 pass
         self._profile = None
         self._playback = None
-        del pipe
 
     def info(self) -> dict[str, str]:
         return dict(self._info)

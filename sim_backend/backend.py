@@ -21,13 +21,17 @@ from cell.interfaces import Arm, AttemptTruth, Backend, Camera, Gripper, SimOrac
 from cell.types import (GripperState, MotionProgress, MotionStatus, RGBDFrame, RobotMode, RobotState,
                         SafetyStatus)
 from planning import kinematics
-from sim_backend.world import SimWorld
+from sim_backend.world import DEFAULT_MOTOR_GAIN, SimWorld
 
 _FORCES = [330.0, 330.0, 150.0, 56.0, 56.0, 56.0]
 #: A motion has arrived when every joint is this close to its target (rad)...
 SETTLED_RAD = 0.01
 #: ...and is blocked when it has not arrived this long after its trajectory ended (s).
 SETTLE_TIMEOUT_S = 0.5
+#: Position gains of the arm's and the fingers' motors at ``world.GAIN_REFERENCE_HZ`` (converted to the
+#: configured physics rate by ``SimWorld.motor_gain``, so the servo does not change with the rate).
+ARM_GAIN = 0.3
+FINGER_GAIN = 0.2
 #: Finger speed (m/s each): an RG2 closes its 110 mm in about half a second.
 FINGER_SPEED = 0.11
 
@@ -166,7 +170,8 @@ class SimArm(Arm):
         q = self._traj.at(self.world.sim_time)
         pb = self.world.pb
         pb.setJointMotorControlArray(self.world.robot, self.world.arm_joints, pb.POSITION_CONTROL,
-                                     targetPositions=q.tolist(), forces=_FORCES, positionGains=[0.3] * 6,
+                                     targetPositions=q.tolist(), forces=_FORCES,
+                                     positionGains=[self.world.motor_gain(ARM_GAIN)] * 6,
                                      physicsClientId=self.world.client)
 
     def poll(self) -> MotionProgress:
@@ -194,6 +199,7 @@ class SimArm(Arm):
             pb = self.world.pb
             pb.setJointMotorControlArray(self.world.robot, self.world.arm_joints, pb.POSITION_CONTROL,
                                          targetPositions=self._commanded.tolist(), forces=_FORCES,
+                                         positionGains=[self.world.motor_gain(DEFAULT_MOTOR_GAIN)] * 6,
                                          physicsClientId=self.world.client)
             self._traj = None
             self._status = MotionProgress(MotionStatus.FAILED, "stopped")
@@ -246,7 +252,7 @@ class SimGripper(Gripper):
         pb = self.world.pb
         for j in self.world.finger_joints:
             pb.setJointMotorControl2(self.world.robot, j, pb.POSITION_CONTROL, targetPosition=half, force=force,
-                                     positionGain=0.2, maxVelocity=FINGER_SPEED, physicsClientId=self.world.client)
+                                     positionGain=self.world.motor_gain(FINGER_GAIN), maxVelocity=FINGER_SPEED, physicsClientId=self.world.client)
         self._busy_until = self.world.sim_time + 1.5
         self._status = MotionProgress(MotionStatus.RUNNING)
         self._still = 0

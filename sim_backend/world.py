@@ -23,6 +23,11 @@ from cell.types import CameraIntrinsics
 from sim_backend.objects import fits_gripper, unit_volume, urdf_path
 from sim_backend.robot_urdf import write_urdf
 
+#: The physics rate the motor gains below (and in backend.py) are given for; ``SimWorld.motor_gain`` converts.
+GAIN_REFERENCE_HZ = 240.0
+#: pybullet's own default position gain, used where no other is set.
+DEFAULT_MOTOR_GAIN = 0.1
+
 
 
 def camera_pose_above(bin_cfg: BinConfig, height: float) -> np.ndarray:
@@ -224,18 +229,32 @@ class SimWorld:
             if left > 0:
                 time.sleep(left)
 
+    def motor_gain(self, gain_at_reference: float) -> float:
+        """A position-motor gain that gives the same servo at any physics rate.
+
+        pybullet's position motor removes ``gain`` x the remaining error in each step, so a gain tuned at
+        ``GAIN_REFERENCE_HZ`` makes a stiffer, faster servo at a higher rate. Returned: the gain that removes the
+        same fraction of the error per second of sim time at ``sim.physics_hz``.
+        """
+        k = float(np.clip(gain_at_reference, 0.0, 1.0))
+        if self.cfg.sim.physics_hz == GAIN_REFERENCE_HZ:
+            return k
+        return float(1.0 - (1.0 - k) ** (GAIN_REFERENCE_HZ / self.cfg.sim.physics_hz))
+
     def set_joints(self, q: np.ndarray) -> None:
         pb, c = self.pb, self.client
         for j, v in zip(self.arm_joints, q):
             pb.resetJointState(self.robot, j, float(v), physicsClientId=c)
         pb.setJointMotorControlArray(self.robot, self.arm_joints, pb.POSITION_CONTROL,
                                      targetPositions=[float(v) for v in q], forces=[330.0, 330, 150, 56, 56, 56],
+                                     positionGains=[self.motor_gain(DEFAULT_MOTOR_GAIN)] * len(self.arm_joints),
                                      physicsClientId=c)
         half = self.cfg.gripper.max_width / 2
         for j in self.finger_joints:
             pb.resetJointState(self.robot, j, half, physicsClientId=c)
         pb.setJointMotorControlArray(self.robot, self.finger_joints, pb.POSITION_CONTROL,
                                      targetPositions=[half, half], forces=[self.cfg.gripper.force] * 2,
+                                     positionGains=[self.motor_gain(DEFAULT_MOTOR_GAIN)] * 2,
                                      physicsClientId=c)
 
     def joint_positions(self) -> np.ndarray:

@@ -128,20 +128,26 @@ class NextCandidate(py_trees.behaviour.Behaviour):
                  name: str = "Next candidate"):
         super().__init__(name)
         self.arm, self.cfg, self.bin, self.oracle = arm, cfg, bin, oracle
-        self.bb = client(self, reads=("ranked", "candidate_index", "attempts", "failure"),
+        self.bb = client(self, reads=("ranked", "candidate_index", "attempts", "failure", "failed_grasps"),
                          writes=("candidate_index", "pick_plan", "attempts", "failure"))
 
     def update(self) -> Status:
         ranked, i = self.bb.ranked, self.bb.candidate_index
         q_seed = np.asarray(self.cfg.motion.home_joints)
         skipped = 0
+        repeats = 0
         last_err = ""
         tried = [a.grasp for a in self.bb.attempts]
+        failed_before = self.bb.failed_grasps or ()
+        radius = self.cfg.cycle.failed_grasp_radius
         while i < len(ranked):
             g = ranked[i]
             i += 1
             if not selection.distinct_from(g, tried):
                 continue  # (almost) the grasp that just failed
+            if not selection.distinct_from(g, failed_before, radius):
+                repeats += 1
+                continue  # near a grasp that failed on an earlier capture
             try:
                 plan = plan_pick(g, q_seed, self.cfg.motion, self.cfg.gripper, self.bin)
             except CellError as err:
@@ -153,13 +159,40 @@ class NextCandidate(py_trees.behaviour.Behaviour):
             self.bb.attempts = self.bb.attempts + (AttemptRecord(grasp=g),)
             if self.oracle is not None:
                 self.oracle.begin_attempt(g.contact)
-            self.feedback_message = f"candidate {i}/{len(ranked)} ({skipped} unreachable skipped)"
+            self.feedback_message = (f"candidate {i}/{len(ranked)} ({skipped} unreachable, {repeats} near an "
+                                     "earlier failed grasp skipped)")
             return Status.SUCCESS
         self.bb.candidate_index = i
         if self.bb.attempts:
             return fail(self, self.bb, OutcomeKind.MISSED, "no further candidate to try")
+        if repeats and not skipped:
+            return fail(self, self.bb, OutcomeKind.NO_GRASP,
+                        f"all {len(ranked)} candidates are within {radius * 1000:.0f} mm of a grasp that failed "
+                        "on an earlier capture")
         return fail(self, self.bb, OutcomeKind.UNREACHABLE,
-                    f"none of {len(ranked)} candidates is reachable ({last_err})")
+                    f"none of {len(ranked)} candidates is reachable ({last_err})"
+                    + (f"; {repeats} near an earlier failed grasp skipped" if repeats else ""))
+
+
+class RememberFailedGrasp(py_trees.behaviour.Behaviour):
+    """After a failed attempt: keep its grasp (base frame) among the last ``memory`` failed grasps, which later
+    captures do not try again (:class:`NextCandidate`). Always SUCCESS; memory 0 keeps nothing."""
+
+    def __init__(self, memory: int, name: str = "Remember failed grasp"):
+        super().__init__(name)
+        self.memory = int(memory)
+        self.bb = client(self, reads=("attempts", "failed_grasps"), writes=("failed_grasps",))
+
+    def update(self) -> Status:
+        if self.memory <= 0 or not self.bb.attempts:
+            return Status.SUCCESS
+        g = self.bb.attempts[-1].grasp
+        kept = tuple(self.bb.failed_grasps or ())
+        if not kept or kept[-1] is not g:
+            kept = (kept + (g,))[-self.memory:]
+            self.bb.failed_grasps = kept
+        self.feedback_message = f"{len(kept)} failed grasps remembered"
+        return Status.SUCCESS
 
 
 class AttemptStarted(py_trees.behaviour.Behaviour):

@@ -15,6 +15,7 @@ Every key lives under the ``/cell`` namespace; each behaviour declares the keys 
 | ``failure``         | Failure or None            | any failing step      |
 | ``delivered``       | bool                       | Release               |
 | ``timing``          | StageClock                 | ResetCycle            |
+| ``failed_grasps``   | tuple[Grasp, ...] (kept across cycles: the last failed grasps) | RememberFailedGrasp |
 | ``command``         | OperatorCommand            | the console / run loop|
 """
 

@@ -26,6 +26,7 @@ Cell (sequence, no memory: the guard is ticked every tick)
     │       │   └── Verify held (after lift)
     │       └── Back off (sequence, memory)
     │           ├── Attempt started?
+    │           ├── Remember failed grasp  later captures skip candidates near the last failed ones
     │           ├── Open gripper, Retreat up
     │           └── Attempt failed
     ├── Safe point: To place bin
@@ -47,7 +48,7 @@ import py_trees
 from py_trees.common import Status
 
 from behaviours.act import (AttemptStarted, Delivered, GripperAction, MoveJoints, MoveLinear, NextCandidate,
-                            RobotHealthy, VerifyHeld)
+                            RememberFailedGrasp, RobotHealthy, VerifyHeld)
 from behaviours.common import StageClock, client
 from behaviours.gates import SafePoint
 from behaviours.perceive import (CheckClearance, Capture, DetectContacts, FilterApproachRegion, FindPGAs,
@@ -92,6 +93,8 @@ def init_blackboard() -> None:
     bb.candidate_index = 0
     bb.delivered = False
     bb.timing = StageClock()
+    bb.register_key("failed_grasps", access=py_trees.common.Access.WRITE)
+    bb.failed_grasps = ()
 
 
 def build_tree(backend: Backend, planner: StagedPlanner, cfg: CellConfig) -> py_trees.behaviour.Behaviour:
@@ -118,6 +121,7 @@ def build_tree(backend: Backend, planner: StagedPlanner, cfg: CellConfig) -> py_
     ])
     back_off = py_trees.composites.Sequence("Back off", memory=True, children=[
         AttemptStarted(),
+        RememberFailedGrasp(cfg.cycle.failed_grasp_memory),
         GripperAction("Open to back off", gripper, close=False),
         MoveLinear("Retreat", arm, lambda bb: bb.pick_plan.T_base_lift, m.linear_speed, m.linear_accel,
                    reads=("pick_plan",)),

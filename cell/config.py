@@ -210,6 +210,12 @@ class CycleConfig(_Section):
     retries_per_capture: int = Field(2, ge=0, le=20, description="next candidates tried before re-capture")
     max_consecutive_failures: int = Field(3, ge=1, le=100, description="failed cycles in a row that end the run")
     no_grasp_limit: int = Field(2, ge=1, le=100, description="captures in a row with no grasp that end the run")
+    failed_grasp_memory: int = Field(2, ge=0, le=100,
+                                     description="the last N failed grasps are remembered across captures (base "
+                                                 "frame); later candidates near one are not tried. 0: off")
+    failed_grasp_radius: float = Field(0.025, ge=0.0, le=0.2,
+                                       description="m; a candidate whose centre is closer than this to a "
+                                                   "remembered failed grasp is skipped")
     max_cycles: int = Field(50, ge=1)
     recovery_timeout_s: float = Field(3600.0, gt=0.0,
                                       description="wait this long for the operator's confirmation after a "

@@ -78,6 +78,9 @@ def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry, k: int | None 
     for dv, du in offsets:
         foot[k + dv, k + du] = True
     lowest = ndimage.minimum_filter(zf, footprint=foot, mode="constant", cval=np.inf)
+    # Nothing lies below the bin's floor: a noisy floor pixel under it would make the drop, and so the contact
+    # depth, too large and put the finger tips on the floor (the known floor height is the robust estimate).
+    lowest = np.maximum(lowest, bin.floor_z)
     with np.errstate(invalid="ignore"):
         cand = np.isfinite(z) & (lowest - z < -MIN_DROP)
     rr, cc = np.nonzero(cand)

@@ -9,7 +9,7 @@ from cell.config import (BinConfig, CameraConfig, GripperConfig, PerceptionConfi
                          default_intrinsics)
 from cell.types import PGATile, RGBDFrame
 from perception.cloud import crop_to_bin, depth_to_points
-from perception.edge_contacts import EDGE_RADIUS, find_edge_contacts
+from perception.edge_contacts import EDGE_RADIUS, FINGER_TIP_CLEARANCE, find_edge_contacts
 from perception.synthetic import Box, render_depth, top_down_pose
 
 BIN = BinConfig().geometry()
@@ -59,3 +59,24 @@ def test_near_points_keep_only_the_rims_close_to_them():
     # Near one rim only: no partner on the other side is close to a point, so no couple at all.
     assert len(find_edge_contacts(frame, tile, scene, BIN, CFG, GRIP, near=near[:5])) == 0
     assert len(find_edge_contacts(frame, tile, scene, BIN, CFG, GRIP, near=np.zeros((0, 3)))) == 0
+
+
+def test_a_noisy_floor_does_not_put_the_finger_tips_on_it():
+    # A 25 mm low box; every other floor pixel reads 6 mm too deep (ToF-like noise on the floor beside it).
+    intr = default_intrinsics(CameraConfig())
+    T = top_down_pose(0.7, 0.0, 1.0)
+    low = 0.025
+    depth = render_depth(intr, T, 0.0, boxes=(Box((X0, -0.065, 0.0), (X1, 0.065, low)),))
+    floor_px = depth > 1.0 - BIN.floor_z - 0.001
+    noisy = floor_px & ((np.indices(depth.shape).sum(axis=0) % 2) == 0)
+    depth = np.where(noisy, depth + 0.006, depth).astype(np.float32)
+    frame = RGBDFrame(np.zeros((intr.height, intr.width, 3), np.uint8), depth, intr, T, 0.0)
+    pts, _ = depth_to_points(depth, intr, T)
+    tile = PGATile(index=0, row0=180, col0=260, row1=300, col1=380, score=1.0, n_couples=10)
+    cs = find_edge_contacts(frame, tile, pts[crop_to_bin(pts, BIN)], BIN, CFG, GRIP)
+    assert len(cs) > 10
+    # Depth below the rim comes from the drop to the known floor, never to the noise under it: the pads stay
+    # FINGER_TIP_CLEARANCE above the floor (12.5 mm here, half the box), not 9.5 mm.
+    lowest = np.minimum(cs.points[:, 2], cs.partners[:, 2]) - BIN.floor_z
+    assert lowest.min() >= FINGER_TIP_CLEARANCE - 1e-6
+    assert np.all(cs.points[:, 2] >= low / 2 - 1e-3)

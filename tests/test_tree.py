@@ -167,3 +167,38 @@ def test_drop_during_transport_is_detected_before_release(cfg):
     run_to_end(tree, root, on_tick=on_tick)
     assert root.status == Status.FAILURE
     assert bb.failure.kind is OutcomeKind.DROPPED
+
+
+def _second_cycle_grasp(cfg, candidates):
+    """Two cycles, one attempt each, the first grasp misses: which grasp does the second capture try?"""
+    tree, root, backend, bb = make(cfg, ScriptedPlanner(candidates), holds=(2,))
+    run_to_end(tree, root)
+    assert root.status == Status.FAILURE and bb.attempts[0].held is False
+    first = bb.attempts[0].grasp
+    tree.tick()  # the next cycle: Reset cycle clears the cycle's keys, not the failed-grasp memory
+    run_to_end(tree, root)
+    return first, bb.attempts[0].grasp, root.status
+
+
+def test_a_grasp_that_failed_is_not_tried_again_on_the_next_capture(cfg):
+    cfg1 = cfg.with_overrides(cycle={"retries_per_capture": 0})
+    near = reachable_grasp(x=0.7, y=0.012, z=0.049)  # 12 mm from the highest: a repeat of it
+    far = reachable_grasp(x=0.7, y=0.06, z=0.04)
+    first, second, status = _second_cycle_grasp(cfg1, (reachable_grasp(z=0.05), near, far))
+    assert first.center[2] == pytest.approx(0.05)
+    assert second is far and status == Status.SUCCESS
+    # Without the memory, every capture forgets the failure and repeats the same grasp.
+    off = cfg1.with_overrides(cycle={"failed_grasp_memory": 0})
+    first, second, _ = _second_cycle_grasp(off, (reachable_grasp(z=0.05), near, far))
+    assert np.allclose(second.center, first.center)
+
+
+def test_only_repeats_of_failed_grasps_left_is_a_named_no_grasp(cfg):
+    cfg1 = cfg.with_overrides(cycle={"retries_per_capture": 0})
+    tree, root, backend, bb = make(cfg1, ScriptedPlanner((reachable_grasp(z=0.05),)), holds=())
+    run_to_end(tree, root)
+    tree.tick()
+    run_to_end(tree, root)
+    assert root.status == Status.FAILURE
+    assert bb.failure.kind is OutcomeKind.NO_GRASP
+    assert "failed on an earlier capture" in bb.failure.reason

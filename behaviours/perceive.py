@@ -111,15 +111,19 @@ class FilterApproachRegion(py_trees.behaviour.Behaviour):
 
 
 class SelectHighest(py_trees.behaviour.Behaviour):
-    """Rank the remaining grasps highest first (the paper's selection rule)."""
+    """Rank the remaining grasps highest first (the paper's selection rule), or keep the order of a planner that
+    ranks its own grasps (``ContactStage.keep_order``: an external planner, see docs/planners.md)."""
 
     def __init__(self, name: str = "Select highest"):
         super().__init__(name)
-        self.bb = client(self, reads=("filtered", "timing"), writes=("ranked", "candidate_index"))
+        self.bb = client(self, reads=("filtered", "contacts", "timing"), writes=("ranked", "candidate_index"))
 
     def update(self) -> Status:
         with _timed(self.bb):
-            self.bb.ranked = selection.rank_by_height(self.bb.filtered)
+            if self.bb.contacts.keep_order:  # a planner that ranks its own grasps: its order is kept
+                self.bb.ranked = tuple(self.bb.filtered)
+            else:
+                self.bb.ranked = selection.rank_by_height(self.bb.filtered)
         self.bb.candidate_index = 0
         best = self.bb.ranked[0]
         self.feedback_message = f"best at z={best.center[2]:.3f} m, width {best.width * 1000:.0f} mm"

@@ -362,3 +362,6 @@ class ContactStage:
     contacts_s: float = 0.0
     reason: str = ""
     searched: tuple[int, ...] = ()
+    #: The candidates are already ranked best first by the planner (an external planner's own order): the
+    #: selection keeps that order instead of ranking highest first.
+    keep_order: bool = False

@@ -269,13 +269,16 @@ class _StagedAdapter:
     """Runs a plan-only planner's :meth:`plan` once per frame and hands its result out as the two stages.
 
     Step 1 reports the result's tiles and selected tiles; when the planner has no tiles but found candidates,
-    one whole-image tile (index -1) stands for "the whole image" so the tree goes on to step 2. Step 2
-    reports the result's candidates (its grasps when it gave no candidates). ``bin_points`` is empty.
+    one whole-image tile (index -1) stands for "the whole image" so the tree goes on to step 2. Its
+    ``bin_points`` is the frame's bin cloud, so the clearance check sees the objects as for every planner.
+    Step 2 reports the result's ranked grasps in the planner's own order (``keep_order``); a planner with
+    ``rank_by_height = True`` (or one that gave only unranked candidates) is ranked highest first instead.
     """
 
     def __init__(self, planner: Planner):
         self.planner = planner
         self.name = getattr(planner, "name", type(planner).__name__)
+        self.rank_by_height = bool(getattr(planner, "rank_by_height", False))
         self.last_select_s = 0.0
         self._frame: RGBDFrame | None = None
         self._result: PlanResult | None = None
@@ -299,11 +302,14 @@ class _StagedAdapter:
         if not selected and (r.candidates or r.grasps) and not r.bin_empty:
             h, w = frame.intrinsics.height, frame.intrinsics.width
             selected = (PGATile(index=-1, row0=0, col0=0, row1=h, col1=w, score=1.0),)
-        return PGAStage(tuple(r.tiles), selected, np.zeros((0, 3), dtype=np.float32), cloud_s=r.timings.cloud_s,
+        _, bin_points, cloud_s = bin_cloud_stage(frame, bin)
+        return PGAStage(tuple(r.tiles), selected, bin_points, cloud_s=r.timings.cloud_s + cloud_s,
                         pga_s=r.timings.pga_s, bin_empty=r.bin_empty, reason=r.reason)
 
     def detect_contacts(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage) -> ContactStage:
         r = self._for(frame, bin)
+        if r.grasps and not self.rank_by_height:
+            return ContactStage(tuple(r.grasps), contacts_s=r.timings.contacts_s, reason=r.reason, keep_order=True)
         return ContactStage(tuple(r.candidates or r.grasps), contacts_s=r.timings.contacts_s, reason=r.reason)
 
 
@@ -320,6 +326,7 @@ class GuardedPlanner:
     def __init__(self, planner: Planner, timeout_s: float = 30.0):
         self.planner, self.timeout_s = planner, float(timeout_s)
         self.name = getattr(planner, "name", type(planner).__name__)
+        self.rank_by_height = bool(getattr(planner, "rank_by_height", False))
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner")
 
     def plan(self, frame: RGBDFrame, bin: BinGeometry) -> PlanResult:

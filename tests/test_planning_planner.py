@@ -13,7 +13,7 @@ import perception
 from cell.config import CellConfig
 from cell.errors import ConfigError, InputError
 from cell.types import CameraIntrinsics, PGATile, PlanResult, RGBDFrame
-from planning.planner import (GeometricPlanner, Planner, StagedPlanner, as_staged, make_planner, planner_names,
+from planning.planner import (GeometricPlanner, GuardedPlanner, Planner, StagedPlanner, as_staged, make_planner, planner_names,
                               register_planner)
 from planning.grasps import reconstruct
 from planning.selection import in_approach_region
@@ -281,12 +281,29 @@ def test_as_staged_adapter(fake):
     s1 = staged.find_pgas(frame, BIN)
     assert [t.index for t in s1.selected] == [-1] and (s1.selected[0].row1, s1.selected[0].col1) == (48, 64)
     s2 = staged.detect_contacts(frame, BIN, s1)
-    assert s2.candidates == (g,) and inner.n == 1  # one plan per frame
+    assert s2.candidates == (g,) and s2.keep_order and inner.n == 1  # one plan per frame, its order kept
     staged.find_pgas(_frame(_scene_depth()), BIN)
     assert inner.n == 2
     nothing = as_staged(PlanOnly())
     s1 = nothing.find_pgas(frame, BIN)
     assert s1.selected == () and s1.reason == "nothing"
+
+
+def test_an_external_planners_order_is_kept_and_its_grasps_are_checked_against_the_cloud():
+    low, high = (reconstruct([[0.68, y, z]], [[1.0, 0.0, 0.0]], [0.04], [1.0])[0]
+                 for y, z in ((0.0, 0.02), (0.05, 0.04)))
+    inner = PlanOnly(result=PlanResult((low, high), candidates=(high, low)))
+    staged = as_staged(GuardedPlanner(inner))
+    frame = _frame(_scene_depth())
+    s1 = staged.find_pgas(frame, BIN)
+    # The bin cloud, as for the built-in planners: the 5 cm object is in it, so the swept gripper sees it.
+    assert len(s1.bin_points) > 100 and s1.bin_points[:, 2].max() == pytest.approx(0.05, abs=1e-3)
+    s2 = staged.detect_contacts(frame, BIN, s1)
+    assert s2.candidates == (low, high) and s2.keep_order
+    # A planner that asks for the paper's ranking gets its grasps ranked by the tree (keep_order off).
+    inner.rank_by_height = True
+    s2 = as_staged(inner).detect_contacts(frame, BIN, s1)
+    assert not s2.keep_order
 
 
 def test_make_planner_registry_and_unknown_names():

@@ -202,3 +202,20 @@ def test_only_repeats_of_failed_grasps_left_is_a_named_no_grasp(cfg):
     assert root.status == Status.FAILURE
     assert bb.failure.kind is OutcomeKind.NO_GRASP
     assert "failed on an earlier capture" in bb.failure.reason
+
+
+class _OwnOrder(ScriptedPlanner):
+    def detect_contacts(self, frame, bin, pgas):
+        from cell.types import ContactStage
+
+        return ContactStage(self.candidates, keep_order=True)
+
+
+def test_a_planner_that_ranks_its_own_grasps_keeps_its_order(cfg):
+    low, high = reachable_grasp(y=0.05, z=0.03), reachable_grasp(z=0.05)
+    tree, root, backend, bb = make(cfg, _OwnOrder((low, high)))
+    run_to_end(tree, root)
+    assert bb.attempts[0].grasp is low  # not re-ranked highest first
+    tree, root, backend, bb = make(cfg, ScriptedPlanner((low, high)))
+    run_to_end(tree, root)
+    assert bb.attempts[0].grasp is high

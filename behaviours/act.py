@@ -117,6 +117,8 @@ class GripperAction(py_trees.behaviour.Behaviour):
             return Status.RUNNING
         if p.status is MotionStatus.FAILED:
             return fail(self, self.bb, OutcomeKind.FAULT, f"gripper: {p.message}")
+        if self.closing and self.oracle is not None:
+            self.oracle.closed()
         return Status.SUCCESS
 
 
@@ -158,7 +160,7 @@ class NextCandidate(py_trees.behaviour.Behaviour):
             self.bb.pick_plan = plan
             self.bb.attempts = self.bb.attempts + (AttemptRecord(grasp=g),)
             if self.oracle is not None:
-                self.oracle.begin_attempt(g.contact)
+                self.oracle.begin_attempt(g.contact, grasp=g)
             self.feedback_message = (f"candidate {i}/{len(ranked)} ({skipped} unreachable, {repeats} near an "
                                      "earlier failed grasp skipped)")
             return Status.SUCCESS

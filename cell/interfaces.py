@@ -124,6 +124,32 @@ class AttemptTruth:
     collision_with: tuple[str, ...] = ()
 
 
+@dataclass(frozen=True)
+class AttemptDiagnostics:
+    """What only a simulator knows about why one grasp attempt went as it did (the benchmark's ``--diagnose``).
+    Lengths in m, forces in N; None where it could not be measured.
+
+    - ``target``: model name of the object seen at the grasp's contact point (None: no object there).
+    - ``target_mass_kg``, ``target_friction``: its mass and friction coefficient.
+    - ``extent_m``: the object's true extent along the closing line through the grasp centre, at pad height.
+    - ``top_above_pads_m``: how far the object's top above the grasp centre stands above the pads' centre.
+    - ``held_at_close``: the target (or another object) touched by both pads when the close ended.
+    - ``close_force_n``: summed normal force of the pads' contacts on that object when the close ended.
+    - ``width_at_close_m``: the fingers' opening when the close ended.
+    - ``held_after_lift``: an object between both pads after the lift (whatever the gripper reported).
+    """
+
+    target: str | None = None
+    target_mass_kg: float | None = None
+    target_friction: float | None = None
+    extent_m: float | None = None
+    top_above_pads_m: float | None = None
+    held_at_close: bool | None = None
+    close_force_n: float | None = None
+    width_at_close_m: float | None = None
+    held_after_lift: bool | None = None
+
+
 class SimOracle(abc.ABC):
     """Ground truth a sim backend exposes for scoring. The tree never uses it to decide what to do."""
 
@@ -135,13 +161,21 @@ class SimOracle(abc.ABC):
         """Objects delivered to the place bin since the run started."""
 
     @abc.abstractmethod
-    def begin_attempt(self, target_point: np.ndarray | None = None) -> None:
+    def begin_attempt(self, target_point: np.ndarray | None = None, grasp: object | None = None) -> None:
         """Start recording contacts of the gripper and arm with anything but the target: the object seen
-        at ``target_point`` (the grasp's contact point)."""
+        at ``target_point`` (the grasp's contact point). ``grasp`` (a :class:`cell.types.Grasp`), when given,
+        is measured against the true scene for :meth:`diagnostics`."""
 
     @abc.abstractmethod
     def mark_closing(self) -> None:
         """The gripper starts closing: contacts from now on are part of the grasp, not collisions."""
+
+    def closed(self) -> None:
+        """The gripper finished closing: note what lies between the pads (for :meth:`diagnostics`)."""
+
+    def diagnostics(self) -> AttemptDiagnostics:
+        """Why the current attempt went as it did, as far as the simulator knows (empty when not measured)."""
+        return AttemptDiagnostics()
 
     @abc.abstractmethod
     def attempt_truth(self) -> AttemptTruth: ...

@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from cell.config import CellConfig
 from cell.errors import ArmError, CameraError, InputError
-from cell.interfaces import Arm, AttemptTruth, Backend, Camera, Gripper, SimOracle
+from cell.interfaces import Arm, AttemptDiagnostics, AttemptTruth, Backend, Camera, Gripper, SimOracle
 from cell.types import (GripperState, MotionProgress, MotionStatus, RGBDFrame, RobotMode, RobotState,
                         SafetyStatus)
 from planning import kinematics
@@ -331,21 +332,93 @@ class SimOracleImpl(SimOracle):
         here = sum(bool(self.world.in_bin(o.body, self.world.cfg.place_bin, column=True)) for o in self.world.objects)
         return int(self.placed_total + here)
 
-    def begin_attempt(self, target_point: np.ndarray | None = None) -> None:
+    def begin_attempt(self, target_point: np.ndarray | None = None, grasp=None) -> None:
         self._hits = set()
         self._target = None
+        self._diag = AttemptDiagnostics()
         if target_point is not None:
             pb = self.world.pb
             cam = self.world.T_base_camera[:3, 3]
             p = np.asarray(target_point, dtype=float)
             end = p + 0.02 * (p - cam) / max(np.linalg.norm(p - cam), 1e-9)
             hit = pb.rayTest(cam.tolist(), end.tolist(), physicsClientId=self.world.client)[0]
-            if hit[0] >= 0:
+            if hit[0] >= 0 and hit[0] != self.world.robot:
                 self._target = hit[0]
+            elif hit[0] == self.world.robot:  # the arm hides the point: the object nearest to it
+                self._target = self._nearest_object(p)
         self._recording = True
+        if grasp is not None:
+            # Diagnostics name the object nearest (within 1 cm) when the camera's ray to the point meets none.
+            body = self._target if self._object(self._target) is not None else \
+                self._nearest_object(np.asarray(grasp.contact))
+            self._diag = self._measure_grasp(grasp, body)
+
+    def _nearest_object(self, p: np.ndarray, within: float = 0.01) -> int | None:
+        """The object whose surface a short ray from ``p`` (or toward it) meets first, within ``within`` m along
+        the six axis directions (rays only: the scene is not touched)."""
+        pb = self.world.pb
+        p = np.asarray(p, dtype=float)
+        dirs = np.vstack([np.eye(3), -np.eye(3)]) * within
+        starts = [*(p.tolist() for _ in dirs), *((p + d).tolist() for d in dirs)]
+        ends = [*((p + d).tolist() for d in dirs), *(p.tolist() for _ in dirs)]
+        objects = {o.body for o in self.world.objects}
+        hits = [(h[2] if i < len(dirs) else 1.0 - h[2], h[0])
+                for i, h in enumerate(pb.rayTestBatch(starts, ends, physicsClientId=self.world.client))
+                if h[0] in objects]
+        return min(hits)[1] if hits else None
 
     def mark_closing(self) -> None:
         self._recording = False
+
+    # -- diagnostics (the benchmark's --diagnose) -----------------------------------------------------------
+    def _object(self, body: int | None):
+        return next((o for o in self.world.objects if o.body == body), None)
+
+    def _measure_grasp(self, grasp, body: int | None) -> AttemptDiagnostics:
+        """The target object ``body`` and the grasp measured against the true scene before any motion."""
+        pb, w = self.world.pb, self.world
+        obj = self._object(body)
+        if obj is None:
+            return AttemptDiagnostics()
+        dyn = pb.getDynamicsInfo(obj.body, -1, physicsClientId=w.client)
+        c = np.asarray(grasp.center, dtype=float)
+        b = np.asarray(grasp.baseline, dtype=float)
+        reach = grasp.width / 2 + 0.02
+        # Rays along the closing line from just outside the open pads inward: where they first meet the target
+        # (None when something else is in the way).
+        hits = pb.rayTestBatch([(c - reach * b).tolist(), (c + reach * b).tolist()], [c.tolist(), c.tolist()],
+                               physicsClientId=w.client)
+        extent = None
+        if all(h[0] == obj.body for h in hits):
+            extent = float(np.linalg.norm(np.asarray(hits[0][3]) - np.asarray(hits[1][3])))
+        top = pb.rayTest([c[0], c[1], c[2] + 0.5], [c[0], c[1], c[2] - 0.05], physicsClientId=w.client)[0]
+        if top[0] == obj.body:
+            top_z = float(top[3][2])
+        else:  # something else lies on it there: its bounding box's top
+            top_z = float(pb.getAABB(obj.body, physicsClientId=w.client)[1][2])
+        return AttemptDiagnostics(target=obj.name, target_mass_kg=float(dyn[0]), target_friction=float(dyn[1]),
+                                  extent_m=extent, top_above_pads_m=top_z - float(c[2]))
+
+    def _between_pads(self) -> tuple[int | None, float]:
+        """The object both pads touch, and the summed normal force of their contacts on it."""
+        pb, w = self.world.pb, self.world
+        left, right = w.finger_joints
+        for o in w.objects:
+            cl = pb.getContactPoints(bodyA=w.robot, bodyB=o.body, linkIndexA=left, physicsClientId=w.client)
+            cr = pb.getContactPoints(bodyA=w.robot, bodyB=o.body, linkIndexA=right, physicsClientId=w.client)
+            if cl and cr:
+                return o.body, float(sum(p[9] for p in cl) + sum(p[9] for p in cr))
+        return None, 0.0
+
+    def closed(self) -> None:
+        body, force = self._between_pads()
+        width = float(sum(s[0] for s in self.world.pb.getJointStates(
+            self.world.robot, self.world.finger_joints, physicsClientId=self.world.client)))
+        self._diag = replace(self._diag, held_at_close=body is not None, close_force_n=force,
+                             width_at_close_m=width)
+
+    def diagnostics(self) -> AttemptDiagnostics:
+        return getattr(self, "_diag", AttemptDiagnostics())
 
     def _names(self) -> dict[int, str]:
         names = {b: "bin" for b in self.world.bin_bodies}
@@ -369,15 +442,8 @@ class SimOracleImpl(SimOracle):
             self._hits.add(f"{names.get(other, f'body{other}')}:{links.get(c[3], c[3])}")
 
     def attempt_truth(self) -> AttemptTruth:
-        pb, w = self.world.pb, self.world
-        held = None
-        left, right = w.finger_joints
-        for o in w.objects:
-            cl = pb.getContactPoints(bodyA=w.robot, bodyB=o.body, linkIndexA=left, physicsClientId=w.client)
-            cr = pb.getContactPoints(bodyA=w.robot, bodyB=o.body, linkIndexA=right, physicsClientId=w.client)
-            if cl and cr:
-                held = o.body
-                break
+        held, _ = self._between_pads()
+        self._diag = replace(self.diagnostics(), held_after_lift=held is not None)
         return AttemptTruth(held_object=held, collision=bool(self._hits), collision_with=tuple(sorted(self._hits)))
 
     def sim_time_s(self) -> float:

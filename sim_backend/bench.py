@@ -79,6 +79,19 @@ class AttemptRow:
     contacts_s: float
     grasps_s: float
     total_s: float
+    # What the grasp was and what the simulator knew about it (cell.interfaces.AttemptDiagnostics); None where
+    # not measured. Read by ``--diagnose`` (sim_backend/diagnose.py).
+    approach_tilt_deg: float | None = None
+    grasp_width_m: float | None = None
+    target: str | None = None
+    target_mass_kg: float | None = None
+    target_friction: float | None = None
+    extent_m: float | None = None
+    top_above_pads_m: float | None = None
+    held_at_close: bool | None = None
+    close_force_n: float | None = None
+    width_at_close_m: float | None = None
+    held_after_lift: bool | None = None
 
 
 @dataclass(frozen=True)
@@ -151,7 +164,8 @@ def run_round(setting: BenchSetting, index: int, runner_factory=_cell_runner) ->
                     round=index, attempt=len(rows) + 1, seed=seed, objects_left=oracle.objects_in_bin(),
                     outcome=o.kind.value, success=success, collision=o.collision, reason=o.reason,
                     cycle_wall_s=t.cycle_s, cycle_sim_s=t.sim_s, cloud_s=t.plan.cloud_s, pga_s=t.plan.pga_s,
-                    contacts_s=t.plan.contacts_s, grasps_s=t.plan.grasps_s, total_s=t.plan.total_s))
+                    contacts_s=t.plan.contacts_s, grasps_s=t.plan.grasps_s, total_s=t.plan.total_s,
+                    **_attempt_diagnostics(runner, o)))
                 failures = 0 if success else failures + 1
                 if setting.first_only:
                     end = "first grasp only"
@@ -169,6 +183,17 @@ def run_round(setting: BenchSetting, index: int, runner_factory=_cell_runner) ->
     return RoundRow(round=index, seed=seed, objects=placed, removed=removed, attempts=len(rows),
                     successes=sum(r.success for r in rows), completion=removed / placed if placed else 0.0,
                     end_reason=end, wall_s=time.perf_counter() - t0, sim_s=sim_s, attempt_rows=tuple(rows))
+
+
+def _attempt_diagnostics(runner, outcome) -> dict:
+    """The executed grasp and the oracle's diagnostics of the cycle's last attempt, as AttemptRow fields."""
+    attempts = getattr(getattr(runner, "bb", None), "attempts", None) if outcome.attempts > 0 else None
+    if not attempts:
+        return {}
+    g = attempts[-1].grasp
+    tilt = float(np.degrees(np.arccos(np.clip(-float(g.approach[2]), -1.0, 1.0))))
+    d = runner.backend.oracle.diagnostics()
+    return {"approach_tilt_deg": round(tilt, 2), "grasp_width_m": round(float(g.width), 5), **asdict(d)}
 
 
 def summarize(rounds: list[RoundRow]) -> dict:
@@ -435,6 +460,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--compare", type=Path, nargs="+", default=None, help="print result folders side by side")
     p.add_argument("--experiment", choices=("table1", "fig7", "ablation", "noise", "objects"), default=None,
                    help="run one of the paper's experiments (several settings) from these options")
+    p.add_argument("--diagnose", action="store_true",
+                   help="after the run, rank the failed attempts' causes from what the simulator knew "
+                        "(diagnose.md and diagnose.png in the result folder; for an existing folder: "
+                        "python -m sim_backend.diagnose DIR)")
     args = p.parse_args(argv)
     if args.compare:
         print(compare(args.compare))
@@ -461,6 +490,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print((folder / "table.md").read_text())
+    if args.diagnose:
+        from sim_backend.diagnose import write_diagnosis
+
+        print(write_diagnosis(folder))
     print(f"results: {folder}")
     return 0
 

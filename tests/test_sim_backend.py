@@ -131,22 +131,33 @@ def test_scripted_top_down_grasp_picks_and_places_the_object(backend):
     centre = (lo + hi) / 2
     g = Grasp(contact=centre - b * width / 2, width=width, approach=approach_from_baseline(b), baseline=b)
     plan = plan_pick(g, np.array(m.home_joints), m, cfg.gripper, cfg.bin.geometry())
+    # As the tree does before the first motion; the camera sees the object's top at its centre.
+    backend.oracle.begin_attempt(np.array([centre[0], centre[1], hi[2]]), grasp=g)
     backend.gripper.open()
     assert run(backend.gripper).status is MotionStatus.SUCCEEDED
     backend.arm.move_joints(plan.q_pregrasp, m.joint_speed, m.joint_accel)
     assert run(backend.arm).status is MotionStatus.SUCCEEDED
-    backend.oracle.begin_attempt(g.contact)
+    d = backend.oracle.diagnostics()
+    # Measured against the true scene: the target, its true extent along the closing line (inside its box), and
+    # its top above the pads (the grasp centre is at the box's half height, the top no higher than the box's).
+    assert d.target == obj.name and d.target_mass_kg > 0 and 0 < d.target_friction <= 1
+    assert 0.01 < d.extent_m <= width + 1e-3
+    assert 0.005 < d.top_above_pads_m <= ext[2] / 2 + 1e-3
     backend.arm.move_linear(plan.T_base_grasp, m.approach_speed, m.linear_accel)
     assert run(backend.arm).status is MotionStatus.SUCCEEDED
     np.testing.assert_allclose(backend.arm.state().T_base_tcp[:3, 3], plan.T_base_grasp[:3, 3], atol=0.005)
     backend.oracle.mark_closing()
     backend.gripper.close()
     run(backend.gripper)
+    backend.oracle.closed()
+    d = backend.oracle.diagnostics()
+    assert d.held_at_close and d.close_force_n > 1.0 and 0 < d.width_at_close_m <= width + 1e-3
     backend.arm.move_linear(plan.T_base_lift, m.linear_speed, m.linear_accel)
     assert run(backend.arm).status is MotionStatus.SUCCEEDED
     st = backend.gripper.state()
     truth = backend.oracle.attempt_truth()
     assert st.object_detected and truth.held_object == obj.body
+    assert backend.oracle.diagnostics().held_after_lift
     assert w.body_position(obj.body)[2] > cfg.bin.center[2] + cfg.bin.wall_height  # lifted out
     backend.arm.move_joints(np.array(m.place_joints), m.joint_speed, m.joint_accel)
     run(backend.arm)

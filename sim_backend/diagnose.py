@@ -1,0 +1,197 @@
+"""``python -m sim_backend.diagnose DIR``: why the attempts of a benchmark result folder failed.
+
+Each failed attempt gets one cause, from what the cell saw (outcome, reason) and what only the simulator knew
+(``cell.interfaces.AttemptDiagnostics``, recorded per attempt in ``attempts.csv``): the first cause that fits,
+in this order:
+
+| cause | the attempt |
+|---|---|
+| planner failed | the planner raised, timed out or returned garbage |
+| unreachable | no candidate had an IK solution for pre-grasp, grasp and lift |
+| arm blocked | a move stopped short of its target (it ran into something) |
+| collision before closing | the gripper or arm touched the bin or another object before closing |
+| dropped in transport | held after the lift, gone before the release over the place bin |
+| no object at the contact | the grasp's contact point is on no object (floor, wall, or a bad point) |
+| closed beside the object | when the close ended, not both pads touched an object |
+| held, reported empty | held between both pads after the lift, but the gripper's width said nothing |
+| lost in the lift | held between both pads at the close, not after the lift |
+| other | none of the above |
+
+The report counts the causes (most frequent first) and gives the success rate by the target's mass, the
+approach's tilt from vertical, the pads' depth below the object's top and the object's true extent against the
+grasp's width, with a picture of each (``diagnose.png``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from pathlib import Path
+
+import numpy as np
+
+CAUSES = ("planner failed", "unreachable", "arm blocked", "collision before closing", "dropped in transport",
+          "no object at the contact", "closed beside the object", "held, reported empty", "lost in the lift", "other")
+
+#: (column, label, bin edges) of the success-rate tables.
+FACTORS = (
+    ("target_mass_kg", "target mass (kg)", (0.0, 0.03, 0.06, 0.1, 0.2, np.inf)),
+    ("approach_tilt_deg", "approach tilt from vertical (deg)", (0.0, 5.0, 15.0, 25.0, 35.0, 90.0)),
+    ("top_above_pads_m", "pads below the object's top (m)", (-np.inf, 0.005, 0.01, 0.015, 0.02, 0.03, np.inf)),
+    ("extent_ratio", "true extent / grasp width", (0.0, 0.6, 0.8, 0.95, 1.05, np.inf)),
+)
+
+
+def _num(v: str) -> float | None:
+    if v in ("", "None", None):
+        return None
+    try:
+        return float(v)
+    except ValueError:
+        return None
+
+
+def _bool(v: str) -> bool | None:
+    return {"True": True, "False": False}.get(v)
+
+
+def load_attempts(folder: Path) -> list[dict]:
+    """The rows of ``attempts.csv`` with numbers and booleans parsed (missing diagnostics: None)."""
+    path = Path(folder) / "attempts.csv"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: give a result folder of python -m sim_backend.bench")
+    rows = []
+    with open(path, newline="") as f:
+        for r in csv.DictReader(f):
+            a = dict(r)
+            for k in ("approach_tilt_deg", "grasp_width_m", "target_mass_kg", "target_friction", "extent_m",
+                      "top_above_pads_m", "close_force_n", "width_at_close_m"):
+                a[k] = _num(r.get(k, ""))
+            for k in ("success", "collision", "held_at_close", "held_after_lift"):
+                a[k] = _bool(r.get(k, ""))
+            a["target"] = r.get("target") or None
+            ext, w = a["extent_m"], a["grasp_width_m"]
+            a["extent_ratio"] = ext / w if ext is not None and w else None
+            rows.append(a)
+    return rows
+
+
+def cause(a: dict) -> str | None:
+    """The failure cause of one attempt (None for a success), by the module's table."""
+    if a["success"]:
+        return None
+    outcome, reason = a["outcome"], a["reason"] or ""
+    if reason.startswith("planner failed"):
+        return "planner failed"
+    if outcome == "unreachable":
+        return "unreachable"
+    if "arm blocked" in reason:
+        return "arm blocked"
+    if outcome == "collision" or a["collision"]:
+        return "collision before closing"
+    if outcome == "dropped":
+        return "dropped in transport"
+    if a["target"] is None and a["held_at_close"] is not None:
+        return "no object at the contact"
+    if a["held_at_close"] is False:
+        return "closed beside the object"
+    if a["held_after_lift"]:
+        return "held, reported empty"
+    if a["held_at_close"]:
+        return "lost in the lift"
+    return "other"
+
+
+def diagnose(rows: list[dict]) -> dict:
+    """Cause counts (most frequent first) and success by each factor's bins."""
+    counts: dict[str, int] = {}
+    for a in rows:
+        c = cause(a)
+        if c is not None:
+            counts[c] = counts.get(c, 0) + 1
+    ranked = dict(sorted(counts.items(), key=lambda kv: (-kv[1], CAUSES.index(kv[0]))))
+    factors = {}
+    for col, label, edges in FACTORS:
+        bins = []
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            sel = [a for a in rows if a[col] is not None and lo <= a[col] < hi]
+            if sel:
+                bins.append({"lo": lo, "hi": hi, "attempts": len(sel),
+                             "success_rate": sum(bool(a["success"]) for a in sel) / len(sel)})
+        factors[col] = {"label": label, "bins": bins}
+    held = [a["close_force_n"] for a in rows if a["held_at_close"] and a["close_force_n"] is not None]
+    return {"attempts": len(rows), "failures": sum(counts.values()), "causes": ranked, "factors": factors,
+            "close_force_n_p5_p50_p95": [float(np.percentile(held, q)) for q in (5, 50, 95)] if held else None}
+
+
+def _edge(v: float) -> str:
+    return "-inf" if v == -np.inf else ("inf" if v == np.inf else f"{v:g}")
+
+
+def report_md(d: dict) -> str:
+    n, nf = d["attempts"], d["failures"]
+    lines = [f"{nf} of {n} attempts failed.", "", "| cause | failed attempts | share of failures |", "|---|---|---|"]
+    lines += [f"| {c} | {k} | {100 * k / nf:.0f} % |" for c, k in d["causes"].items()]
+    for f in d["factors"].values():
+        lines += ["", f"| {f['label']} | attempts | success |", "|---|---|---|"]
+        lines += [f"| [{_edge(b['lo'])}, {_edge(b['hi'])}) | {b['attempts']} | {100 * b['success_rate']:.1f} % |"
+                  for b in f["bins"]]
+    if d["close_force_n_p5_p50_p95"]:
+        p5, p50, p95 = d["close_force_n_p5_p50_p95"]
+        lines += ["", f"pad force on the held object at the close: p5 {p5:.1f} N, p50 {p50:.1f} N, p95 {p95:.1f} N"]
+    return "\n".join(lines)
+
+
+def _picture(d: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 1 + len(d["factors"]), figsize=(4 * (1 + len(d["factors"])), 3.5))
+    causes = list(d["causes"].items())
+    axes[0].barh([c for c, _ in causes][::-1], [k for _, k in causes][::-1])
+    axes[0].set_xlabel("failed attempts")
+    axes[0].set_title("causes")
+    for ax, f in zip(axes[1:], d["factors"].values()):
+        labels = [f"{_edge(b['lo'])}-{_edge(b['hi'])}" for b in f["bins"]]
+        ax.bar(range(len(labels)), [100 * b["success_rate"] for b in f["bins"]])
+        ax.set_xticks(range(len(labels)), labels, rotation=30, fontsize=7)
+        for i, b in enumerate(f["bins"]):
+            ax.annotate(str(b["attempts"]), (i, 2), ha="center", fontsize=7, color="white")
+        ax.set_ylim(0, 105)
+        ax.set_ylabel("success (%)")
+        ax.set_title(f["label"], fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def write_diagnosis(folder: Path) -> str:
+    """Diagnose a result folder: writes ``diagnose.md`` and ``diagnose.png`` there, returns the report."""
+    folder = Path(folder)
+    d = diagnose(load_attempts(folder))
+    md = report_md(d)
+    (folder / "diagnose.md").write_text(md + "\n")
+    if d["failures"]:
+        _picture(d, folder / "diagnose.png")
+    return md
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sim_backend.diagnose", description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("folders", type=Path, nargs="+", help="result folders of python -m sim_backend.bench")
+    args = p.parse_args(argv)
+    for folder in args.folders:
+        try:
+            print(f"## {folder}\n\n{write_diagnosis(folder)}\n")
+        except FileNotFoundError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,75 @@
+"""The benchmark's failure diagnosis: causes on hand-made attempts, and a sim round's attempts measured."""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import asdict, fields
+
+import pytest
+
+from sim_backend.bench import AttemptRow, BenchSetting, run_bench
+from sim_backend.diagnose import CAUSES, cause, diagnose, load_attempts, report_md, write_diagnosis
+
+
+def _row(**kw) -> dict:
+    base = dict(success=False, outcome="missed", reason="nothing held after lift", collision=False, target="obj1",
+                held_at_close=True, held_after_lift=False, extent_m=0.04, grasp_width_m=0.05,
+                target_mass_kg=0.05, approach_tilt_deg=10.0, top_above_pads_m=0.012, close_force_n=20.0)
+    base.update(kw)
+    base["extent_ratio"] = (base["extent_m"] / base["grasp_width_m"]
+                            if base["extent_m"] is not None and base["grasp_width_m"] else None)
+    return base
+
+
+@pytest.mark.parametrize("kw, expected", [
+    (dict(success=True), None),
+    (dict(outcome="no_grasp", reason="planner failed: x raised"), "planner failed"),
+    (dict(outcome="unreachable", reason="none reachable"), "unreachable"),
+    (dict(outcome="collision", reason="Approach: joint 2 still 0.1 rad ... arm blocked"), "arm blocked"),
+    (dict(outcome="collision", collision=True, reason="touched bin"), "collision before closing"),
+    (dict(outcome="dropped", reason="nothing held before release"), "dropped in transport"),
+    (dict(target=None, held_at_close=False), "no object at the contact"),
+    (dict(held_at_close=False), "closed beside the object"),
+    (dict(held_after_lift=True), "held, reported empty"),
+    (dict(), "lost in the lift"),
+    (dict(held_at_close=None, held_after_lift=None), "other"),
+])
+def test_each_failure_gets_the_first_cause_that_fits(kw, expected):
+    assert cause(_row(**kw)) == expected
+
+
+def test_causes_are_counted_most_frequent_first_and_factors_binned():
+    rows = [_row(success=True, target_mass_kg=0.15)] * 3 + [_row(target_mass_kg=0.02)] * 2 + [
+        _row(held_at_close=False, target_mass_kg=0.02)]
+    d = diagnose(rows)
+    assert d["attempts"] == 6 and d["failures"] == 3
+    assert list(d["causes"].items()) == [("lost in the lift", 2), ("closed beside the object", 1)]
+    mass = {b["lo"]: (b["attempts"], b["success_rate"]) for b in d["factors"]["target_mass_kg"]["bins"]}
+    assert mass[0.0] == (3, 0.0) and mass[0.1] == (3, 1.0)
+    md = report_md(d)
+    assert "| lost in the lift | 2 | 67 % |" in md and "target mass (kg)" in md
+    assert set(d["causes"]) <= set(CAUSES)
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_a_sim_round_records_what_the_simulator_knew_about_each_attempt(tmp_path):
+    setting = BenchSetting(planner="geometric", objects=3, rounds=1, seed=2, noise=False)
+    folder, s = run_bench(setting, tmp_path, progress=lambda *_: None)
+    with open(folder / "attempts.csv", newline="") as f:
+        header = next(csv.reader(f))
+    assert header == [fl.name for fl in fields(AttemptRow)]
+    rows = load_attempts(folder)
+    executed = [a for a in rows if a["held_at_close"] is not None]
+    assert executed, "no attempt reached the close"
+    for a in executed:
+        assert 0.0 <= a["approach_tilt_deg"] <= 90.0 and a["grasp_width_m"] > 0
+        if a["success"]:  # a pick: the pads held its object at the close and after the lift
+            assert a["held_at_close"] and a["held_after_lift"] and a["close_force_n"] > 0 and a["target"]
+    md = write_diagnosis(folder)
+    assert (folder / "diagnose.md").read_text().strip() == md.strip()
+    assert f"of {len(rows)} attempts failed" in md
+    # Old result folders without the diagnostic columns still load (None where not measured).
+    old = AttemptRow(**{k: v for k, v in asdict(AttemptRow(0, 1, 0, 1, "missed", False, None, "x", 0, 0, 0, 0, 0, 0,
+                                                            0)).items()})
+    assert old.target is None and old.held_at_close is None

@@ -239,6 +239,11 @@ class SimConfig(_Section):
     time_scale: float = Field(0.0, ge=0.0, le=10.0, description="0: as fast as possible; 1: real time")
     poll_dt: float = Field(0.05, gt=0.0, le=1.0, description="sim seconds advanced per motion poll")
     gui: bool = False
+    objects_dir: str | None = Field(
+        None, description="a folder of the user's parts (STL/OBJ/PLY meshes or URDFs, optional objects.toml) "
+                          "dropped instead of the built-in objects (sim_backend/user_objects.py); object_split and "
+                          "object_scale then do not apply, object_density and object_friction only where the "
+                          "folder sets nothing")
     object_split: Literal["all", "train", "val", "test"] = Field(
         "all", description="which objects scenes draw from (sim_backend/splits.py); all: every random_urdfs object")
     object_density: tuple[float, float] | None = Field(

@@ -93,11 +93,15 @@ def build_config(args: argparse.Namespace) -> CellConfig:
         overrides.setdefault("logging", {})["directory"] = args.log_dir
     if args.no_depth_noise:
         overrides.setdefault("camera", {})["depth_noise"] = False
+    if getattr(args, "objects_dir", None) is not None:
+        overrides.setdefault("sim", {})["objects_dir"] = str(Path(args.objects_dir).resolve())
     top = overrides.pop("top", {})
     data = cfg.model_dump()
     # Paths in a config file are relative to that file, not to wherever the command was started.
     if args.config is not None and args.log_dir is None and not Path(cfg.logging.directory).is_absolute():
         data["logging"]["directory"] = str((Path(args.config).resolve().parent / cfg.logging.directory))
+    if args.config is not None and cfg.sim.objects_dir and not Path(cfg.sim.objects_dir).is_absolute():
+        data["sim"]["objects_dir"] = str(Path(args.config).resolve().parent / cfg.sim.objects_dir)
     data.update(top)
     for sec, vals in overrides.items():
         data[sec].update(vals)
@@ -510,6 +514,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--config", type=Path, default=None, help="TOML config file (see cell.example.toml)")
     p.add_argument("--objects", type=int, default=None, help="sim: objects dropped into the bin")
     p.add_argument("--seed", type=int, default=None, help="sim: seed of the scene and the noise")
+    p.add_argument("--objects-dir", default=None, metavar="DIR",
+                   help="sim: drop your own parts instead of the built-in objects: a folder of STL/OBJ/PLY meshes "
+                        "or URDFs, with an optional objects.toml (scale, density, friction; docs/own-objects.md)")
     p.add_argument("--max-cycles", type=int, default=None, help="stop after this many cycles")
     p.add_argument("--planner", default=DEFAULT_PLANNER, help=f"{', '.join(planner_names())} or module:callable "
                    f"(default {DEFAULT_PLANNER})")

@@ -56,6 +56,7 @@ class BenchSetting:
     planner_timeout_s: float = 30.0
     first_only: bool = False
     config: str | None = None
+    objects_dir: str | None = None
 
     @property
     def attempt_cap(self) -> int:
@@ -115,8 +116,11 @@ def round_config(setting: BenchSetting, seed: int):
 
     base = load_config(setting.config)
     bin_over = {} if setting.with_bin else {"wall_height": 0.001}
+    sim = {"objects": setting.objects, "seed": seed, "object_split": setting.objects_split}
+    if setting.objects_dir is not None:
+        sim["objects_dir"] = setting.objects_dir
     return base.with_overrides(
-        sim={"objects": setting.objects, "seed": seed, "object_split": setting.objects_split},
+        sim=sim,
         camera={"depth_noise": setting.noise},
         cycle={"retries_per_capture": 0, "max_cycles": setting.attempt_cap + 5,
                "max_consecutive_failures": 100, "no_grasp_limit": 1},
@@ -454,6 +458,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--first-only", action="store_true", help="only each round's first attempt (Fig. 7 left)")
     p.add_argument("--planner-timeout", type=float, default=30.0, help="s; a slower plan is a failed attempt")
     p.add_argument("--config", default=None, help="cell TOML config the rounds start from")
+    p.add_argument("--objects-dir", default=None, metavar="DIR",
+                   help="your own parts instead of the built-in objects (a folder of STL/OBJ/PLY meshes or URDFs; "
+                        "docs/own-objects.md); --objects-split does not apply then")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out", type=Path, default=Path("bench_results"))
     p.add_argument("--resume", type=Path, default=None, help="finish an interrupted result folder")
@@ -471,8 +478,15 @@ def main(argv: list[str] | None = None) -> int:
     setting = BenchSetting(planner=args.planner, objects=args.objects, rounds=args.rounds, seed=args.seed,
                            with_bin=not args.no_bin, noise=args.noise == "on", objects_split=args.objects_split,
                            max_attempts=args.max_attempts, planner_timeout_s=args.planner_timeout,
-                           first_only=args.first_only, config=args.config)
+                           first_only=args.first_only, config=args.config,
+                           objects_dir=str(Path(args.objects_dir).resolve()) if args.objects_dir else None)
     try:
+        if setting.objects_dir is not None:  # refused before any result folder exists
+            from sim_backend.user_objects import load_objects_dir
+
+            parts = load_objects_dir(setting.objects_dir, round_config(setting, 0).gripper.max_width)
+            for why in parts.refused:
+                print(f"warning: refused {why}", file=sys.stderr)
         if args.experiment:
             folders = [run_bench(st, args.out, workers=args.workers)[0]
                        for st in experiment_settings(args.experiment, setting)]

@@ -96,6 +96,7 @@ class SimWorld:
         self._index_robot()
         self.objects: list[SceneObject] = []
         self._split_specs = None
+        self._user_parts: dict = {}
         self.intrinsics: CameraIntrinsics = default_intrinsics(cfg.camera)
         self.T_base_camera = camera_pose_above(cfg.bin, cfg.camera.height_above_bin)
         self._setup_camera_matrices()
@@ -144,6 +145,8 @@ class SimWorld:
     def _draw_model(self, rng: np.random.Generator) -> tuple[str, int, str, tuple[float, float]]:
         """(urdf path, random_urdfs index or -1, name, scale range) of one model of the configured split."""
         split = self.cfg.sim.object_split
+        if self.cfg.sim.objects_dir:
+            return self._draw_user_model(rng)
         if split == "all":
             idx = int(rng.integers(0, 1000))
             return str(urdf_path(self.data_path, idx)), idx, f"obj{idx:03d}", tuple(self.cfg.sim.object_scale)
@@ -154,6 +157,15 @@ class SimWorld:
         spec = self._split_specs[int(rng.integers(0, len(self._split_specs)))]
         idx = spec.random_index if spec.random_index is not None else -1
         return str(self.data_path / spec.urdf), idx, spec.name.replace(":", ""), spec.scale
+
+    def _draw_user_model(self, rng: np.random.Generator) -> tuple[str, int, str, tuple[float, float]]:
+        """One of the parts of ``sim.objects_dir`` (sim_backend/user_objects.py), as :meth:`_draw_model`."""
+        from sim_backend.user_objects import load_objects_dir
+
+        parts = load_objects_dir(self.cfg.sim.objects_dir, self.cfg.gripper.max_width).objects
+        part = parts[int(rng.integers(0, len(parts)))]
+        self._user_parts[part.urdf] = part
+        return part.urdf, -1, part.name, part.scale
 
     def spawn_objects(self, n: int, max_tries: int | None = None) -> list[SceneObject]:
         """Drop ``n`` objects that fit the gripper into the pick bin and let them settle. Each gets a mass from
@@ -185,14 +197,22 @@ class SimWorld:
             if not np.all(np.isfinite(ext)):
                 pb.removeBody(body, physicsClientId=c)
                 continue
-            if sim.object_density is not None:
-                vol = unit_volume(self.data_path, idx) if idx >= 0 else None
-                vol = vol * scale ** 3 if vol is not None else 0.5 * float(np.prod(ext))
-                mass = float(rng.uniform(*sim.object_density)) * vol
+            part = self._user_parts.get(path)
+            if part is not None:  # the user's part: its own density and friction where its folder gives them
+                vol = part.volume_m3 * scale ** 3
+                density = part.density if part.density is not None else (
+                    float(rng.uniform(*sim.object_density)) if sim.object_density is not None else None)
+                mass = density * vol if density is not None else sim.object_mass
+                friction = part.friction if part.friction is not None else float(rng.uniform(*sim.object_friction))
             else:
-                mass = sim.object_mass
-            pb.changeDynamics(body, -1, mass=mass, lateralFriction=float(rng.uniform(*sim.object_friction)),
-                              physicsClientId=c)
+                if sim.object_density is not None:
+                    vol = unit_volume(self.data_path, idx) if idx >= 0 else None
+                    vol = vol * scale ** 3 if vol is not None else 0.5 * float(np.prod(ext))
+                    mass = float(rng.uniform(*sim.object_density)) * vol
+                else:
+                    mass = sim.object_mass
+                friction = float(rng.uniform(*sim.object_friction))
+            pb.changeDynamics(body, -1, mass=mass, lateralFriction=friction, physicsClientId=c)
             placed.append(SceneObject(body, idx, scale, name))
             self._settle(0.15)
         self._settle(1.5, until_still=True)

@@ -1,0 +1,171 @@
+"""The user's own parts as sim objects: a folder of meshes (STL, OBJ, PLY) or URDFs given with ``--objects-dir``.
+
+An integrator who has the CAD of the parts in the bin measures the cell on them before buying the robot:
+``python -m cell.run --backend sim --objects-dir parts/`` and ``python -m sim_backend.bench --objects-dir parts/``
+drop those parts instead of the built-in object set, with the same gripper-fit rule
+(:func:`sim_backend.splits.extents_fit`: at least 20 mm thick, middle extent within 80 % of the opening, at most
+160 mm long, at both ends of the part's scale range).
+
+An optional ``objects.toml`` in the folder sets, for all files and per file (keys as below)::
+
+    scale = 0.001          # one number or [low, high]: meshes in mm -> 0.001 (default 1.0: metres)
+    density = 1200.0       # kg/m^3 (mass = density x convex-hull volume); default: sim.object_density
+    friction = 0.5         # coefficient; default: drawn from sim.object_friction
+    [files."bracket.stl"]
+    scale = [0.0009, 0.0011]
+
+A mesh is simulated as its convex hull (pybullet's rule for moving meshes); a concave part is better given as a
+URDF whose collision geometry is a convex decomposition (e.g. pybullet's ``vhacd``). Files that do not load or
+do not fit the gripper are refused with the reason; a folder with no usable part is an error that lists them.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import re
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cell.errors import ConfigError
+from sim_backend.splits import extents_fit
+
+MESH_SUFFIXES = (".stl", ".obj", ".ply")
+META_FILE = "objects.toml"
+
+
+@dataclass(frozen=True)
+class UserObject:
+    """One usable part: its URDF (written for a mesh), scale range, and optional density and friction."""
+
+    name: str
+    urdf: str
+    scale: tuple[float, float]
+    extents_m: tuple[float, float, float]   # sorted oriented extents at scale 1
+    volume_m3: float                        # convex hull at scale 1
+    density: float | None = None
+    friction: float | None = None
+
+
+@dataclass(frozen=True)
+class UserObjectSet:
+    folder: str
+    objects: tuple[UserObject, ...]
+    refused: tuple[str, ...]                # "file: reason"
+
+
+def _read_meta(folder: Path) -> dict:
+    path = folder / META_FILE
+    if not path.is_file():
+        return {}
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+    try:
+        return tomllib.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise ConfigError(f"{path}: not valid TOML ({err}); fix the file or remove it") from None
+
+
+def _scale_range(v, where: str) -> tuple[float, float]:
+    lo, hi = (v, v) if isinstance(v, (int, float)) else tuple(v) if len(v) == 2 else (None, None)
+    if lo is None or not (0 < float(lo) <= float(hi)):
+        raise ConfigError(f"{where}: scale must be a positive number or [low, high] with 0 < low <= high")
+    return float(lo), float(hi)
+
+
+def _positive(v, key: str, where: str) -> float | None:
+    if v is None:
+        return None
+    if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        raise ConfigError(f"{where}: {key} must be a positive number, got {v!r}")
+    return float(v)
+
+
+def _urdf_collision_mesh(urdf: Path):
+    text = urdf.read_text()
+    m = re.search(r"<collision>.*?filename=\"([^\"]+)\"", text, re.S)
+    if m is None:
+        raise ValueError("no collision mesh in the URDF")
+    s = re.search(r"<collision>.*?scale=\"([^\"]+)\"", text, re.S)
+    scale = np.array([float(v) for v in s.group(1).split()]) if s else np.ones(3)
+    return _load_mesh(urdf.parent / m.group(1)), scale
+
+
+def _load_mesh(path: Path):
+    import trimesh
+
+    mesh = trimesh.load(path, force="mesh")
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.vertices) < 4:
+        raise ValueError("no triangles in the file")
+    return mesh
+
+
+def _mesh_urdf(mesh_path: Path, out_dir: Path, name: str) -> Path:
+    """A one-link URDF with the mesh as visual and collision geometry (inertia from pybullet's mass later)."""
+    urdf = out_dir / f"{name}.urdf"
+    geo = f'<geometry><mesh filename="{mesh_path.resolve()}" scale="1 1 1"/></geometry>'
+    urdf.write_text(
+        f'<?xml version="1.0"?>\n<robot name="{name}"><link name="base">'
+        '<inertial><mass value="0.1"/><inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/>'
+        f'</inertial><visual>{geo}</visual><collision>{geo}</collision></link></robot>\n')
+    return urdf
+
+
+@functools.lru_cache(maxsize=8)
+def load_objects_dir(folder: str, max_width: float) -> UserObjectSet:
+    """The usable parts of ``folder`` for a gripper opening ``max_width`` (m); raises :class:`ConfigError`
+    when the folder is missing, its ``objects.toml`` is bad, or no part is usable (the reasons listed)."""
+    root = Path(folder).expanduser()
+    if not root.is_dir():
+        raise ConfigError(f"objects folder {root} does not exist; give a folder of STL/OBJ/PLY meshes or URDFs")
+    meta = _read_meta(root)
+    per_file = meta.get("files", {}) if isinstance(meta.get("files", {}), dict) else {}
+    files = sorted(p for p in root.iterdir() if p.suffix.lower() in (*MESH_SUFFIXES, ".urdf"))
+    if not files:
+        raise ConfigError(f"objects folder {root} holds no .stl, .obj, .ply or .urdf file")
+    out_dir = Path(tempfile.mkdtemp(prefix="binpick-parts-"))
+    objects, refused = [], []
+    for path in files:
+        where = f"{root / META_FILE}: files.{path.name!r}" if path.name in per_file else f"{root / META_FILE}"
+        opts = {k: meta[k] for k in ("scale", "density", "friction") if k in meta}
+        opts.update(per_file.get(path.name, {}))
+        scale = _scale_range(opts.get("scale", 1.0), where)
+        density = _positive(opts.get("density"), "density", where)
+        friction = _positive(opts.get("friction"), "friction", where)
+        name = re.sub(r"[^A-Za-z0-9_-]", "_", path.stem)
+        try:
+            if path.suffix.lower() == ".urdf":
+                mesh, mscale = _urdf_collision_mesh(path)
+                vertices = np.asarray(mesh.vertices) * mscale
+                urdf = path.resolve()
+            else:
+                mesh = _load_mesh(path)
+                vertices = np.asarray(mesh.vertices)
+                urdf = _mesh_urdf(path, out_dir, name)
+            if not np.all(np.isfinite(vertices)):
+                raise ValueError("non-finite vertices")
+            import trimesh
+
+            hull = trimesh.Trimesh(vertices, process=False).convex_hull
+            ext = np.sort(np.asarray(hull.bounding_box_oriented.primitive.extents, dtype=float))
+            volume = float(hull.volume)
+        except Exception as err:  # noqa: BLE001 - any unreadable file is refused with its reason, not a crash
+            refused.append(f"{path.name}: does not load ({type(err).__name__}: {err})")
+            continue
+        bad = [s for s in scale if not extents_fit(ext, s, max_width)]
+        if bad:
+            e = ext * bad[0] * 1000
+            hint = " (a mesh in mm needs scale = 0.001)" if ext[2] * scale[1] > 10 else ""
+            refused.append(f"{path.name}: does not fit the gripper at scale {bad[0]:g}: extents "
+                           f"{e[0]:.0f} x {e[1]:.0f} x {e[2]:.0f} mm; needs >= 20 mm thick, middle <= "
+                           f"{0.8 * max_width * 1000:.0f} mm, longest <= 160 mm{hint}")
+            continue
+        objects.append(UserObject(name, str(urdf), scale, tuple(float(v) for v in ext), volume, density, friction))
+    if not objects:
+        raise ConfigError(f"no usable part in {root}:\n  " + "\n  ".join(refused))
+    return UserObjectSet(str(root), tuple(objects), tuple(refused))

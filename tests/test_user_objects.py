@@ -1,0 +1,89 @@
+"""The user's own parts (--objects-dir): loading, the gripper-fit rule, per-file options, and the sim dropping them."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from cell.config import CellConfig
+from cell.errors import ConfigError
+from sim_backend.user_objects import load_objects_dir
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _parts(folder: Path) -> Path:
+    folder.mkdir()
+    # CAD-like: millimetres. A 40 x 50 x 60 mm block fits a 110 mm gripper; a 5 mm plate is too flat.
+    trimesh.creation.box((40, 50, 60)).export(folder / "block.stl")
+    trimesh.creation.box((80, 60, 5)).export(folder / "plate.stl")
+    (folder / "broken.obj").write_text("this is not a mesh\n")
+    (folder / "objects.toml").write_text('scale = 0.001\ndensity = 800.0\n[files."block.stl"]\nfriction = 0.7\n')
+    return folder
+
+
+def test_parts_that_fit_are_kept_and_the_others_refused_with_the_reason(tmp_path):
+    s = load_objects_dir(str(_parts(tmp_path / "parts")), 0.11)
+    assert [o.name for o in s.objects] == ["block"]
+    block = s.objects[0]
+    np.testing.assert_allclose(block.extents_m, (40, 50, 60), rtol=1e-6)  # unit scale; scale 0.001 applies later
+    assert block.scale == (0.001, 0.001) and block.density == 800.0 and block.friction == 0.7
+    assert block.volume_m3 == pytest.approx(40 * 50 * 60)
+    reasons = "\n".join(s.refused)
+    assert "plate.stl: does not fit the gripper" in reasons and "5 x 60 x 80 mm" in reasons
+    assert "broken.obj: does not load" in reasons
+
+
+def test_a_folder_without_a_usable_part_is_an_error_that_names_the_fix(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_objects_dir(str(tmp_path / "nowhere"), 0.11)
+    f = tmp_path / "mm"
+    f.mkdir()
+    trimesh.creation.box((40, 50, 60)).export(f / "block.stl")  # millimetres read as metres
+    with pytest.raises(ConfigError, match="scale = 0.001"):
+        load_objects_dir(str(f), 0.11)
+    (f / "objects.toml").write_text("scale = [2, 1]\n")
+    with pytest.raises(ConfigError, match="0 < low <= high"):
+        load_objects_dir(str(f), 0.11)
+
+
+@pytest.mark.sim
+def test_the_sim_drops_the_users_parts_with_their_density_and_friction(tmp_path):
+    from sim_backend.backend import make_sim_backend
+
+    folder = _parts(tmp_path / "parts")
+    cfg = CellConfig().with_overrides(sim={"objects": 3, "seed": 1, "objects_dir": str(folder)})
+    be = make_sim_backend(cfg)
+    try:
+        w = be.world
+        assert len(w.objects) >= 2 and {o.name for o in w.objects} == {"block"}
+        for o in w.objects:
+            mass, friction = w.pb.getDynamicsInfo(o.body, -1, physicsClientId=w.client)[:2]
+            assert mass == pytest.approx(800.0 * 0.04 * 0.05 * 0.06, rel=1e-3)
+            assert friction == pytest.approx(0.7)
+            lo, hi = (np.asarray(v) for v in w.pb.getAABB(o.body, physicsClientId=w.client))
+            assert np.sort(hi - lo)[0] >= 0.039  # metres, as the scale said
+    finally:
+        w.close()
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_cell_run_and_bench_take_objects_dir(tmp_path):
+    folder = _parts(tmp_path / "parts")
+    r = subprocess.run([sys.executable, "-m", "cell.run", "--backend", "sim", "--objects", "2", "--seed", "1",
+                        "--max-cycles", "1", "--quiet", "--objects-dir", str(folder), "--log-dir", str(tmp_path)],
+                       cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "x.stl").write_text("nope")
+    r = subprocess.run([sys.executable, "-m", "sim_backend.bench", "--objects-dir", str(bad), "--rounds", "1",
+                        "--out", str(tmp_path / "res")], cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 2 and "x.stl: does not load" in r.stderr
+    assert not (tmp_path / "res").exists()  # refused before any result folder was made

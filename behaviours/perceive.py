@@ -85,9 +85,8 @@ class DetectContacts(py_trees.behaviour.Behaviour):
         self.bb.contacts = stage
         if not stage.candidates:
             return fail(self, self.bb, OutcomeKind.NO_GRASP, stage.reason or "no valid contact in the PGAs")
-        more = len(stage.searched) - len(self.bb.pgas.selected)
         self.feedback_message = f"{len(stage.candidates)} candidates" + (
-            f" (the top PGAs gave no clear grasp: {more} more searched)" if more > 0 else "")
+            f" (searched: {', '.join(stage.steps)})" if len(stage.steps) > 1 else "")
         return Status.SUCCESS
 
 
@@ -136,7 +135,8 @@ class CheckClearance(py_trees.behaviour.Behaviour):
     def __init__(self, bin: BinGeometry, gripper: GripperConfig, keep: int, name: str = "Check clearance"):
         super().__init__(name)
         self.bin, self.gripper, self.keep = bin, gripper, keep
-        self.bb = client(self, reads=("ranked", "pgas", "failure", "timing"), writes=("ranked", "failure"))
+        self.bb = client(self, reads=("ranked", "pgas", "contacts", "failure", "timing"),
+                         writes=("ranked", "failure"))
 
     def update(self) -> Status:
         ranked = self.bb.ranked
@@ -144,7 +144,9 @@ class CheckClearance(py_trees.behaviour.Behaviour):
             clear = collision.first_clear(ranked, self.bb.pgas.bin_points, self.bin, self.gripper, self.keep)
         self.bb.ranked = clear
         if not clear:
+            steps = self.bb.contacts.steps if self.bb.contacts is not None else ()
             return fail(self, self.bb, OutcomeKind.NO_GRASP,
-                        f"all {len(ranked)} candidates are blocked for the gripper's approach")
+                        f"all {len(ranked)} candidates are blocked for the gripper's approach"
+                        + (f" (searched: {', '.join(steps)})" if steps else ""))
         self.feedback_message = f"{len(clear)} clear"
         return Status.SUCCESS

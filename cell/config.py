@@ -163,6 +163,8 @@ class PerceptionConfig(_Section):
                                  "paper's eqs. 1-4 at each point")
     next_pgas: bool = Field(True, description="learned planner: when the top-k PGAs give no grasp clear of "
                             "collisions, search the next k PGAs (PGAs-Net score >= 0.5), and so on")
+    fallback_rims: bool = Field(True, description="learned planner: when no PGA gives a clear grasp, search the "
+                                "geometric rule's rim couples (without O-PointNet) in every tile before giving up")
     cloud_points: int = Field(1024, ge=64, le=8192, description="points per PGA cloud fed to O-PointNet")
     pga_model: str = Field("perception/models/pgas_net.pt", description="PGAs-Net weights (relative: to the repo)")
     contact_model: str = Field("perception/models/o_pointnet.pt", description="O-PointNet weights")

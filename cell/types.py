@@ -365,3 +365,6 @@ class ContactStage:
     #: The candidates are already ranked best first by the planner (an external planner's own order): the
     #: selection keeps that order instead of ranking highest first.
     keep_order: bool = False
+    #: The searches step 2 made, in order, for the cycle's feedback and reason (e.g. "top 2 PGAs",
+    #: "6 further PGAs", "rim couples without O-PointNet in 60 tiles").
+    steps: tuple[str, ...] = ()

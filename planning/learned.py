@@ -241,6 +241,7 @@ class LearnedPlanner:
         searched: list[int] = []
         sparse: list[int] = []
         groups = self._groups(pgas)
+        clear = False
         for n, group in enumerate(groups):
             t1 = time.perf_counter()
             scored, thin = self._score(frame, bin, group)
@@ -249,16 +250,54 @@ class LearnedPlanner:
             sparse += thin
             found = self._grasps(frame, bin, pgas, scored)
             grasps += found
-            if n + 1 == len(groups) or first_clear(select_grasps(found, bin), pgas.bin_points, bin,
-                                                    self.cfg.gripper, 1):
+            if self._any_clear(found, pgas, bin):
+                clear = True
                 break
+        steps = [f"top {len(pgas.selected)} PGAs"]
+        if len(searched) > len(pgas.selected):
+            steps.append(f"{len(searched) - len(pgas.selected)} further PGAs")
+        if not clear and pc.fallback_rims and self.use_pga:
+            more = self._rims_everywhere(frame, bin, pgas)
+            steps.append(f"rim couples without O-PointNet in {len(more[1])} tiles"
+                         + ("" if more[0] else " (none clear)"))
+            grasps += more[0]
         self.last_select_s = time.perf_counter() - t0 - net_s
         reason = ""
         if not grasps:
             reason = f"O-PointNet found no contact above {pc.score_threshold} that makes a grasp in tiles {searched}"
             if sparse:
                 reason += f" (tiles {sparse} had too few points)"
-        return ContactStage(tuple(grasps), contacts_s=net_s, reason=reason, searched=tuple(searched))
+        return ContactStage(tuple(grasps), contacts_s=net_s, reason=reason, searched=tuple(searched),
+                            steps=tuple(steps))
+
+    def _any_clear(self, grasps, pgas: PGAStage, bin: BinGeometry) -> bool:
+        return bool(first_clear(select_grasps(grasps, bin), pgas.bin_points, bin, self.cfg.gripper, 1))
+
+    def _rims_everywhere(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage
+                         ) -> tuple[list[Grasp], list[int]]:
+        """The last search before "no grasp" (``perception.fallback_rims``): the geometric rule's rim couples,
+        without O-PointNet's restriction, in every tile, best PGAs-Net score first, ``top_k`` tiles at a time,
+        until one group gives a grasp clear for the gripper. Returns (its grasps, the tiles searched)."""
+        from perception.edge_contacts import find_edge_contacts, rim_radius_px
+
+        pc = self.cfg.perception
+        order = sorted(pgas.tiles, key=lambda t: (-t.score, t.index))
+        rim_px = rim_radius_px(frame)
+        seen: set[tuple[int, ...]] = set()
+        searched: list[int] = []
+        for i in range(0, len(order), pc.top_k):
+            found = []
+            for tile in order[i:i + pc.top_k]:
+                searched.append(tile.index)
+                cs = find_edge_contacts(frame, tile, pgas.bin_points, bin, pc, self.cfg.gripper, rim_px=rim_px)
+                for g in reconstruct(cs.points, cs.baselines, cs.widths, cs.scores, tile_index=tile.index):
+                    key = grasp_key(g)
+                    if key not in seen:
+                        seen.add(key)
+                        found.append(g)
+            if self._any_clear(found, pgas, bin):
+                return found, searched
+        return [], searched
 
     def plan(self, frame: RGBDFrame, bin: BinGeometry) -> PlanResult:
         return plan_in_two_steps(self, self.cfg, frame, bin)

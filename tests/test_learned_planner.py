@@ -86,11 +86,22 @@ def test_next_pgas_are_searched_when_the_top_ones_give_no_grasp(monkeypatch):
     cs = planner.detect_contacts(frame, bin, stage)
     assert cs.searched[:2] == tuple(ranked[:2]) and len(cs.searched) >= 4 and cs.candidates
     assert {c.tile_index for c in cs.candidates} <= set(cs.searched[2:])
-    # Without next_pgas only the selected PGAs are searched.
-    only = LearnedPlanner(cfg.with_overrides(perception={"next_pgas": False}))
+    assert cs.steps[0] == "top 2 PGAs" and "further PGAs" in cs.steps[1]
+    # Without next_pgas (and the rim fallback) only the selected PGAs are searched.
+    only = LearnedPlanner(cfg.with_overrides(perception={"next_pgas": False, "fallback_rims": False}))
     monkeypatch.setattr(only, "_grasps", lambda *a: [])
     cs = only.detect_contacts(frame, bin, stage)
     assert cs.searched == tuple(ranked[:2]) and not cs.candidates and "O-PointNet found no contact" in cs.reason
+    # When no PGA gives a clear grasp, the geometric rule's rim couples are searched in every tile before the
+    # cycle gives up; the step is named.
+    fallback = LearnedPlanner(cfg)
+    monkeypatch.setattr(fallback, "_grasps", lambda *a: [])
+    cs = fallback.detect_contacts(frame, bin, stage)
+    assert cs.candidates and cs.steps[-1].startswith("rim couples without O-PointNet in")
+    from planning.collision import first_clear
+    from planning.selection import select_grasps
+
+    assert first_clear(select_grasps(cs.candidates, bin), stage.bin_points, bin, cfg.gripper, 1)
 
 
 def test_missing_weights_name_the_file_and_the_fix(tmp_path):

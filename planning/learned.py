@@ -242,9 +242,20 @@ class LearnedPlanner:
         sparse: list[int] = []
         groups = self._groups(pgas)
         clear = False
+        later: dict[int, _Scored] | None = None
         for n, group in enumerate(groups):
             t1 = time.perf_counter()
-            scored, thin = self._score(frame, bin, group)
+            if n == 0:
+                scored, thin = self._score(frame, bin, group)
+            else:
+                if later is None:
+                    # The top PGAs gave no clear grasp: O-PointNet scores all further PGAs in one batch (one
+                    # forward pass costs far less than one per group); they are still searched group by group.
+                    rest = [t for g in groups[1:] for t in g]
+                    all_scored, _ = self._score(frame, bin, rest)
+                    later = {s.tile.index: s for s in all_scored}
+                scored = [later[t.index] for t in group if t.index in later]
+                thin = [t.index for t in group if t.index not in later]
             net_s += time.perf_counter() - t1
             searched += [t.index for t in group]
             sparse += thin

@@ -25,6 +25,7 @@ import argparse
 import csv
 import json
 import multiprocessing as mp
+import os
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -360,8 +361,11 @@ def run_bench(setting: BenchSetting, out: Path, workers: int = 1, resume: Path |
     if todo:
         if workers > 1:
             ctx = mp.get_context("spawn")
+            # Each worker's torch gets its share of the cores: two workers with two threads each on two cores
+            # spend their time waiting for each other's threads.
+            threads = max(1, (os.cpu_count() or 1) // workers)
             with ctx.Pool(workers) as pool:
-                for row in pool.imap_unordered(_worker, [(setting, i) for i in todo]):
+                for row in pool.imap_unordered(_worker, [(setting, i, threads) for i in todo]):
                     _save_round(folder, row)
                     done[row.round] = row
                     _progress(progress, len(done), setting.rounds, t0, len(todo) - (setting.rounds - len(done)))
@@ -376,7 +380,10 @@ def run_bench(setting: BenchSetting, out: Path, workers: int = 1, resume: Path |
 
 
 def _worker(args) -> RoundRow:
-    setting, i = args
+    setting, i, threads = args
+    import torch
+
+    torch.set_num_threads(threads)
     return run_round(setting, i)
 
 

@@ -76,7 +76,9 @@ class _Motion(py_trees.behaviour.Behaviour):
         return fail(self, self.bb, self.failure_kind, reason)
 
     def terminate(self, new_status: Status) -> None:
-        if new_status == Status.INVALID:
+        # Interrupted while its motion runs: stop the arm. A finished motion that is only being reset (the
+        # tree moving on, a retry) sends nothing: the arm is already still.
+        if new_status == Status.INVALID and self.status == Status.RUNNING:
             self.arm.stop()
 
 
@@ -143,7 +145,8 @@ class NextCandidate(py_trees.behaviour.Behaviour):
             if not selection.distinct_from(g, tried):
                 continue  # (almost) the grasp that just failed
             try:
-                plan = plan_pick(g, q_seed, self.cfg.motion, self.cfg.gripper, self.bin)
+                plan = plan_pick(g, q_seed, self.cfg.motion, self.cfg.gripper, self.bin,
+                                 kinematics=self.arm.kinematics)
             except CellError as err:
                 skipped += 1
                 last_err = str(err)

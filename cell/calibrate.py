@@ -168,7 +168,7 @@ def collect(backend: Backend, cfg: CellConfig, targets: list[np.ndarray],
     try:
         for i, T in enumerate(targets):
             q_now = backend.arm.state().joints
-            q = kinematics.ik(T @ T_tcp_flange, q_now, lower, upper)
+            q = backend.arm.kinematics.ik(T @ T_tcp_flange, q_now, lower, upper)
             if q is None:
                 out.append(PoseCapture(i, T, skipped="no inverse-kinematics solution within the joint limits"))
                 echo(f"pose {i:2d}  skipped: unreachable (move calibration.center or reduce spread/tilt_deg)")

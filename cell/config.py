@@ -189,6 +189,8 @@ class MotionConfig(_Section):
         1.571, -1.5, 1.5, -1.571, -1.571, 0.0)
     place_joints: tuple[float, float, float, float, float, float] = (
         1.571, -1.5, 1.5, -1.571, -1.571, 0.0)
+    #: Where a run leaves the arm (through the safety checks, when it ended safely); None: home_joints.
+    park_joints: tuple[float, float, float, float, float, float] | None = None
     joint_lower: tuple[float, float, float, float, float, float] = (
         -6.2832, -6.2832, -3.1416, -6.2832, -6.2832, -6.2832)
     joint_upper: tuple[float, float, float, float, float, float] = (
@@ -199,11 +201,18 @@ class MotionConfig(_Section):
         lo, hi = np.asarray(self.joint_lower), np.asarray(self.joint_upper)
         if np.any(lo >= hi):
             raise ValueError("motion.joint_lower must be below motion.joint_upper for every joint")
-        for name in ("home_joints", "place_joints"):
+        for name in ("home_joints", "place_joints", "park_joints"):
+            if getattr(self, name) is None:
+                continue
             q = np.asarray(getattr(self, name))
             if np.any(q < lo) or np.any(q > hi):
                 raise ValueError(f"motion.{name} is outside the joint limits")
         return self
+
+    @property
+    def park(self) -> tuple[float, float, float, float, float, float]:
+        """Where a run ends: ``park_joints``, or ``home_joints`` when no park pose is configured."""
+        return self.park_joints if self.park_joints is not None else self.home_joints
 
 
 class CycleConfig(_Section):
@@ -249,10 +258,43 @@ class SimConfig(_Section):
         return v
 
 
+_SIX_ZEROS = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+class DHCalibrationConfig(_Section):
+    """The arm's factory calibration: per-joint corrections of the nominal DH parameters, as the controller
+    stores them (``delta_a``, ``delta_d``, ``delta_alpha``, ``delta_theta``, joints 1-6; m and rad). Forward
+    kinematics uses the corrected chain; inverse kinematics refines its analytic answer onto it."""
+
+    delta_a: tuple[float, float, float, float, float, float] = Field(_SIX_ZEROS, description="m")
+    delta_d: tuple[float, float, float, float, float, float] = Field(_SIX_ZEROS, description="m")
+    delta_alpha: tuple[float, float, float, float, float, float] = Field(_SIX_ZEROS, description="rad")
+    delta_theta: tuple[float, float, float, float, float, float] = Field(_SIX_ZEROS, description="rad")
+
+    @model_validator(mode="after")
+    def _finite(self) -> "DHCalibrationConfig":
+        for name in ("delta_a", "delta_d"):
+            if any(not math.isfinite(v) or abs(v) > 1.0 for v in getattr(self, name)):
+                raise ValueError(f"robot.calibration.{name} must be 6 finite lengths within +-1 m (metres, "
+                                 "not millimetres)")
+        for name in ("delta_alpha", "delta_theta"):
+            if any(not math.isfinite(v) or abs(v) > math.pi for v in getattr(self, name)):
+                raise ValueError(f"robot.calibration.{name} must be 6 finite angles within +-pi (radians)")
+        return self
+
+    def deltas(self):
+        from planning.robot_models import DHDeltas
+
+        return DHDeltas(a=self.delta_a, d=self.delta_d, alpha=self.delta_alpha, theta=self.delta_theta)
+
+
 class RobotConfig(_Section):
     host: str = "192.168.1.10"
+    model: str = Field("auto", description="auto (the sim: UR10; a real arm: what its controller reports) or a "
+                                           "key of planning/robot_models.py UR_MODELS (ur10, ur10e, ...)")
+    calibration: DHCalibrationConfig | None = Field(None, description="the arm's factory DH deltas")
     frequency: float = Field(500.0, gt=0.0, le=500.0)
-    payload: float = Field(1.0, ge=0.0, le=12.0, description="kg, gripper included")
+    payload: float = Field(1.0, ge=0.0, le=35.0, description="kg, gripper included (at most the model's rating)")
     # -- real UR10 through ur-rtde (cell/real/ur_arm.py, docs/real-arm.md) --
     payload_cog: tuple[float, float, float] = Field(
         (0.0, 0.0, 0.05), description="payload centre of gravity in the flange frame, m")
@@ -275,6 +317,27 @@ class RobotConfig(_Section):
     io_close_output: int | None = Field(1, ge=0, le=1, description="tool output that closes it; None: open low")
     io_object_input: int | None = Field(None, ge=0, le=1, description="tool digital input high = object held")
     io_actuation_s: float = Field(0.3, ge=0.0, le=5.0, description="time the fingers take to open or close, s")
+
+    @field_validator("model")
+    @classmethod
+    def _model(cls, v: str) -> str:
+        from planning.robot_models import UR_MODELS
+
+        key = v.strip().lower()
+        if key != "auto" and key not in UR_MODELS:
+            raise ValueError(f"robot.model must be auto or one of {', '.join(sorted(UR_MODELS))}")
+        return key
+
+    def kinematics(self, model: str | None = None):
+        """The :class:`planning.kinematics.Kinematics` of ``model`` (default: ``robot.model``; ``auto`` before
+        a controller has named its arm: the default UR10), with ``robot.calibration`` when configured."""
+        from planning.kinematics import kinematics_for
+        from planning.robot_models import DEFAULT_MODEL
+
+        key = model or self.model
+        if key == "auto":
+            key = DEFAULT_MODEL
+        return kinematics_for(key, self.calibration.deltas() if self.calibration is not None else None)
 
 
 class SafetyConfig(_Section):

@@ -23,8 +23,22 @@ class CameraError(DeviceError):
     pass
 
 
+class KinematicsError(ConfigError):
+    """The arm's controller computes another TCP than the cell's kinematic model: the configured model, TCP
+    offset or calibration is not this arm's."""
+
+
 class ArmError(DeviceError):
     pass
+
+
+class LatchedStopError(ArmError):
+    """The arm is already in a protective, emergency or safeguard stop when the cell connects; ``safety`` is the
+    controller's name of the stop (e.g. ``PROTECTIVE_STOP``)."""
+
+    def __init__(self, message: str, safety: str):
+        super().__init__(message)
+        self.safety = safety
 
 
 class GripperError(DeviceError):

@@ -44,6 +44,19 @@ class Arm(abc.ABC):
     def connect(self) -> None:
         pass
 
+    @property
+    def kinematics(self):
+        """The :class:`planning.kinematics.Kinematics` this arm moves by (a real arm: known once connected)."""
+        from planning.kinematics import NOMINAL_UR10
+
+        return NOMINAL_UR10
+
+    def kinematics_check(self):
+        """The device's own TCP pose compared with the model's FK at the current joints
+        (:class:`planning.kinematics.KinematicsCheck`), measured at connect; None when the device computes no
+        TCP of its own."""
+        return None
+
     def disconnect(self) -> None:
         pass
 
@@ -161,8 +174,21 @@ class Backend:
     kind: str = "sim"
 
     def connect(self) -> None:
-        for dev in (self.camera, self.arm, self.gripper):
-            dev.connect()
+        """Connect every device; an arm whose controller's TCP does not match the kinematic model (the wrong
+        robot.model, TCP offset or calibration) is refused with :class:`cell.errors.KinematicsError`. Whatever
+        was connected is disconnected again when one device fails."""
+        try:
+            for dev in (self.camera, self.arm, self.gripper):
+                dev.connect()
+                if dev is self.arm:
+                    check = self.arm.kinematics_check()
+                    if check is not None and not check.ok:
+                        from cell.errors import KinematicsError
+
+                        raise KinematicsError(f"{check.line}. {check.advice}")
+        except BaseException:
+            self.disconnect()
+            raise
 
     def disconnect(self) -> None:
         for dev in (self.gripper, self.arm, self.camera):

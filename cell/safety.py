@@ -15,7 +15,7 @@ so a refused move never reaches the device: its ``poll()`` reports FAILED with t
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
@@ -24,6 +24,7 @@ from cell.errors import CellError
 from cell.interfaces import Arm
 from cell.types import MotionProgress, MotionStatus, RobotState, check_transform
 from planning import kinematics
+from planning.kinematics import NOMINAL_UR10, Kinematics
 
 
 #: Largest joint change allowed between two samples of a straight line (rad): more means a singularity.
@@ -47,6 +48,7 @@ class Workspace:
     tcp_offset: float          # flange to TCP along tool z (the gripper's d)
     step: float = 0.01         # path sampling, m of TCP travel
     step_rad: float = 0.02     # path sampling, rad of the largest joint's travel
+    kin: Kinematics = NOMINAL_UR10   # the arm's kinematic model (SafeArm takes the connected arm's)
 
     @classmethod
     def from_config(cls, cfg) -> "Workspace":
@@ -54,11 +56,12 @@ class Workspace:
         return cls(lower=np.asarray(s.workspace_lower, float), upper=np.asarray(s.workspace_upper, float),
                    floor_z=float(cfg.bin.center[2]), min_tcp_height=float(s.min_tcp_height_above_floor),
                    joint_lower=np.asarray(cfg.motion.joint_lower, float),
-                   joint_upper=np.asarray(cfg.motion.joint_upper, float), tcp_offset=float(cfg.gripper.d))
+                   joint_upper=np.asarray(cfg.motion.joint_upper, float), tcp_offset=float(cfg.gripper.d),
+                   kin=cfg.robot.kinematics())
 
     # -- single configurations -------------------------------------------------------------------------------
     def tcp_of(self, q: np.ndarray) -> np.ndarray:
-        return kinematics.fk(q) @ kinematics.T_flange_tcp(self.tcp_offset)
+        return self.kin.fk(q) @ kinematics.T_flange_tcp(self.tcp_offset)
 
     def check_joints(self, q: np.ndarray, where: str = "target") -> None:
         q = np.asarray(q, dtype=float)
@@ -70,7 +73,7 @@ class Workspace:
             raise SafetyViolation(
                 f"{where}: joint {j + 1} at {q[j]:.3f} rad is outside its limits "
                 f"[{self.joint_lower[j]:.3f}, {self.joint_upper[j]:.3f}] (motion.joint_lower/joint_upper)")
-        frames = kinematics.fk_all(q)
+        frames = self.kin.fk_all(q)
         # Elbow, wrists and flange (frames 3..6) stay in the box and above the floor plane.
         for i in range(3, 7):
             self._check_point(frames[i][:3, 3], f"{where}: link frame {i}", min_z=self.floor_z)
@@ -127,7 +130,7 @@ class Workspace:
                 self.check_tcp(T, where)
             if q_prev is None:
                 continue
-            q = kinematics.ik(T @ T_tcp_flange, q_prev, self.joint_lower, self.joint_upper)
+            q = self.kin.ik(T @ T_tcp_flange, q_prev, self.joint_lower, self.joint_upper)
             if q is None:
                 raise SafetyViolation(f"{where}: no joint solution within the limits for this TCP pose")
             if float(np.max(np.abs(q - q_prev))) > MAX_JOINT_STEP:
@@ -153,6 +156,14 @@ class SafeArm(Arm):
 
     def connect(self) -> None:
         self.inner.connect()
+        # A real arm knows its model only once its controller has said what it is.
+        kin = getattr(self.inner, "kinematics", None)
+        if isinstance(kin, Kinematics) and kin is not self.workspace.kin:
+            self.workspace = replace(self.workspace, kin=kin)
+
+    @property
+    def kinematics(self) -> Kinematics:
+        return getattr(self.inner, "kinematics", self.workspace.kin)
 
     def disconnect(self) -> None:
         self.inner.disconnect()

@@ -29,16 +29,22 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from cell.errors import InputError
 from cell.types import check_transform
+from planning.robot_models import DEFAULT_MODEL, UR_MODELS, DHDeltas, DHParams, URModel, model_named
 
 __all__ = [
     "UR10_DH",
     "DHParams",
+    "DHDeltas",
+    "Kinematics",
+    "KinematicsCheck",
+    "compare_tcp",
+    "kinematics_for",
     "DEFAULT_JOINT_WEIGHTS",
     "dh_transform",
     "fk",
@@ -51,21 +57,8 @@ __all__ = [
 ]
 
 
-@dataclass(frozen=True)
-class DHParams:
-    """Standard DH parameters of a 6-axis UR arm (m, rad)."""
-
-    d: tuple[float, float, float, float, float, float]
-    a: tuple[float, float, float, float, float, float]
-    alpha: tuple[float, float, float, float, float, float]
-
-
-#: Universal Robots' published DH parameters of the UR10 (CB series).
-UR10_DH = DHParams(
-    d=(0.1273, 0.0, 0.0, 0.163941, 0.1157, 0.0922),
-    a=(0.0, -0.612, -0.5723, 0.0, 0.0, 0.0),
-    alpha=(math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0),
-)
+#: Universal Robots' published DH parameters of the UR10 (CB series): the default arm (sim twin).
+UR10_DH = UR_MODELS["ur10"].dh
 
 #: Default weights of the joint distance used by :func:`ik` to choose among solutions: moving the big proximal
 #: joints costs more (mass, swept volume) than turning the wrist.
@@ -218,6 +211,13 @@ def ik_solutions(
     joint 6. ``accept(q)``, when given, must return True for a solution to be kept (e.g. a check that no link
     goes below the table).
     """
+    return _nearest_branches(ik_all(T_base_flange, dh, q6_singular=float(wrap_angle(_check_q(q_seed)[5]))),
+                             q_seed, lower, upper, weights, accept)
+
+
+def _nearest_branches(solutions: np.ndarray, q_seed: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                      weights: np.ndarray | None, accept: Callable[[np.ndarray], bool] | None) -> np.ndarray:
+    """The rule of :func:`ik_solutions` applied to a set of wrapped solutions."""
     seed = _check_q(q_seed)
     lo = np.asarray(lower, dtype=float).reshape(6)
     hi = np.asarray(upper, dtype=float).reshape(6)
@@ -226,7 +226,7 @@ def ik_solutions(
     w = np.asarray(DEFAULT_JOINT_WEIGHTS if weights is None else weights, dtype=float).reshape(6)
     eps = 1e-9
     found: list[tuple[float, np.ndarray]] = []
-    for q in ik_all(T_base_flange, dh, q6_singular=float(wrap_angle(seed[5]))):
+    for q in solutions:
         k_min = np.ceil((lo - eps - q) / (2 * np.pi)).astype(int)
         k_max = np.floor((hi + eps - q) / (2 * np.pi)).astype(int)
         if np.any(k_min > k_max):
@@ -256,3 +256,228 @@ def ik(
     of each joint), or ``None`` if there is none; see :func:`ik_solutions` for the distance and ``accept``."""
     sols = ik_solutions(T_base_flange, q_seed, lower, upper, weights, dh, accept)
     return sols[0].copy() if len(sols) else None
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The kinematic model of one arm: a table entry and, optionally, its factory calibration
+
+#: Newton (damped least squares) steps that move an analytic (nominal) IK solution onto the calibrated arm.
+_REFINE_STEPS = 12
+_REFINE_DAMPING = 1e-6
+_REFINE_TOL = 1e-12
+
+
+def fk_all_calibrated(q: np.ndarray, dh: DHParams, deltas: DHDeltas) -> list[np.ndarray]:
+    """:func:`fk_all` of an arm whose DH parameters are ``dh`` corrected by ``deltas``:
+    ``Rz(q_i + dtheta_i) Tz(d_i + dd_i) Tx(a_i + da_i) Rx(alpha_i + dalpha_i)``."""
+    q = _check_q(q)
+    frames = [np.eye(4)]
+    T = np.eye(4)
+    for i in range(6):
+        T = T @ dh_transform(q[i] + deltas.theta[i], dh.d[i] + deltas.d[i], dh.a[i] + deltas.a[i],
+                             dh.alpha[i] + deltas.alpha[i])
+        frames.append(T)
+    return frames
+
+
+def _rot_error(R_target: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Rotation vector (base frame) that turns ``R`` into ``R_target``."""
+    E = R_target @ R.T
+    c = max(-1.0, min(1.0, (np.trace(E) - 1.0) / 2.0))
+    v = np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]]) / 2.0
+    s = float(np.linalg.norm(v))
+    ang = math.atan2(s, c)
+    if s < 1e-12:
+        return v  # tiny (or exactly pi, which a few-mrad calibration never produces)
+    return v * (ang / s)
+
+
+def refine_ik(T_base_flange: np.ndarray, q0: np.ndarray, dh: DHParams, deltas: DHDeltas,
+              steps: int = _REFINE_STEPS) -> np.ndarray | None:
+    """Damped least-squares Newton steps from ``q0`` onto ``fk_all_calibrated(q) = T_base_flange``; the
+    converged joints, or None when the steps do not bring the flange within 1e-9 m / 1e-9 rad of the target."""
+    T = np.asarray(T_base_flange, dtype=float)
+    q = np.asarray(q0, dtype=float).copy()
+    for _ in range(steps):
+        F = fk_all_calibrated(q, dh, deltas)
+        e = np.concatenate([T[:3, 3] - F[6][:3, 3], _rot_error(T[:3, :3], F[6][:3, :3])])
+        if float(np.max(np.abs(e))) < _REFINE_TOL:
+            return q
+        Z = np.array([F[i][:3, 2] for i in range(6)])            # joint axes (rows)
+        R = F[6][:3, 3] - np.array([F[i][:3, 3] for i in range(6)])  # axis origin -> flange
+        J = np.empty((6, 6))
+        J[0] = Z[:, 1] * R[:, 2] - Z[:, 2] * R[:, 1]
+        J[1] = Z[:, 2] * R[:, 0] - Z[:, 0] * R[:, 2]
+        J[2] = Z[:, 0] * R[:, 1] - Z[:, 1] * R[:, 0]
+        J[3:] = Z.T
+        q = q + J.T @ np.linalg.solve(J @ J.T + _REFINE_DAMPING * np.eye(6), e)
+    F = fk_all_calibrated(q, dh, deltas)[6]
+    err = max(float(np.linalg.norm(T[:3, 3] - F[:3, 3])), float(np.linalg.norm(_rot_error(T[:3, :3], F[:3, :3]))))
+    return q if err < 1e-9 else None
+
+
+@dataclass(frozen=True, eq=False)
+class Kinematics:
+    """The kinematic model of one arm: its table entry and, optionally, its calibration deltas.
+
+    Without deltas (or all-zero ones) every method is exactly the module's function with the model's nominal
+    DH parameters, so the default UR10 computes bit for bit what :func:`fk`/:func:`ik` compute. With deltas,
+    FK is the calibrated chain and IK refines each analytic (nominal) solution with a few Newton steps onto it.
+    """
+
+    model: URModel = field(default_factory=lambda: UR_MODELS[DEFAULT_MODEL])
+    deltas: DHDeltas | None = None
+
+    def __post_init__(self) -> None:
+        if self.deltas is not None and self.deltas.is_zero:
+            object.__setattr__(self, "deltas", None)
+
+    @property
+    def dh(self) -> DHParams:
+        """The nominal DH parameters (the analytic IK's)."""
+        return self.model.dh
+
+    @property
+    def calibrated(self) -> bool:
+        return self.deltas is not None
+
+    @property
+    def label(self) -> str:
+        return self.model.name + (" (calibrated)" if self.calibrated else "")
+
+    def fk_all(self, q: np.ndarray) -> list[np.ndarray]:
+        if self.deltas is None:
+            return fk_all(q, self.model.dh)
+        return fk_all_calibrated(q, self.model.dh, self.deltas)
+
+    def fk(self, q: np.ndarray) -> np.ndarray:
+        """``T_base_flange`` at joints ``q``."""
+        return self.fk_all(q)[-1]
+
+    def ik_all(self, T_base_flange: np.ndarray, q6_singular: float = 0.0) -> np.ndarray:
+        """Every IK solution (n, 6), wrapped to (-pi, pi]; see :func:`ik_all`."""
+        if self.deltas is None:
+            return ik_all(T_base_flange, self.model.dh, q6_singular)
+        T = check_transform(T_base_flange, "T_base_flange")
+        out: list[np.ndarray] = []
+        for q0 in ik_all(T, self.model.dh, q6_singular):
+            q = refine_ik(T, q0, self.model.dh, self.deltas)
+            if q is None:
+                continue
+            q = wrap_angle(q)
+            if any(np.max(np.abs(wrap_angle(q - o))) < 1e-9 for o in out):
+                continue
+            out.append(q)
+        return np.array(out).reshape(-1, 6)
+
+    def ik_solutions(self, T_base_flange: np.ndarray, q_seed: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                     weights: np.ndarray | None = None,
+                     accept: Callable[[np.ndarray], bool] | None = None) -> np.ndarray:
+        """See :func:`ik_solutions`."""
+        if self.deltas is None:
+            return ik_solutions(T_base_flange, q_seed, lower, upper, weights=weights, dh=self.model.dh,
+                                accept=accept)
+        q6 = float(wrap_angle(_check_q(q_seed)[5]))
+        return _nearest_branches(self.ik_all(T_base_flange, q6), q_seed, lower, upper, weights, accept)
+
+    def ik(self, T_base_flange: np.ndarray, q_seed: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+           weights: np.ndarray | None = None, accept: Callable[[np.ndarray], bool] | None = None) -> np.ndarray | None:
+        """See :func:`ik`."""
+        if self.deltas is None:
+            return ik(T_base_flange, q_seed, lower, upper, weights=weights, dh=self.model.dh, accept=accept)
+        # The nominal branches nearest the seed first; the first whose refined solution is within the limits
+        # (and accepted) wins. Refining only until one is found keeps this a few Newton steps per call.
+        T = check_transform(T_base_flange, "T_base_flange")
+        q6 = float(wrap_angle(_check_q(q_seed)[5]))
+        wide = np.full(6, -4 * np.pi), np.full(6, 4 * np.pi)   # ordering only: the limits come after refining
+        for q0 in _nearest_branches(ik_all(T, self.model.dh, q6), q_seed, *wide, weights, None):
+            q = refine_ik(T, q0, self.model.dh, self.deltas)
+            if q is None:
+                continue
+            sols = _nearest_branches(wrap_angle(q).reshape(1, 6), q_seed, lower, upper, weights, accept)
+            if len(sols):
+                return sols[0].copy()
+        # At the nominal arm's reach boundary the analytic IK may have no answer for a pose the calibrated arm
+        # still reaches: start the Newton steps from the seed instead.
+        q = refine_ik(T, _check_q(q_seed), self.model.dh, self.deltas, steps=3 * _REFINE_STEPS)
+        if q is not None:
+            sols = _nearest_branches(wrap_angle(q).reshape(1, 6), q_seed, lower, upper, weights, accept)
+            if len(sols):
+                return sols[0].copy()
+        return None
+
+
+#: The default arm's model (nominal UR10): what every function of this module computes without a model.
+NOMINAL_UR10 = Kinematics()
+
+
+def kinematics_for(model: str | URModel = DEFAULT_MODEL, deltas: DHDeltas | None = None) -> Kinematics:
+    """The :class:`Kinematics` of a table key (``"ur10e"``) or entry, with optional calibration deltas."""
+    m = model if isinstance(model, URModel) else model_named(model)
+    return Kinematics(m, deltas)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Commissioning: the controller's own TCP against the model's
+
+#: Above these the model (or the TCP offset, or the calibration) is wrong: a dry run fails, a run refuses to start.
+TCP_FAIL_M, TCP_FAIL_RAD = 0.005, math.radians(1.0)
+#: Above this the model is right but not calibrated well enough for precise picks: a warning.
+TCP_WARN_M = 0.001
+
+
+@dataclass(frozen=True)
+class KinematicsCheck:
+    """The arm's TCP as its controller computes it, compared with the model's FK at the same joints."""
+
+    model: str                    # the model the cell computes with, e.g. "UR10e"
+    deviation_m: float
+    deviation_rad: float
+    calibrated: bool = False
+    reported: str = ""            # what the controller says it is ("UR10e (e-Series)"), "" when unknown
+    mismatch: str = ""            # the configured model is not the controller's: the message naming both
+
+    @property
+    def level(self) -> str:
+        """"fail", "warn" or "ok"."""
+        if self.mismatch or self.deviation_m > TCP_FAIL_M or self.deviation_rad > TCP_FAIL_RAD:
+            return "fail"
+        return "warn" if self.deviation_m > TCP_WARN_M else "ok"
+
+    @property
+    def ok(self) -> bool:
+        return self.level != "fail"
+
+    @property
+    def line(self) -> str:
+        return (f"kinematics: model {self.model}, TCP deviation {self.deviation_m * 1000:.1f} mm, "
+                f"{math.degrees(self.deviation_rad):.2f} deg")
+
+    @property
+    def advice(self) -> str:
+        """What the deviation means and what to fix ("" when it is within the warning limit)."""
+        dev = f"{self.deviation_m * 1000:.1f} mm / {math.degrees(self.deviation_rad):.2f} deg"
+        if self.level == "fail":
+            head = (f"{self.mismatch}; " if self.mismatch else "")
+            return (f"{head}the controller's TCP is {dev} from the {self.model} model's (limit "
+                    f"{TCP_FAIL_M * 1000:.0f} mm / {math.degrees(TCP_FAIL_RAD):.0f} deg): check robot.model "
+                    f"(auto, or the arm the controller reports{': ' + self.reported if self.reported else ''}), "
+                    "the TCP offset (gripper.finger_length + gripper.palm_depth along tool z, the same on the "
+                    "pendant) and robot.calibration (the arm's factory DH deltas)")
+        if self.level == "warn":
+            cal = ("the configured robot.calibration does not match this arm's: copy the deltas from the "
+                   "controller again" if self.calibrated else
+                   "set robot.calibration to the arm's factory DH deltas (the controller's calibration)")
+            return (f"the controller's TCP is {dev} from the {self.model} model's (above "
+                    f"{TCP_WARN_M * 1000:.0f} mm): {cal}, or check the TCP offset")
+        return ""
+
+
+def compare_tcp(model: str, T_model: np.ndarray, T_device: np.ndarray, calibrated: bool = False,
+                reported: str = "", mismatch: str = "") -> KinematicsCheck:
+    """Position and rotation distance of the device's ``T_base_tcp`` from the model's."""
+    A = check_transform(T_model, "model TCP pose")
+    B = check_transform(T_device, "device TCP pose")
+    dp = float(np.linalg.norm(A[:3, 3] - B[:3, 3]))
+    dr = float(np.linalg.norm(_rot_error(B[:3, :3], A[:3, :3])))
+    return KinematicsCheck(model, dp, dr, calibrated, reported, mismatch)

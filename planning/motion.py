@@ -107,23 +107,26 @@ class _Solver:
     T_tcp_flange: np.ndarray
     min_link_z: float
     max_joint_step: float
+    kin: kin.Kinematics = kin.NOMINAL_UR10
 
     def accept(self, q: np.ndarray) -> bool:
         # The elbow, wrist 1 and wrist 2 (origins of DH frames 2-4) must stay above min_link_z: this rules out
         # the "reach under the table" branches that the closest-solution rule would otherwise pick.
-        frames = kin.fk_all(q)
+        frames = self.kin.fk_all(q)
         return all(frames[i][2, 3] >= self.min_link_z for i in (2, 3, 4))
 
     def solve(self, T_base_tcp: np.ndarray, seed: np.ndarray) -> np.ndarray | None:
-        return kin.ik(T_base_tcp @ self.T_tcp_flange, seed, self.lower, self.upper, accept=self.accept)
+        return self.kin.ik(T_base_tcp @ self.T_tcp_flange, seed, self.lower, self.upper, accept=self.accept)
 
     def branches(self, T_base_tcp: np.ndarray, seed: np.ndarray) -> np.ndarray:
-        return kin.ik_solutions(T_base_tcp @ self.T_tcp_flange, seed, self.lower, self.upper, accept=self.accept)
+        return self.kin.ik_solutions(T_base_tcp @ self.T_tcp_flange, seed, self.lower, self.upper,
+                                     accept=self.accept)
 
     def unreachable(self, what: str, T: np.ndarray) -> UnreachableError:
         p = np.round(T[:3, 3], 4).tolist()
         return UnreachableError(
-            f"{what} at TCP position {p} has no UR10 IK solution within the joint limits with the elbow and "
+            f"{what} at TCP position {p} has no {self.kin.model.name} IK solution within the joint limits with "
+            f"the elbow and "
             f"wrist above z = {self.min_link_z:.3f} m; the grasp is out of the arm's reach from here")
 
     def walk(self, path: list[np.ndarray], q0: np.ndarray, name: str) -> np.ndarray:
@@ -187,6 +190,7 @@ def plan_pick(
     min_link_z: float | None = None,
     step: float = PATH_STEP,
     max_joint_step: float = MAX_JOINT_STEP,
+    kinematics: kin.Kinematics | None = None,
 ) -> PickPlan:
     """Waypoints and joint solutions for ``grasp`` starting from joints ``q_seed``.
 
@@ -195,7 +199,7 @@ def plan_pick(
     - lift: the grasp pose raised straight up to ``bin.top_z + motion.lift_height`` (to ``centre z +
       lift_height`` if the centre is above the bin's top plane), same orientation.
 
-    Joints come from :func:`planning.kinematics.ik` on the flange target ``T_tcp @ inv(T_flange_tcp(d))``
+    Joints come from ``kinematics.ik`` (the arm's model; default the nominal UR10) on the flange target ``T_tcp @ inv(T_flange_tcp(d))``
     within ``motion.joint_lower/upper``: the pregrasp branch closest to ``q_seed`` from which every point of
     the straight approach and lift lines (``step`` apart, each solved from the previous one) is reachable with
     no joint moving more than ``max_joint_step`` between neighbours (farther branches are tried in order when
@@ -215,6 +219,7 @@ def plan_pick(
         T_tcp_flange=np.linalg.inv(kin.T_flange_tcp(gripper.d)),
         min_link_z=bin.floor_z if min_link_z is None else float(min_link_z),
         max_joint_step=float(max_joint_step),
+        kin=kinematics if kinematics is not None else kin.NOMINAL_UR10,
     )
     w = np.asarray(kin.DEFAULT_JOINT_WEIGHTS)
     best: tuple[float, PickPlan] | None = None

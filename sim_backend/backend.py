@@ -83,6 +83,8 @@ class SimArm(Arm):
         self.lower = np.asarray(cfg.motion.joint_lower)
         self.upper = np.asarray(cfg.motion.joint_upper)
         self.T_flange_tcp = kinematics.T_flange_tcp(cfg.gripper.d)
+        self.kin = cfg.robot.kinematics()   # the twin's URDF is built from the same model (robot_urdf.py)
+        self.name = f"sim {self.kin.model.name}"
         self._traj: _Trajectory | None = None
         self._status = MotionProgress(MotionStatus.IDLE)
         self._commanded = world.joint_positions()
@@ -121,7 +123,7 @@ class SimArm(Arm):
         if T_goal.shape != (4, 4) or not np.all(np.isfinite(T_goal)):
             return self._refuse("linear target must be a finite 4x4 pose")
         q0 = self._commanded.copy()
-        T_start = kinematics.fk(q0) @ self.T_flange_tcp
+        T_start = self.kin.fk(q0) @ self.T_flange_tcp
         p0, p1 = T_start[:3, 3], T_goal[:3, 3]
         rots = Rotation.from_matrix(np.stack([T_start[:3, :3], T_goal[:3, :3]]))
         ang = float((rots[0].inv() * rots[1]).magnitude())
@@ -141,7 +143,7 @@ class SimArm(Arm):
             Ti = np.eye(4)
             Ti[:3, :3] = R_grid[i]
             Ti[:3, 3] = p0 + u * (p1 - p0)
-            qi = kinematics.ik(Ti @ inv_tcp, q_prev, self.lower, self.upper)
+            qi = self.kin.ik(Ti @ inv_tcp, q_prev, self.lower, self.upper)
             if qi is None or np.max(np.abs(qi - q_prev)) > 0.5:
                 return self._refuse(f"linear move not feasible: no continuous IK at {u:.0%} of the path "
                                     f"(target {np.round(p1, 3).tolist()})")
@@ -200,8 +202,21 @@ class SimArm(Arm):
 
     def state(self) -> RobotState:
         q = self.world.joint_positions()
-        return RobotState(joints=q, T_base_tcp=kinematics.fk(q) @ self.T_flange_tcp,
+        return RobotState(joints=q, T_base_tcp=self.kin.fk(q) @ self.T_flange_tcp,
                           mode=RobotMode.RUNNING, safety=self.safety, message=self.safety_message)
+
+    @property
+    def kinematics(self):
+        return self.kin
+
+    def kinematics_check(self):
+        """The twin's flange as pybullet places it (the URDF) against the model's FK."""
+        from planning.kinematics import compare_tcp
+
+        q = self.world.joint_positions()
+        return compare_tcp(self.kin.model.name, self.kin.fk(q) @ self.T_flange_tcp,
+                           self.world.tool_pose() @ self.T_flange_tcp, calibrated=self.kin.calibrated,
+                           reported=f"sim {self.kin.label}")
 
     # -- safety events (fault injection; a real controller raises these itself) ------------------------------
     def safety_stop(self, status: SafetyStatus, message: str) -> None:

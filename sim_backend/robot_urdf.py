@@ -1,9 +1,12 @@
-"""A URDF of a UR10 with a parallel two-finger gripper, built from the published UR10 DH parameters.
+"""A URDF of a UR arm (default: the UR10) with a parallel two-finger gripper, built from the arm's DH parameters
+(the kinematic model of :mod:`planning.kinematics`: a table entry of :mod:`planning.robot_models` and, when
+configured, its calibration deltas).
 
 The chain is exactly ``T_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)`` (the UR controller's kinematics, so the
 sim's forward kinematics equals :func:`planning.kinematics.fk`): joint ``i`` turns link ``i`` about the z axis
 of DH frame ``i-1``; the fixed part ``Tz(d_i) Tx(a_i) Rx(alpha_i)`` is the origin of joint ``i+1``. Links are
-capsule-like cylinders along those offsets with the UR10's published link masses; the gripper is a palm box
+capsule-like cylinders along those offsets with the arm's published link masses; calibration deltas go into
+the joint origins (``delta_theta`` as a turn about the joint's z, folded into the next joint's origin); the gripper is a palm box
 on the flange and two force-limited prismatic fingers closing along the flange's x axis, with the TCP (pad
 centres) ``d = palm_depth + finger_length`` below the flange.
 """
@@ -15,10 +18,8 @@ from pathlib import Path
 
 from cell.config import GripperConfig
 from planning.collision import FINGER_TIP
-from planning.kinematics import UR10_DH
+from planning.kinematics import NOMINAL_UR10, Kinematics
 
-# Published UR10 link masses (kg), shoulder .. wrist 3.
-_MASSES = (7.1, 12.7, 4.27, 2.0, 2.0, 0.365)
 _RADII = (0.075, 0.06, 0.05, 0.045, 0.045, 0.04)
 _EFFORT = (330.0, 330.0, 150.0, 56.0, 56.0, 56.0)
 _VELOCITY = (2.09, 2.09, 3.14, 3.14, 3.14, 3.14)
@@ -56,33 +57,47 @@ def _box(size: tuple[float, float, float], xyz: tuple[float, float, float], colo
             f'<collision><origin xyz="{o}"/>{geom}</collision>')
 
 
-def ur10_gripper_urdf(gripper: GripperConfig, lower: tuple[float, ...], upper: tuple[float, ...]) -> str:
-    d, a, alpha = UR10_DH.d, UR10_DH.a, UR10_DH.alpha
-    parts = ['<?xml version="1.0"?>', '<robot name="ur10_parallel_gripper">',
+def _origin(d: float, a: float, alpha: float, theta: float) -> str:
+    """The fixed part ``Rz(theta) Tz(d) Tx(a) Rx(alpha)`` of a DH link as a URDF origin."""
+    if theta == 0.0:
+        return f'<origin xyz="{a:.6f} 0 {d:.6f}" rpy="{_rpy_of_rx(alpha)}"/>'
+    # URDF rpy is Rz(yaw) Ry(pitch) Rx(roll): Rz(theta) Rx(alpha) is roll = alpha, yaw = theta.
+    return (f'<origin xyz="{a * math.cos(theta):.9f} {a * math.sin(theta):.9f} {d:.9f}" '
+            f'rpy="{alpha:.9f} 0 {theta:.9f}"/>')
+
+
+def ur10_gripper_urdf(gripper: GripperConfig, lower: tuple[float, ...], upper: tuple[float, ...],
+                      kin: Kinematics = NOMINAL_UR10) -> str:
+    """The URDF of ``kin``'s arm (default the nominal UR10) with the gripper."""
+    m, dl = kin.model, kin.deltas
+    d = tuple(v + (dl.d[i] if dl else 0.0) for i, v in enumerate(m.dh.d))
+    a = tuple(v + (dl.a[i] if dl else 0.0) for i, v in enumerate(m.dh.a))
+    alpha = tuple(v + (dl.alpha[i] if dl else 0.0) for i, v in enumerate(m.dh.alpha))
+    theta = dl.theta if dl else (0.0,) * 6
+    masses = m.link_masses_kg
+    parts = ['<?xml version="1.0"?>', f'<robot name="{m.key}_parallel_gripper">',
              f'<link name="base_link">{_inertial(4.0, 0.09, 0.05)}{_cyl(0.04, 0.09, "z")}</link>']
     parent = "base_link"
-    origin = (0.0, 0.0, 0.0, 0.0)  # z, x, alpha of the previous link's fixed transform
+    origin = (0.0, 0.0, 0.0, 0.0)  # z, x, alpha, theta offset of the previous link's fixed transform
     for i in range(6):
         name = f"link{i + 1}"
         body = _cyl(d[i], _RADII[i], "z") + _cyl(a[i], _RADII[i], "x", offset_z=d[i])
         length = abs(d[i]) + abs(a[i])
         com = f"{a[i] / 2:.6f} 0 {d[i] / 2:.6f}"
-        parts.append(f'<link name="{name}">{_inertial(_MASSES[i], _RADII[i], max(length, 0.05), com)}{body}</link>')
-        oz, ox, oal = origin[0], origin[1], origin[2]
+        parts.append(f'<link name="{name}">{_inertial(masses[i], _RADII[i], max(length, 0.05), com)}{body}</link>')
         parts.append(
             f'<joint name="joint{i + 1}" type="revolute"><parent link="{parent}"/><child link="{name}"/>'
-            f'<origin xyz="{ox:.6f} 0 {oz:.6f}" rpy="{_rpy_of_rx(oal)}"/><axis xyz="0 0 1"/>'
+            f'{_origin(*origin)}<axis xyz="0 0 1"/>'
             f'<limit lower="{lower[i]}" upper="{upper[i]}" effort="{_EFFORT[i]}" velocity="{_VELOCITY[i]}"/>'
             f'<dynamics damping="0.5"/></joint>')
         parent = name
-        origin = (d[i], a[i], alpha[i], 0.0)
+        origin = (d[i], a[i], alpha[i], theta[i])
     # The flange (tool0) is DH frame 6.
-    oz, ox, oal = origin[0], origin[1], origin[2]
     pd, fl = gripper.palm_depth, gripper.finger_length
     parts.append(f'<link name="tool0">{_inertial(0.8, 0.04, pd)}'
                  f'{_box((gripper.palm_width, gripper.palm_thickness, pd), (0, 0, pd / 2), "0.2 0.2 0.2 1")}</link>')
     parts.append(f'<joint name="flange" type="fixed"><parent link="link6"/><child link="tool0"/>'
-                 f'<origin xyz="{ox:.6f} 0 {oz:.6f}" rpy="{_rpy_of_rx(oal)}"/></joint>')
+                 f'{_origin(*origin)}</joint>')
     # Fingers: each finger's frame sits on the closing axis at the palm's underside; joint value s is the
     # distance of its inner face from the centre line, so the opening is s_left + s_right.
     tip_extra = FINGER_TIP  # finger tip below the pad centre
@@ -101,6 +116,6 @@ def ur10_gripper_urdf(gripper: GripperConfig, lower: tuple[float, ...], upper: t
     return "\n".join(parts)
 
 
-def write_urdf(path: Path, gripper: GripperConfig, lower, upper) -> Path:
-    path.write_text(ur10_gripper_urdf(gripper, tuple(lower), tuple(upper)))
+def write_urdf(path: Path, gripper: GripperConfig, lower, upper, kin: Kinematics = NOMINAL_UR10) -> Path:
+    path.write_text(ur10_gripper_urdf(gripper, tuple(lower), tuple(upper), kin))
     return path

@@ -85,7 +85,7 @@ class SimWorld:
         self.place_bin_bodies = self._make_bin(cfg.place_bin, (0.4, 0.6, 0.4, 1))
         self._tmp = tempfile.TemporaryDirectory(prefix="binpick-urdf-")
         urdf = write_urdf(Path(self._tmp.name) / "ur10_gripper.urdf", cfg.gripper,
-                          cfg.motion.joint_lower, cfg.motion.joint_upper)
+                          cfg.motion.joint_lower, cfg.motion.joint_upper, cfg.robot.kinematics())
         self.robot = pb.loadURDF(str(urdf), [0, 0, 0], useFixedBase=True,
                                  flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=self.client)
         self._index_robot()

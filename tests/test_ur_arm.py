@@ -83,8 +83,10 @@ def test_connect_sets_tcp_payload_and_reports_info(arm, emu):
     st = arm.state()
     assert st.mode is RobotMode.RUNNING and st.safety is SafetyStatus.NORMAL and not st.faulted
     np.testing.assert_allclose(st.joints, rep["q"], atol=1e-9)
-    np.testing.assert_allclose(st.T_base_tcp, kinematics.fk(st.joints) @ kinematics.T_flange_tcp(arm.cfg.gripper.d),
-                               atol=1e-6)
+    # The emulator is a UR10e (its own kinematics); with robot.model = auto the cell computes with the same arm.
+    assert arm.kinematics.model.key == "ur10e"
+    np.testing.assert_allclose(st.T_base_tcp,
+                               arm.kinematics.fk(st.joints) @ kinematics.T_flange_tcp(arm.cfg.gripper.d), atol=1e-6)
 
 
 def test_joint_move_is_clipped_and_reaches_its_target(arm, emu):
@@ -299,7 +301,7 @@ def test_e_series_not_in_remote_control_is_refused_with_the_fix():
 
 
 def test_cb3_controller_connects_without_the_e_series_queries():
-    with URControllerEmulator("127.0.0.24", version=(3, 15, 7, 106331),
+    with URControllerEmulator("127.0.0.24", robot="ur10", version=(3, 15, 7, 106331),
                               polyscope="URSoftware 3.15.7.106331 (Sep 21 2021)") as e:
         arm = URArm(_cfg("127.0.0.24"))
         arm.connect()
@@ -308,6 +310,7 @@ def test_cb3_controller_connects_without_the_e_series_queries():
             assert info["polyscope_version"].startswith("3.15.7")
             assert info["serial_number"].startswith("unavailable")   # PolyScope < 5.6 has no serial query
             assert "CB3" in info["controller"]
+            assert arm.kinematics.model.key == "ur10"   # a UR10 on a 3.x controller: the CB3 UR10
             q = arm.state().joints + np.array([0, 0, 0, 0, 0, 0.3])
             arm.move_joints(q, 1.0, 2.0)
             assert _wait(arm).status is MotionStatus.SUCCEEDED

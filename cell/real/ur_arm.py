@@ -1,4 +1,5 @@
-"""The real UR10 through ur-rtde: RTDE control, receive and IO interfaces and the dashboard server.
+"""A real UR arm (UR10 CB3, UR10e and the other arms of :mod:`planning.robot_models`) through ur-rtde: RTDE
+control, receive and IO interfaces and the dashboard server.
 
 Motions start asynchronously (``moveJ(q, v, a, True)``, ``moveL(pose, v, a, True)``) and :meth:`URArm.poll`
 only reads the state the clients keep up to date in their own threads (the async progress word of the
@@ -11,6 +12,13 @@ Frames: ``T_base_tcp`` is the TCP in the controller's base frame (the DH base fr
 :mod:`planning.kinematics`); the TCP is set on the controller (``setTcp``) to the gripper's ``d`` along tool z,
 so the controller's TCP pose and ours are the same thing. UR poses are axis-angle vectors
 ``[x, y, z, rx, ry, rz]``.
+
+Connect, in order: the dashboard (the arm's model and software version), the receive interface (a stop that is
+already latched on the controller is named here, with what to do, before anything is written), the control
+interface (uploads its script), TCP offset and payload; then the kinematic model is chosen (``robot.model``:
+``auto`` takes the controller's arm; a configured model that is not the controller's is reported naming both)
+and proved: the controller's ``actual_TCP_pose`` against the model's FK at the current joints
+(:meth:`URArm.kinematics_check`; :meth:`cell.interfaces.Backend.connect` refuses a run above the limits).
 
 One hazard of the SDK, measured against the emulator: ``RTDEIOInterface``'s destructor aborts the process when
 the controller vanished without a clean pause handshake (``write: Broken pipe`` thrown from a destructor). An
@@ -30,10 +38,12 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from cell.config import CellConfig
-from cell.errors import ArmError, DeviceError
+from cell.errors import ArmError, CellError, ConfigError, DeviceError, LatchedStopError
 from cell.interfaces import Arm
 from cell.types import MotionProgress, MotionStatus, RobotMode, RobotState, SafetyStatus, check_transform
 from planning import kinematics
+from planning.kinematics import Kinematics, KinematicsCheck, compare_tcp
+from planning.robot_models import UR_MODELS, identify_model, model_named
 
 #: UR robot modes (RTDE ``robot_mode``) -> ours, with the UR name for messages.
 UR_ROBOT_MODES: dict[int, tuple[RobotMode, str]] = {
@@ -70,6 +80,18 @@ UR_SAFETY_MODES: dict[int, tuple[SafetyStatus, str, str]] = {
 }
 _SAFEGUARD_MODES = (5, 12, 13)
 _PROTECTIVE_STOP = 3
+_EMERGENCY_MODES = (6, 7)
+
+#: What to do about a stop that is already latched when the cell connects (no run is going yet, so nothing to
+#: "confirm": the stop is cleared on the pendant, then the cell is started again).
+_LATCHED_ADVICE = {
+    "protective": "inspect the cell (what did the arm hit or which limit did it exceed?), then unlock the "
+                  "protective stop on the teach pendant (or the dashboard's 'unlock protective stop'; the "
+                  "controller accepts it from 5 s after the stop) and start again",
+    "safeguard": "close the safeguard (door, light curtain or other safety input) and reset it, then start again",
+    "emergency": "release the emergency stop button, then on the teach pendant power the arm on and release the "
+                 "brakes, and start again",
+}
 #: How long a stopped control script with a normal safety mode is watched before it is reported as stopped
 #: (host seconds; half of it must also pass in the receive stream's controller time), so that a protective
 #: stop is reported by its name rather than as "the control script stopped".
@@ -142,15 +164,25 @@ class _Target:
 
 
 class URArm(Arm):
-    """A UR10 (CB3 or e-Series) driven through ur-rtde. Construct with the cell config; :meth:`connect` opens
-    the four clients (dashboard 29999, script 30003, RTDE 30004) to ``cfg.robot.host``."""
+    """A UR arm (CB3 or e-Series; the models of :mod:`planning.robot_models`) driven through ur-rtde. Construct
+    with the cell config; :meth:`connect` opens the four clients (dashboard 29999, script 30003, RTDE 30004) to
+    ``cfg.robot.host``."""
 
-    name = "UR10 (ur-rtde)"
+    name = "UR arm (ur-rtde)"
 
     def __init__(self, cfg: CellConfig):
         self.cfg = cfg
         self.rc = cfg.robot
         self.host = cfg.robot.host
+        #: The kinematic model: the configured one, or (robot.model = auto) the controller's once connected.
+        self._kin: Kinematics = cfg.robot.kinematics()
+        if cfg.robot.model != "auto":
+            self.name = f"{self._kin.model.name} (ur-rtde)"
+        self._check: KinematicsCheck | None = None
+        self._mismatch = ""
+        self._reported = ""
+        #: What connect() wrote to the controller, for the dry run to say.
+        self.written: tuple[str, ...] = ()
         self._clients: _Clients | None = None
         self._lock = threading.RLock()
         self._target: _Target | None = None
@@ -192,6 +224,7 @@ class URArm(Arm):
             made.append(dash)
             recv = rtde_receive.RTDEReceiveInterface(host, freq)
             made.append(recv)
+            self._refuse_if_not_ready(recv)
             ctrl = rtde_control.RTDEControlInterface(host, freq)
             made.append(ctrl)
             io = rtde_io.RTDEIOInterface(host)
@@ -199,8 +232,9 @@ class URArm(Arm):
             c = _Clients(dash, recv, ctrl, io)
             self._configure(c)
             self._read_info(c)
+            self._choose_model()
             return c
-        except ArmError:
+        except CellError:
             for cl in reversed(made):
                 _retire(cl)
             raise
@@ -212,14 +246,112 @@ class URArm(Arm):
                 f"powered on and reachable at robot.host = {host} (ping it), that ports 29999, 30003 and 30004 "
                 "are open, and on e-Series that the pendant is in remote control mode") from None
 
+    def _refuse_if_not_ready(self, recv) -> None:
+        """A stop latched on the controller (protective, emergency, safeguard) or an arm that is not powered on
+        is named here, with what to do, before the control interface writes anything."""
+        t_end = time.monotonic() + 1.0
+        while float(recv.getTimestamp()) <= 0.0 and time.monotonic() < t_end:
+            time.sleep(0.01)   # the first data package
+        sm, rm = int(recv.getSafetyMode()), int(recv.getRobotMode())
+        if sm not in (1, 2):
+            status, name, advice = UR_SAFETY_MODES.get(sm, (SafetyStatus.FAULT, f"safety mode {sm}",
+                                                            "read the pendant's log"))
+            kind = ("protective" if sm == _PROTECTIVE_STOP else "safeguard" if sm in _SAFEGUARD_MODES
+                    else "emergency" if sm in _EMERGENCY_MODES else "")
+            what = {"protective": "a protective stop", "safeguard": "a safeguard stop",
+                    "emergency": "an emergency stop"}.get(kind, f"safety mode {name}")
+            raise LatchedStopError(
+                f"{self.name}: the arm at {self.host} is in {what} ({name}), latched before the cell connected; "
+                f"{_LATCHED_ADVICE.get(kind, advice)}. Nothing was written to the controller", name)
+        if rm != 7:
+            mode_name = UR_ROBOT_MODES.get(rm, (None, f"mode {rm}"))[1]
+            raise ArmError(f"{self.name}: the arm at {self.host} is not running (robot mode {mode_name}): power it "
+                           "on and release the brakes on the teach pendant (or the dashboard's 'power on', "
+                           "'brake release'), then start again. Nothing was written to the controller")
+
     def _configure(self, c: _Clients) -> None:
         tcp = [0.0, 0.0, float(self.cfg.gripper.d), 0.0, 0.0, 0.0]
         if not c.control.setTcp(tcp):
-            raise ArmError(f"{self.name}: the controller did not accept the TCP offset {tcp}; is the control "
-                           "script running (dashboard 'programState')?")
-        if not c.control.setPayload(float(self.rc.payload), [float(v) for v in self.rc.payload_cog]):
+            raise ArmError(f"{self.name}: the controller did not accept the TCP offset {tcp}: "
+                           f"{self._why_refused(c)}")
+        cog = [float(v) for v in self.rc.payload_cog]
+        if not c.control.setPayload(float(self.rc.payload), cog):
             raise ArmError(f"{self.name}: the controller did not accept the payload {self.rc.payload} kg; check "
                            "robot.payload (at most the arm's rated payload)")
+        self.written = (f"TCP offset {tcp} (m, rad; setTcp)",
+                        f"payload {self.rc.payload:.2f} kg at centre of gravity {cog} m (setPayload)",
+                        "control script rtde_control (uploaded and started by ur-rtde's control interface)")
+
+    def _choose_model(self) -> None:
+        """The kinematic model: ``robot.model``, or the controller's arm for ``auto``. A configured model that
+        is not the controller's is kept (so the dry run can show the deviation) and reported as a mismatch."""
+        reported = self._info.get("robot_model", "")
+        version = self._info.get("polyscope_version", "")
+        try:
+            major = int(version.split(".")[0])
+        except ValueError:
+            major = None
+        ident = None if reported.startswith("unavailable") else identify_model(reported, major)
+        what = f"'get robot model' = {reported!r}, software {version or 'unknown'}"
+        self._reported = f"{ident.label}, {what}" if ident is not None else what
+        deltas = self.rc.calibration.deltas() if self.rc.calibration is not None else None
+        if self.rc.model == "auto":
+            if ident is None:
+                raise ConfigError(
+                    f"robot.model = \"auto\", but the controller at {self.host} names an arm that is not in the "
+                    f"table of known arms ({what}); set robot.model to the arm's key (one of "
+                    f"{', '.join(sorted(UR_MODELS))})")
+            model, self._mismatch = ident, ""
+        else:
+            model = model_named(self.rc.model)
+            self._mismatch = "" if ident is None or ident.key == model.key else (
+                f"robot.model = \"{self.rc.model}\" ({model.label}) but the controller at {self.host} reports a "
+                f"{ident.label} ({what}): set robot.model = \"{ident.key}\" or \"auto\"")
+        self._kin = Kinematics(model, deltas)
+        self.name = f"{model.name} (ur-rtde)"
+        self._info["name"] = self.name
+        self._info["model"] = (f"{model.label}" + (" from the controller" if self.rc.model == "auto" else
+                                                    " (robot.model)"))
+        self._info["kinematics"] = ("nominal DH + calibration deltas (robot.calibration)" if self._kin.calibrated
+                                    else "nominal DH (no robot.calibration)")
+
+    def _measure_kinematics(self, c: _Clients) -> KinematicsCheck:
+        """The controller's TCP (``actual_TCP_pose``, with the TCP offset just set) against the model's FK at the
+        current joints."""
+        period = 1.0 / float(self.rc.frequency)
+        ts0, t_end = float(c.receive.getTimestamp()), time.monotonic() + 1.0
+        while float(c.receive.getTimestamp()) < ts0 + 3 * period and time.monotonic() < t_end:
+            time.sleep(period / 2)   # data packages computed after the TCP offset was set
+        q = self._read_q(c)
+        T_ctrl = ur_to_pose(c.receive.getActualTCPPose())
+        T_model = self._kin.fk(q) @ self._T_flange_tcp
+        chk = compare_tcp(self._kin.model.name, T_model, T_ctrl, calibrated=self._kin.calibrated,
+                          reported=self._reported, mismatch=self._mismatch)
+        import structlog
+
+        structlog.get_logger("binpick").info(
+            "kinematics_check", model=chk.model, deviation_mm=round(chk.deviation_m * 1000, 2),
+            deviation_deg=round(math.degrees(chk.deviation_rad), 3), level=chk.level, reported=self._reported)
+        return chk
+
+    @property
+    def kinematics(self) -> Kinematics:
+        return self._kin
+
+    def kinematics_check(self) -> KinematicsCheck | None:
+        return self._check
+
+    def release_controller(self) -> str:
+        """Stop the control script that connect() started (the dry run leaves nothing running); returns what
+        was done."""
+        c = self._clients
+        if c is None:
+            return "nothing to stop (not connected)"
+        try:
+            c.control.stopScript()
+            return "control script stopped again"
+        except Exception as err:  # noqa: BLE001
+            return f"stopping the control script failed ({err}); stop it on the pendant"
 
     def _read_info(self, c: _Clients) -> None:
         info = {"name": self.name, "host": self.host}
@@ -252,6 +384,7 @@ class URArm(Arm):
         self._ts_last, self._ts_seen = -1.0, time.monotonic()
         self._link_cause, self._fatal, self._reconnects = "", None, 0
         self._last_q = self._read_q(self._clients)
+        self._check = self._measure_kinematics(self._clients)
 
     def disconnect(self) -> None:
         self._closing = True
@@ -350,7 +483,7 @@ class URArm(Arm):
         return f"no data from the controller for {age:.1f} s" if age > self._stale_s else ""
 
     def _disconnected_state(self, why: str = "") -> RobotState:
-        T = kinematics.fk(self._last_q) @ self._T_flange_tcp
+        T = self._kin.fk(self._last_q) @ self._T_flange_tcp
         n = int(self.rc.reconnect_attempts)
         return RobotState(joints=self._last_q.copy(), T_base_tcp=T, mode=RobotMode.DISCONNECTED,
                           safety=SafetyStatus.NORMAL,
@@ -510,7 +643,10 @@ class URArm(Arm):
         return self._status
 
     def stop(self) -> None:
+        """Stop the motion this arm started, if it still runs; nothing is sent to an arm that is still."""
         tgt = self._target
+        if tgt is None and self._status.status is not MotionStatus.RUNNING:
+            return
         c = self._clients
         if c is None or self._stale(c):   # nothing reaches a silent controller; do not wait on it
             if self._status.status is MotionStatus.RUNNING:

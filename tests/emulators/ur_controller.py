@@ -20,12 +20,26 @@ command, 2 done with it), ``output_int_register_1`` a boolean result (``is_stead
 the async progress word (bit 15 running, bits 16-23 write count, bits 24-30 operation id).
 
 Motion: ``movej`` interpolates joints on a synchronised trapezoid; ``movel`` moves the TCP on a straight line
-(slerped orientation) through the analytic IK of :mod:`planning.kinematics`; ``stopj``/``stopl`` decelerate
-along the current path. Everything runs in real time in its own process (the pybind11 constructors hold the
+(slerped orientation) through the emulator's own inverse kinematics; ``stopj``/``stopl`` decelerate along the
+current path.
+
+Kinematics: the emulated arm has kinematics of its own (:class:`EmulatedArm`: UR's published DH tables written
+out here, independently of the cell's ``planning.kinematics``, optional calibration deltas, Newton IK), so a cell
+that computes with another arm's model sees its TCP disagree with the controller's ``actual_TCP_pose``. The arm
+is chosen by ``robot`` ("ur10" CB3, "ur10e", "ur5e", "ur16e", "ur20"); the emulator reports it as a controller does:
+``get robot model`` answers the family ("UR10" on a UR10 and a UR10e alike) and the software version's major
+number the generation (3 CB3, 5 e-Series).
+
+Pendant: a stop stays latched until it is cleared as on a real pendant, and the emulator can start in one
+(``start_safety`` = "protective", "emergency" or "safeguard"): a protective stop until ``unlock protective stop``
+(5 s after it), an emergency stop until the button is released (:meth:`URControllerEmulator.release_emergency_stop`)
+and the arm powered on and its brakes released (dashboard ``power on``, ``brake release``), a safeguard stop
+until the safeguard is reset (:meth:`URControllerEmulator.reset_safeguard`). While one is latched no control
+script starts. Everything runs in real time in its own process (the pybind11 constructors hold the
 GIL while they wait for the handshake, so an emulator in the test process would deadlock).
 
 Fault hooks (:class:`URControllerEmulator`): protective stop (optionally once a move is under way), emergency
-stop, a dropped RTDE link (the emulator goes silent and refuses connections for a while, like a pulled cable;
+stop, safeguard stop, a dropped RTDE link (the emulator goes silent and refuses connections for a while, like a pulled cable;
 ``permanent=True`` for a dead controller), tool digital inputs.
 """
 
@@ -50,10 +64,13 @@ _V, _v, _O, _I, _S, _P, _U = b"V", b"v", b"O", b"I", b"S", b"P", b"U"
 
 # UR robot modes, safety modes, runtime states (RTDE guide / ur-rtde enums).
 ROBOT_MODE_POWER_OFF, ROBOT_MODE_IDLE, ROBOT_MODE_RUNNING = 3, 5, 7
-SAFETY_NORMAL, SAFETY_PROTECTIVE_STOP, SAFETY_ROBOT_EMERGENCY_STOP = 1, 3, 7
+SAFETY_NORMAL, SAFETY_PROTECTIVE_STOP, SAFETY_SAFEGUARD_STOP, SAFETY_ROBOT_EMERGENCY_STOP = 1, 3, 5, 7
+SAFETY_NAMES = {1: "NORMAL", 3: "PROTECTIVE_STOP", 5: "SAFEGUARD_STOP", 7: "ROBOT_EMERGENCY_STOP"}
 RUNTIME_STOPPED, RUNTIME_PLAYING = 1, 2
 # safety_status_bits
-BIT_NORMAL, BIT_PROTECTIVE, BIT_ROBOT_ESTOP, BIT_ESTOP = 0, 2, 6, 7
+BIT_NORMAL, BIT_PROTECTIVE, BIT_SAFEGUARD, BIT_ROBOT_ESTOP, BIT_ESTOP = 0, 2, 4, 6, 7
+_START_SAFETY = {"normal": SAFETY_NORMAL, "protective": SAFETY_PROTECTIVE_STOP, "safeguard": SAFETY_SAFEGUARD_STOP,
+                 "emergency": SAFETY_ROBOT_EMERGENCY_STOP}
 
 # Command ids of ur-rtde's rtde_control.script that this emulator implements, with the textmsg the script
 # prints for each (used to check the uploaded script really maps these ids to these commands).
@@ -108,6 +125,85 @@ def variable_type(name: str) -> str | None:
     if m and int(m.group(3)) < (64 if m.group(2) == "bit" else 48):
         return {"int": "INT32", "double": "DOUBLE", "bit": "BOOL"}[m.group(2)]
     return None
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The emulated arm's kinematics (its own: nothing here comes from the cell's planning package)
+
+#: Universal Robots' published DH parameters, per arm: (answer to `get robot model`, generation,
+#: d1, a2, a3, d4, d5, d6); every arm has a1 = d2 = d3 = a4 = a5 = a6 = 0 and alpha = (90, 0, 0, 90, -90, 0) deg.
+EMULATED_ARMS: dict[str, tuple[str, str, float, float, float, float, float, float]] = {
+    "ur10":  ("UR10", "CB3",      0.1273, -0.612,  -0.5723,  0.163941, 0.1157,  0.0922),
+    "ur10e": ("UR10", "e-Series", 0.1807, -0.6127, -0.57155, 0.17415,  0.11985, 0.11655),
+    "ur5e":  ("UR5",  "e-Series", 0.1625, -0.425,  -0.3922,  0.1333,   0.0997,  0.0996),
+    "ur16e": ("UR16", "e-Series", 0.1807, -0.4784, -0.36,    0.17415,  0.11985, 0.11655),
+    "ur20":  ("UR20", "e-Series", 0.2363, -0.862,  -0.7287,  0.201,    0.1593,  0.1543),
+}
+_DEFAULT_VERSION = {"CB3": ((3, 15, 7, 106331), "URSoftware 3.15.7.106331 (Sep 21 2021)"),
+                    "e-Series": ((5, 11, 1, 108318), "URSoftware 5.11.1.108318 (Jun 24 2021)")}
+
+
+class EmulatedArm:
+    """Forward kinematics of the emulated arm as its controller computes it, ``deltas`` being the factory
+    calibration ({"a": 6 m, "d": 6 m, "alpha": 6 rad, "theta": 6 rad}, each optional), and a Newton inverse."""
+
+    def __init__(self, robot: str, deltas: dict | None = None):
+        if robot not in EMULATED_ARMS:
+            raise ValueError(f"emulated robot {robot!r}: one of {', '.join(EMULATED_ARMS)}")
+        self.robot = robot
+        family, self.generation, d1, a2, a3, d4, d5, d6 = EMULATED_ARMS[robot]
+        self.family = family
+        dl = {k: np.asarray((deltas or {}).get(k, np.zeros(6)), float) for k in ("a", "d", "alpha", "theta")}
+        half = math.pi / 2
+        self.link_d = np.array([d1, 0.0, 0.0, d4, d5, d6]) + dl["d"]
+        self.link_a = np.array([0.0, a2, a3, 0.0, 0.0, 0.0]) + dl["a"]
+        self.link_alpha = np.array([half, 0.0, 0.0, half, -half, 0.0]) + dl["alpha"]
+        self.theta0 = dl["theta"]
+        self._ca, self._sa = np.cos(self.link_alpha), np.sin(self.link_alpha)
+
+    def frames(self, q) -> list[np.ndarray]:
+        """Rotation and origin of every joint frame: [(R_0, p_0) ... (R_6, p_6)] in the base frame."""
+        R, p = np.eye(3), np.zeros(3)
+        out = [(R, p)]
+        th = np.asarray(q, float) + self.theta0
+        for i in range(6):
+            c, s_ = math.cos(th[i]), math.sin(th[i])
+            ca, sa = self._ca[i], self._sa[i]
+            # this link: turn theta about z, slide d along z, slide a along the new x, twist alpha about it
+            local = np.array([[c, -s_ * ca, s_ * sa], [s_, c * ca, -c * sa], [0.0, sa, ca]])
+            p = p + R @ np.array([self.link_a[i] * c, self.link_a[i] * s_, self.link_d[i]])
+            R = R @ local
+            out.append((R, p))
+        return out
+
+    def fk(self, q) -> np.ndarray:
+        R, p = self.frames(q)[-1]
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, p
+        return T
+
+    def ik(self, T_base_flange: np.ndarray, q_seed, iterations: int = 60) -> np.ndarray | None:
+        """Joints near ``q_seed`` that put the flange at ``T_base_flange`` (within 1e-9), or None."""
+        from scipy.spatial.transform import Rotation
+
+        q = np.asarray(q_seed, float).copy()
+        Rt, pt = T_base_flange[:3, :3], T_base_flange[:3, 3]
+        for _ in range(iterations):
+            fr = self.frames(q)
+            R6, p6 = fr[-1]
+            err = np.concatenate([pt - p6, Rotation.from_matrix(Rt @ R6.T).as_rotvec()])
+            if float(np.max(np.abs(err))) < 1e-11:
+                return q
+            J = np.zeros((6, 6))
+            for i in range(6):
+                z = fr[i][0][:, 2]
+                J[:3, i] = np.cross(z, p6 - fr[i][1])
+                J[3:, i] = z
+            q = q + J.T @ np.linalg.solve(J @ J.T + 1e-8 * np.eye(6), err)
+        R6, p6 = self.frames(q)[-1]
+        ok = (np.linalg.norm(pt - p6) < 1e-9
+              and np.linalg.norm(Rotation.from_matrix(Rt @ R6.T).as_rotvec()) < 1e-9)
+        return q if ok else None
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -197,16 +293,38 @@ class _Move:
 
 @dataclass
 class EmulatorOptions:
-    version: tuple[int, int, int, int] = (5, 11, 1, 108318)
-    polyscope: str = "URSoftware 5.11.1.108318 (Jun 24 2021)"
+    #: The emulated arm (a key of :data:`EMULATED_ARMS`) and its calibration deltas (see :class:`EmulatedArm`).
+    robot: str = "ur10e"
+    dh_deltas: dict | None = None
+    #: Controller software: default the generation's (CB3 3.15.7, e-Series 5.11.1).
+    version: tuple[int, int, int, int] | None = None
+    polyscope: str | None = None
     serial: str = "20185500123"
-    model: str = "UR10"
+    #: The answer to `get robot model`; default the arm's family ("UR10" for a UR10 and a UR10e).
+    model: str | None = None
+    #: The pendant at start: "normal", or a stop already latched: "protective", "emergency", "safeguard".
+    start_safety: str = "normal"
     q_start: tuple[float, ...] = (1.571, -1.5, 1.5, -1.571, -1.571, 0.0)
     unlock_delay_s: float = 5.0
     remote_control: bool = True
     #: A stop's safety mode reaches the data packages this long after the stop halted the script (seconds):
     #: ur-rtde's control and receive interfaces read separate RTDE streams, which can disagree for a few samples.
     safety_report_lag_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.robot not in EMULATED_ARMS:
+            raise ValueError(f"emulated robot {self.robot!r}: one of {', '.join(EMULATED_ARMS)}")
+        if self.start_safety not in _START_SAFETY:
+            raise ValueError(f"start_safety {self.start_safety!r}: one of {', '.join(_START_SAFETY)}")
+        family, gen = EMULATED_ARMS[self.robot][:2]
+        version, polyscope = _DEFAULT_VERSION[gen]
+        if self.version is None:
+            self.version = version
+        if self.polyscope is None:
+            self.polyscope = (polyscope if self.version == version else
+                              "URSoftware " + ".".join(str(v) for v in self.version))
+        if self.model is None:
+            self.model = family
 
 
 @dataclass
@@ -221,9 +339,7 @@ class _Conn:
 
 class _Controller:
     def __init__(self, host: str, opts: EmulatorOptions):
-        from planning import kinematics
-
-        self.kin = kinematics
+        self.kin = EmulatedArm(opts.robot, opts.dh_deltas)
         self.host, self.opts = host, opts
         self.lock = threading.RLock()
         self.t_boot = time.monotonic()
@@ -231,8 +347,11 @@ class _Controller:
         self.move: _Move | None = None
         self.tcp = np.eye(4)
         self.payload, self.payload_cog = 0.0, [0.0, 0.0, 0.0]
-        self.robot_mode, self.safety_mode = ROBOT_MODE_RUNNING, SAFETY_NORMAL
-        self.safety_since = 0.0
+        self.robot_mode, self.safety_mode = ROBOT_MODE_RUNNING, _START_SAFETY[opts.start_safety]
+        self.safety_since = 0.0 if self.safety_mode == SAFETY_NORMAL else time.monotonic()
+        self.estop_pressed = self.safety_mode == SAFETY_ROBOT_EMERGENCY_STOP   # the button, until released
+        if self.estop_pressed:
+            self.robot_mode = ROBOT_MODE_POWER_OFF
         self.runtime = RUNTIME_STOPPED
         self.in_int = [0] * 48
         self.in_double = [0.0] * 48
@@ -270,6 +389,8 @@ class _Controller:
         bits = 1 << BIT_NORMAL if sm == SAFETY_NORMAL else 0
         if sm == SAFETY_PROTECTIVE_STOP:
             bits |= 1 << BIT_PROTECTIVE
+        if sm == SAFETY_SAFEGUARD_STOP:
+            bits |= 1 << BIT_SAFEGUARD
         if sm == SAFETY_ROBOT_EMERGENCY_STOP:
             bits |= (1 << BIT_ROBOT_ESTOP) | (1 << BIT_ESTOP)
         status = (1 if self.robot_mode == ROBOT_MODE_RUNNING else 0) | (2 if self.runtime == RUNTIME_PLAYING else 0)
@@ -351,15 +472,13 @@ class _Controller:
         u_grid = np.linspace(0.0, 1.0, n)
         R = Slerp([0.0, 1.0], rots)(u_grid).as_matrix()
         inv_tcp = np.linalg.inv(self.tcp)
-        lo, hi = np.full(6, -2 * math.pi), np.full(6, 2 * math.pi)
-        lo[2], hi[2] = -math.pi, math.pi
         Q = np.empty((n, 6))
         q_prev = q0
         for i, u in enumerate(u_grid):
             Ti = np.eye(4)
             Ti[:3, :3] = R[i]
             Ti[:3, 3] = T0[:3, 3] + u * (T1[:3, 3] - T0[:3, 3])
-            qi = self.kin.ik(Ti @ inv_tcp, q_prev, lo, hi)
+            qi = self.kin.ik(Ti @ inv_tcp, q_prev)
             if qi is None or float(np.max(np.abs(qi - q_prev))) > 0.5:
                 return f"movel: no continuous inverse kinematics at {u:.0%} of the line"
             Q[i], q_prev = qi, qi
@@ -393,8 +512,7 @@ class _Controller:
                 self._finish_move(t)
             kind = "joint" if cmd in (1, 2) else "linear"
             if cmd == 2:
-                q = self.kin.ik(_pose_mat(args) @ np.linalg.inv(self.tcp), self._q_now(t),
-                                np.full(6, -2 * math.pi), np.full(6, 2 * math.pi))
+                q = self.kin.ik(_pose_mat(args) @ np.linalg.inv(self.tcp), self._q_now(t))
                 if q is None:
                     self._program_error("movej_ik: inverse kinematics failed")
                     return True
@@ -498,7 +616,28 @@ class _Controller:
             self._halt(time.monotonic())
             self.safety_mode, self.safety_since = SAFETY_ROBOT_EMERGENCY_STOP, time.monotonic()
             self.robot_mode = ROBOT_MODE_POWER_OFF
+            self.estop_pressed = True
             self.log.append(f"emergency stop: {message}")
+
+    def release_emergency_stop(self) -> None:
+        """The button is released: the safety system is normal again, the arm stays powered off."""
+        with self.lock:
+            self.estop_pressed = False
+            if self.safety_mode == SAFETY_ROBOT_EMERGENCY_STOP:
+                self.safety_mode = SAFETY_NORMAL
+                self.log.append("emergency stop released")
+
+    def safeguard_stop(self, message: str) -> None:
+        with self.lock:
+            self._halt(time.monotonic())
+            self.safety_mode, self.safety_since = SAFETY_SAFEGUARD_STOP, time.monotonic()
+            self.log.append(f"safeguard stop: {message}")
+
+    def reset_safeguard(self) -> None:
+        with self.lock:
+            if self.safety_mode == SAFETY_SAFEGUARD_STOP:
+                self.safety_mode = SAFETY_NORMAL
+                self.log.append("safeguard reset")
 
     def dashboard(self, line: str) -> str:
         cmd = line.strip()
@@ -516,7 +655,7 @@ class _Controller:
             if low == "robotmode":
                 return "Robotmode: " + {3: "POWER_OFF", 5: "IDLE", 7: "RUNNING"}[self.robot_mode]
             if low in ("safetymode", "safetystatus"):
-                name = {1: "NORMAL", 3: "PROTECTIVE_STOP", 7: "ROBOT_EMERGENCY_STOP"}[self.safety_mode]
+                name = SAFETY_NAMES[self.safety_mode]
                 return ("Safetymode: " if low == "safetymode" else "Safetystatus: ") + name
             if low == "programstate":
                 return "PLAYING rtde_control" if self.runtime == RUNTIME_PLAYING else "STOPPED <unnamed>"
@@ -549,8 +688,12 @@ class _Controller:
                 self.log.append("protective stop unlocked")
                 return "Protective stop releasing"
             if low == "power on":
+                if self.safety_mode == SAFETY_NORMAL and self.robot_mode == ROBOT_MODE_POWER_OFF:
+                    self.robot_mode = ROBOT_MODE_IDLE
                 return "Powering on"
             if low == "brake release":
+                if self.safety_mode == SAFETY_NORMAL and self.robot_mode == ROBOT_MODE_IDLE:
+                    self.robot_mode = ROBOT_MODE_RUNNING
                 return "Brake releasing"
             if low.startswith("addtolog"):
                 return "Added log message"
@@ -868,6 +1011,12 @@ def _control_loop(ctl: _Controller, rtde: _RTDEServer, conn) -> None:
             ctl.protective_on_move = args[0]
         elif name == "emergency_stop":
             ctl.emergency_stop(args[0])
+        elif name == "release_emergency_stop":
+            ctl.release_emergency_stop()
+        elif name == "safeguard_stop":
+            ctl.safeguard_stop(args[0])
+        elif name == "reset_safeguard":
+            ctl.reset_safeguard()
         elif name == "set_tool_input":
             n, level = args
             with ctl.lock:
@@ -967,6 +1116,16 @@ class URControllerEmulator:
 
     def emergency_stop(self, message: str = "emulated: emergency stop button pressed") -> None:
         self._call("emergency_stop", message)
+
+    def release_emergency_stop(self) -> None:
+        """Release the emergency stop button (the arm then needs `power on` and `brake release`)."""
+        self._call("release_emergency_stop")
+
+    def safeguard_stop(self, message: str = "emulated: safety door opened") -> None:
+        self._call("safeguard_stop", message)
+
+    def reset_safeguard(self) -> None:
+        self._call("reset_safeguard")
 
     def drop_connection(self, seconds: float = 3.0) -> None:
         """The RTDE link goes silent and new connections are refused for ``seconds`` (at least 3 s: a pulled

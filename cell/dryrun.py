@@ -2,12 +2,20 @@
 the configuration against what the devices report, and move nothing.
 
 Each device is connected on its own, so one that cannot be reached does not hide what the others say. The exit
-code is 0 when every device answered and every check passed, 1 when a check failed, 2 when a device could not be
-reached.
+code is 0 when every device answered and every check passed (warnings allowed), 1 when a check failed, 2 when a
+device could not be reached.
+
+The arm is connected as a run connects it, so the dry run proves what a run will do, and it says what that
+wrote to the controller: the TCP offset, the payload, and the control script (which it stops again at the end).
+It proves the kinematic model: one line ``kinematics: model M, TCP deviation X.X mm, Y.YY deg`` (the
+controller's own TCP against the model's FK at the current joints), a failed check above 5 mm or 1 deg or when
+``robot.model`` is not the controller's arm, a warning above 1 mm. A stop already latched on the controller
+(protective, emergency, safeguard) is a failed check naming the stop and what to do.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,6 +30,7 @@ class Check:
     what: str
     ok: bool
     detail: str = ""
+    warn: bool = False     # passed, with a warning (printed as [warn])
 
 
 def _fmt(v) -> str:
@@ -30,8 +39,33 @@ def _fmt(v) -> str:
     return str(v)
 
 
+def _kinematics_checks(cfg: CellConfig, dev) -> tuple[list[str], list[Check]]:
+    """The kinematics line and checks of a connected arm (none when the device computes no TCP of its own)."""
+    from planning.kinematics import TCP_FAIL_M, TCP_FAIL_RAD
+
+    lines: list[str] = []
+    checks: list[Check] = []
+    kin = dev.kinematics
+    rated = kin.model.rated_payload_kg
+    checks.append(Check("arm", f"robot.payload within the {kin.model.name}'s rated payload",
+                        cfg.robot.payload <= rated + 1e-9, f"{cfg.robot.payload:.2f} kg, rated {rated:.1f} kg"))
+    chk = dev.kinematics_check()
+    if chk is None:
+        return lines, checks
+    lines.append(chk.line)
+    if chk.reported:
+        checks.append(Check("arm", "robot.model is the controller's arm", not chk.mismatch,
+                            chk.mismatch or f"{chk.model}; the controller: {chk.reported}"))
+    limit = f"{TCP_FAIL_M * 1000:.0f} mm / {math.degrees(TCP_FAIL_RAD):.0f} deg"
+    what = f"kinematics: the controller's TCP within {limit} of the {chk.model} model's"
+    dev_txt = f"{chk.deviation_m * 1000:.2f} mm, {math.degrees(chk.deviation_rad):.3f} deg"
+    checks.append(Check("arm", what, chk.ok, chk.advice or dev_txt, warn=chk.level == "warn"))
+    return lines, checks
+
+
 def check_devices(cfg: CellConfig, backend) -> tuple[list[str], list[Check], bool]:
     """Connect, read and check each device of ``backend``; returns (report lines, checks, all reachable)."""
+    from cell.errors import LatchedStopError
     from cell.safety import SafetyViolation, Workspace
 
     lines: list[str] = []
@@ -42,6 +76,10 @@ def check_devices(cfg: CellConfig, backend) -> tuple[list[str], list[Check], boo
         lines.append(f"[{role}] {getattr(dev, 'name', role)}")
         try:
             dev.connect()
+        except LatchedStopError as err:   # the controller answered: its pendant holds a stop
+            checks.append(Check(role, "no stop latched on the controller", False, str(err)))
+            lines.append(f"  connect refused: {err}")
+            continue
         except Exception as err:  # noqa: BLE001 - ours or an SDK's own exception: report it, never a traceback
             reachable = False
             why = str(err) if isinstance(err, CellError) else f"{type(err).__name__}: {err}"
@@ -52,6 +90,12 @@ def check_devices(cfg: CellConfig, backend) -> tuple[list[str], list[Check], boo
             for k, v in dev.info().items():
                 lines.append(f"  {k:<18s} {v}")
             if role == "arm":
+                wrote = getattr(dev, "written", None)
+                if wrote is not None:
+                    lines.append("  wrote to the controller: " + "; ".join(wrote))
+                kin_lines, kin_checks = _kinematics_checks(cfg, dev)
+                lines += kin_lines
+                checks += kin_checks
                 st = dev.state()
                 lines += [f"  joints (rad)       {_fmt(np.asarray(st.joints))}",
                           f"  TCP xyz (m)        {_fmt(np.asarray(st.T_base_tcp)[:3, 3])}",
@@ -95,6 +139,9 @@ def check_devices(cfg: CellConfig, backend) -> tuple[list[str], list[Check], boo
             checks.append(Check(role, "read state", False, str(err)))
             lines.append(f"  read FAILED: {err}")
         finally:
+            release = getattr(dev, "release_controller", None)
+            if callable(release):
+                lines.append(f"  at the end: {release()}")
             try:
                 dev.disconnect()
             except Exception:  # noqa: BLE001 - best effort
@@ -121,7 +168,8 @@ def dry_run(cfg: CellConfig, echo=print) -> int:
         echo(ln)
     echo("checks")
     for c in checks:
-        echo(f"  [{'ok' if c.ok else 'FAIL'}] {c.device}: {c.what}" + (f" ({c.detail})" if c.detail else ""))
+        tag = "FAIL" if not c.ok else "warn" if c.warn else "ok"
+        echo(f"  [{tag}] {c.device}: {c.what}" + (f" ({c.detail})" if c.detail else ""))
     if not reachable:
         return 2
     return 0 if all(c.ok for c in checks) else 1

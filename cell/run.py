@@ -1,6 +1,7 @@
 """``python -m cell.run``: run the pick cell (sim by default) until the bin is empty or nothing is graspable.
 
-Prints one line per cycle and a final summary; every cycle is recorded to an MCAP file under ``logs/``.
+Prints one line per cycle and a final summary; every cycle is recorded to an MCAP file under ``logs/``. A run
+that ended safely leaves the arm at its park pose; the exit code says how the run ended (:data:`EXIT_CODES`).
 """
 
 from __future__ import annotations
@@ -17,14 +18,38 @@ import numpy as np
 import structlog
 
 from cell.config import CellConfig, load_config
-from cell.errors import CellError, ConfigError
-from cell.types import CycleTimings, OutcomeKind, PickOutcome, PlanTimings
+from cell.errors import CellError, ConfigError, LatchedStopError
+from cell.types import CycleTimings, OutcomeKind, PickOutcome, PlanTimings, RunEnd, StopKind
 from planning.planner import DEFAULT_PLANNER, planner_names
 
 #: A cycle that has not finished after this many ticks is stopped as a hung tree.
 MAX_TICKS_PER_CYCLE = 20000
 SUMMARY_KEYS = ("objects", "picked", "attempts", "cycles", "success_rate", "collision_free_rate", "completion",
-                "cycle_time_mean_s", "plan_time_p50_s", "mcap")
+                "cycle_time_mean_s", "plan_time_p50_s", "mcap", "stop_kind", "stop_reason")
+
+#: Exit codes of a run (the same for sim and real); the dry run has its own 0 / 1 / 2 (cell/dryrun.py).
+EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT, EXIT_FAULT, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_CODES: dict[StopKind, int] = {
+    StopKind.BIN_EMPTY: EXIT_OK, StopKind.MAX_CYCLES: EXIT_OK, StopKind.NO_GRASP_LIMIT: EXIT_OK,
+    StopKind.FAILURE_LIMIT: EXIT_OK, StopKind.OPERATOR_STOP: EXIT_OK, StopKind.OPERATOR_ABORT: EXIT_OK,
+    StopKind.FAULT: EXIT_FAULT, StopKind.SAFETY_STOP: EXIT_FAULT, StopKind.LOGGING_FAILED: EXIT_FAULT,
+    StopKind.INTERRUPTED: EXIT_INTERRUPTED,
+}
+EXIT_HELP = """\
+exit codes (the same for --backend sim and real):
+  0    the run ended as asked: bin empty, --max-cycles reached, cycle.no_grasp_limit or
+       cycle.max_consecutive_failures reached, the operator's stop or abort
+       (stop_kind bin_empty, max_cycles, no_grasp_limit, failure_limit, operator_stop, operator_abort);
+       with --dry-run: every device answered and every check passed
+  1    --dry-run only: a check failed (each [FAIL] line names what to fix)
+  2    bad input or an unreachable device: an unknown option value, a bad or missing config file, a device
+       that does not answer, a config that does not fit the arm (robot.model, TCP offset, robot.calibration)
+  3    the run ended on a fault or a safety stop: a protective stop without recovery, an emergency or
+       safeguard stop, a stop already latched when the cell connected, a lost link that did not come back,
+       a move the safety check refused, a hung cycle, an internal error, a log that could not be written
+       (stop_kind fault, safety_stop, logging_failed)
+  130  interrupted (Ctrl-C)
+The --summary JSON carries the stop as stop_kind (the keys above) and stop_reason (words)."""
 
 
 @dataclass
@@ -38,7 +63,7 @@ class RunStats:
         self.outcomes.append(o)
         self.collisions.extend(c for c in attempt_collisions if c is not None)
 
-    def summary(self, mcap: str, stop_reason: str) -> dict:
+    def summary(self, mcap: str, stop_reason: str, stop_kind: StopKind | None = None) -> dict:
         picked = sum(o.kind is OutcomeKind.PICKED for o in self.outcomes)
         attempts = sum(o.attempts for o in self.outcomes)
         worked = [o for o in self.outcomes if o.kind is not OutcomeKind.BIN_EMPTY]
@@ -72,6 +97,7 @@ class RunStats:
             "plan_stages_s": stages,
             "outcomes": kinds,
             "stop_reason": stop_reason,
+            "stop_kind": stop_kind.value if stop_kind is not None else None,
             "recoveries": self.recoveries,
         }
 
@@ -144,6 +170,8 @@ class CellRunner:
         op_bb.operator = self.operator
         #: Called after every tick with the runner (the console redraws from it).
         self.tick_hooks: list = []
+        #: How the last :meth:`run` ended.
+        self.end: RunEnd | None = None
         self.recoveries = 0
         self.recorder = recorder
         self._last_tree: tuple | None = None
@@ -306,18 +334,34 @@ class CellRunner:
         except Exception:  # noqa: BLE001
             pass
 
+    def _ended(self, kind: StopKind, reason: str) -> str:
+        self.end = RunEnd(kind, reason)
+        return reason
+
+    def _fault_kind(self) -> StopKind:
+        """A fault that ended the run: a safety stop when the arm is in one, else a fault."""
+        from cell.types import SafetyStatus
+
+        try:
+            safety = self.backend.arm.state().safety
+        except CellError:
+            return StopKind.FAULT
+        return StopKind.SAFETY_STOP if safety in (SafetyStatus.PROTECTIVE_STOP, SafetyStatus.EMERGENCY_STOP) \
+            else StopKind.FAULT
+
     def run(self) -> str:
-        """Cycles until a termination rule fires; returns the reason."""
+        """Cycles until a termination rule fires; returns the reason (and sets :attr:`end`)."""
         cfg = self.cfg.cycle
         consecutive = 0
         no_grasp = 0
+        self.end = None
         for cycle in range(1, cfg.max_cycles + 1):
             if self.operator.stop_requested:
-                return "stopped by the operator"
+                return self._ended(StopKind.OPERATOR_STOP, "stopped by the operator")
             while self.operator.paused and not (self.operator.abort_requested or self.operator.stop_requested):
                 self._idle(0.1)  # paused between cycles: nothing moves
             if self.operator.abort_requested:
-                return "aborted by the operator"
+                return self._ended(StopKind.OPERATOR_ABORT, "aborted by the operator")
             o = self.run_cycle(cycle)
             t = o.timings
             structlog.get_logger("binpick").debug(
@@ -329,15 +373,16 @@ class CellRunner:
                       f"contacts {t.plan.contacts_s:.3f} grasps {t.plan.grasps_s:.3f})  {o.reason}")
             log_failure = getattr(self.recorder, "failure", None)  # RotatingRecorder: the log cannot be written
             if log_failure:
-                return f"logging failed, stopped safely between cycles: {log_failure}"
+                return self._ended(StopKind.LOGGING_FAILED,
+                                   f"logging failed, stopped safely between cycles: {log_failure}")
             if o.kind is OutcomeKind.BIN_EMPTY:
-                return "bin empty"
+                return self._ended(StopKind.BIN_EMPTY, "bin empty")
             if o.kind is OutcomeKind.ABORTED:
-                return "aborted by the operator"
+                return self._ended(StopKind.OPERATOR_ABORT, "aborted by the operator")
             if o.kind is OutcomeKind.FAULT:
                 recovered, why = self.recover_from_fault(o.reason)
                 if not recovered:
-                    return f"fault: {why}"
+                    return self._ended(self._fault_kind(), f"fault: {why}")
                 consecutive, no_grasp = 0, 0
                 continue
             if o.kind is OutcomeKind.PICKED:
@@ -346,10 +391,51 @@ class CellRunner:
             consecutive += 1
             no_grasp = no_grasp + 1 if o.kind is OutcomeKind.NO_GRASP else 0
             if no_grasp >= cfg.no_grasp_limit:
-                return f"no grasp found in {no_grasp} consecutive captures"
+                return self._ended(StopKind.NO_GRASP_LIMIT, f"no grasp found in {no_grasp} consecutive captures")
             if consecutive >= cfg.max_consecutive_failures:
-                return f"{consecutive} consecutive failed cycles"
-        return f"reached max cycles ({cfg.max_cycles})"
+                return self._ended(StopKind.FAILURE_LIMIT, f"{consecutive} consecutive failed cycles")
+        return self._ended(StopKind.MAX_CYCLES, f"reached max cycles ({cfg.max_cycles})")
+
+    # -- the end of a run ------------------------------------------------------------------------------------
+    def park(self, timeout_s: float = 120.0) -> tuple[bool, str]:
+        """Move the arm to ``motion.park_joints`` (default ``motion.home_joints``) through the safety checks,
+        out of the bin first, when the run ended safely. Not after an operator's abort, and not while the arm
+        is in a protective or emergency stop, faulted or disconnected: then it stays where it stopped.
+        Returns (parked, what happened)."""
+        from cell.types import MotionStatus
+
+        arm, m = self.backend.arm, self.cfg.motion
+        where = "motion.park_joints" if m.park_joints is not None else "motion.home_joints"
+        end = self.end
+        if end is not None and end.kind in (StopKind.OPERATOR_ABORT, StopKind.INTERRUPTED):
+            return False, "not parked: the run was aborted, the arm stays where it stopped"
+        try:
+            st = arm.state()
+        except CellError as err:
+            return False, f"not parked: the arm's state is unreadable ({err})"
+        if st.faulted:
+            return False, (f"not parked: the arm is {st.mode.value}/{st.safety.value} "
+                           f"({st.message or 'stopped'}); it stays where it stopped")
+        q_park = np.asarray(m.park, dtype=float)
+        if float(np.max(np.abs(np.asarray(st.joints) - q_park))) <= 1e-3:
+            return True, f"parked: the arm is at {where}"
+        ok, why = self._back_out_of_bin()
+        if not ok:
+            return False, f"not parked: {why}"
+        arm.move_joints(q_park, m.joint_speed, m.joint_accel)
+        t_end = time.monotonic() + timeout_s
+        real = self.backend.kind != "sim"
+        while True:
+            p = arm.poll()
+            if p.status is MotionStatus.SUCCEEDED:
+                return True, f"parked: the arm moved to {where}"
+            if p.status is not MotionStatus.RUNNING:
+                return False, f"not parked: the move to {where} failed: {p.message}"
+            if time.monotonic() > t_end or self.operator.abort_requested:
+                arm.stop()
+                return False, f"not parked: the move to {where} did not finish in {timeout_s:.0f} s"
+            if real:
+                time.sleep(0.005)
 
     def _idle(self, seconds: float) -> None:
         """Wait for an operator command or ``seconds``, then let the tick hooks (the console) see the cell."""
@@ -499,13 +585,14 @@ def format_summary(s: dict) -> str:
         f"  mean cycle (wall)  {f(s['cycle_time_mean_s'])} s",
         f"  mean cycle (sim)   {f(s['sim_cycle_time_mean_s'])} s",
         f"  plan p50           {f(s['plan_time_p50_s'])} s",
-        f"  stopped because    {s['stop_reason']}",
+        f"  stopped because    {s['stop_reason']} ({s.get('stop_kind') or 'n/a'})",
         f"  mcap               {s['mcap']}",
     ])
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m cell.run", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m cell.run", description=__doc__.splitlines()[0], epilog=EXIT_HELP,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--backend", choices=None, default=None, help="sim (default) or real")
     p.add_argument("--config", type=Path, default=None, help="TOML config file (see cell.example.toml)")
     p.add_argument("--objects", type=int, default=None, help="sim: objects dropped into the bin")
@@ -602,23 +689,32 @@ def main(argv: list[str] | None = None) -> int:
             reason = run_with_console(runner)  # the operator console (cell/console.py)
         else:
             reason = runner.run()
-        summary = runner.stats.summary(str(rec.path), reason)
+        end = runner.end or RunEnd(StopKind.FAULT, reason)
+        parked, park_text = runner.park()
+        echo(park_text)
+        summary = runner.stats.summary(str(rec.path), reason, end.kind)
+        summary["parked"], summary["park"] = parked, park_text
         summary["mcap_files"] = [str(p) for p in rec.paths]
         if injector is not None:
             summary["faults_injected"] = [f"{e.name}@{e.cycle}" for e in injector.events]
-        log.info("run_end", reason=reason, picked=summary["picked"], attempts=summary["attempts"])
-        if rec.failure:
-            code = 1
+        log.info("run_end", reason=reason, stop_kind=end.kind.value, parked=parked, picked=summary["picked"],
+                 attempts=summary["attempts"])
+        code = EXIT_CODES[end.kind]
+        if rec.failure and code == EXIT_OK:
+            code = EXIT_FAULT
     except KeyboardInterrupt:
         print("\ninterrupted: closing the log cleanly", file=sys.stderr)
         if runner is not None:
             runner._safe_stop()  # Ctrl-C may land mid-motion
         if runner is not None and rec is not None:
-            summary = runner.stats.summary(str(rec.path), "interrupted (Ctrl-C)")
-        code = 130
+            summary = runner.stats.summary(str(rec.path), "interrupted (Ctrl-C)", StopKind.INTERRUPTED)
+        code = EXIT_INTERRUPTED
+    except LatchedStopError as err:
+        print(f"error: {err}", file=sys.stderr)
+        code = EXIT_FAULT
     except CellError as err:
         print(f"error: {err}", file=sys.stderr)
-        code = 2
+        code = EXIT_BAD_INPUT
     finally:
         # Whatever happened, the log is finished (summary and index) and the devices are released.
         if rec is not None:

@@ -165,6 +165,9 @@ class SafeArm(Arm):
     def kinematics(self) -> Kinematics:
         return getattr(self.inner, "kinematics", self.workspace.kin)
 
+    def kinematics_check(self):
+        return self.inner.kinematics_check()
+
     def disconnect(self) -> None:
         self.inner.disconnect()
 

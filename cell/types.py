@@ -314,6 +314,30 @@ class OutcomeKind(enum.Enum):
     ABORTED = "aborted"
 
 
+class StopKind(enum.Enum):
+    """Why a run ended, as a stable key (the summary's ``stop_kind``); :data:`cell.run.EXIT_CODES` maps each to
+    the command's exit code."""
+
+    BIN_EMPTY = "bin_empty"              # the bin is empty
+    MAX_CYCLES = "max_cycles"            # cycle.max_cycles / --max-cycles reached
+    NO_GRASP_LIMIT = "no_grasp_limit"    # cycle.no_grasp_limit captures in a row found no grasp
+    FAILURE_LIMIT = "failure_limit"      # cycle.max_consecutive_failures failed cycles in a row
+    OPERATOR_STOP = "operator_stop"      # the operator's stop (after the cycle)
+    OPERATOR_ABORT = "operator_abort"    # the operator's abort (motion stopped at once)
+    FAULT = "fault"                      # a fault the run could not recover from (not a safety stop)
+    SAFETY_STOP = "safety_stop"          # a protective, emergency or safeguard stop the run did not recover from
+    LOGGING_FAILED = "logging_failed"    # the run log could not be written
+    INTERRUPTED = "interrupted"          # Ctrl-C
+
+
+@dataclass(frozen=True)
+class RunEnd:
+    """How a run ended: its kind and the reason in words."""
+
+    kind: StopKind
+    reason: str
+
+
 @dataclass(frozen=True)
 class CycleTimings:
     capture_s: float = 0.0

@@ -167,3 +167,16 @@ def test_drop_during_transport_is_detected_before_release(cfg):
     run_to_end(tree, root, on_tick=on_tick)
     assert root.status == Status.FAILURE
     assert bb.failure.kind is OutcomeKind.DROPPED
+
+
+def test_a_stop_is_sent_only_to_a_running_motion(cfg):
+    # A cycle with a missed attempt and a retry: every motion behaviour finishes and is reset (the retry loop,
+    # the next tick of the sequences), and the arm, still after each, gets no stop.
+    tree, root, backend, bb = make(cfg, holds=(2,))
+    run_to_end(tree, root)
+    assert len(bb.attempts) == 2 and backend.arm.stops == 0
+    tree.tick()   # the next cycle starts: the finished tree is reset again
+    assert backend.arm.stops == 0
+    # Interrupted while a motion runs (an operator's abort): that motion is stopped, once.
+    root.stop(Status.INVALID)
+    assert statuses(root)["Go home"] == Status.INVALID and backend.arm.stops == 1

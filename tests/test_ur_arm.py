@@ -29,6 +29,7 @@ HOST_MAIN, HOST_LINK = "127.0.0.21", "127.0.0.22"
 
 
 def _cfg(host: str, **robot) -> CellConfig:
+    """The arm's config; robot.model stays auto (the emulator's arm) unless given."""
     # stale_data_s: this 2-core test machine is shared and loaded; a real controller streams without pauses.
     r = {"host": host, "frequency": 125.0, "reconnect_backoff_s": 0.2, "reconnect_attempts": 3,
          "io_object_input": 0, "stale_data_s": 0.6, **robot}
@@ -142,6 +143,25 @@ def test_stop_during_a_move_holds_short_of_the_target(arm, emu):
     assert 0.05 < travelled < 1.0   # it moved, then stopped well before 1.2 rad
     time.sleep(0.1)
     np.testing.assert_allclose(arm.state().joints, q, atol=1e-9)   # and holds
+
+
+def test_no_stop_is_sent_to_an_arm_that_is_still(arm, emu):
+    def stops():
+        return sum(e in ("stopj", "stopl") for e in emu.report()["log"])
+
+    q0 = arm.state().joints
+    arm.move_joints(q0 + np.array([0.05, 0, 0, 0, 0, 0]), speed=1.0, accel=4.0)
+    assert _wait(arm).status is MotionStatus.SUCCEEDED
+    n = stops()
+    arm.stop()   # the move is over: nothing to stop
+    time.sleep(0.1)
+    assert stops() == n
+    arm.move_joints(q0, speed=0.3, accel=1.0)
+    time.sleep(0.1)
+    arm.stop()   # this one runs: it is stopped
+    assert emu.wait_for(lambda r: sum(e in ("stopj", "stopl") for e in r["log"]) == n + 1, timeout_s=2.0)
+    assert arm.poll().status is MotionStatus.FAILED
+    _until(lambda: not emu.report()["moving"])
 
 
 def test_tool_io_gripper_drives_the_outputs_and_reads_the_object_input(arm, emu):
@@ -350,3 +370,110 @@ def test_single_output_gripper_and_outputs_that_do_not_follow():
     stuck.close()
     p = _wait(stuck, timeout_s=3.0)
     assert p.status is MotionStatus.FAILED and "tool outputs" in p.message
+
+
+# -- the kinematic model, proved at connect ------------------------------------------------------------------
+
+#: Calibration deltas of the emulated arm below: enough that the nominal UR10e model misses its TCP by more
+#: than the 5 mm limit (joint offsets of a few mrad on a 1.3 m arm), with the parallel-axis d offsets.
+BIG_DELTAS = {"a": (0.0, 0.0004, -0.0003, 0.0001, 0.0, 0.0), "d": (0.0002, 0.0893, -0.1721, 0.0834, 0.0003, 0.0),
+              "alpha": (0.0011, -0.0004, 0.0006, 0.0, 0.0008, 0.0), "theta": (0.004, -0.005, 0.006, -0.002, 0.003, 0.0)}
+
+
+def test_the_wrong_model_shows_as_a_deviation_and_is_refused_naming_both():
+    from cell.errors import KinematicsError
+    from cell.interfaces import Backend
+    from tests.fakes import ScriptedCamera
+
+    with URControllerEmulator("127.0.0.31"):   # a UR10e
+        right = URArm(_cfg("127.0.0.31"))      # robot.model = auto
+        right.connect()
+        try:
+            chk = right.kinematics_check()
+            assert right.kinematics.model.name == "UR10e" and chk.level == "ok" and chk.deviation_m < 1e-6
+            assert chk.line.startswith("kinematics: model UR10e, TCP deviation 0.0 mm")
+        finally:
+            right.disconnect()
+        wrong = URArm(_cfg("127.0.0.31", model="ur10"))
+        wrong.connect()   # the arm connects, so that a dry run can show the deviation ...
+        try:
+            chk = wrong.kinematics_check()
+            assert chk.level == "fail" and chk.deviation_m > 0.025
+            assert "ur10" in chk.mismatch and "UR10e" in chk.mismatch
+        finally:
+            wrong.disconnect()
+        # ... and a run refuses it at connect, naming both arms and the kinematics, with nothing left connected.
+        arm = URArm(_cfg("127.0.0.31", model="ur10"))
+        backend = Backend(camera=ScriptedCamera(), arm=arm, gripper=DigitalIOGripper(arm.cfg, arm), kind="real")
+        with pytest.raises(KinematicsError, match=r"(?s)kinematics: model UR10, TCP deviation 3\d\.\d mm.*UR10e"):
+            backend.connect()
+        assert arm._clients is None
+
+
+def test_calibration_deltas_pass_the_check_only_when_configured():
+    from planning.kinematics import T_flange_tcp
+
+    cal = {"delta_" + k: list(v) for k, v in BIG_DELTAS.items()}
+    with URControllerEmulator("127.0.0.32", dh_deltas=BIG_DELTAS) as e:
+        nominal = URArm(_cfg("127.0.0.32"))
+        nominal.connect()
+        try:
+            chk = nominal.kinematics_check()
+            assert chk.level == "fail" and chk.deviation_m > 0.005 and "robot.calibration" in chk.advice
+        finally:
+            nominal.disconnect()
+        arm = URArm(_cfg("127.0.0.32", calibration=cal))
+        arm.connect()
+        try:
+            chk = arm.kinematics_check()
+            assert chk.level == "ok" and chk.calibrated and chk.deviation_m < 1e-6
+            # IK onto the calibrated arm: a joint move to the IK of a pose puts the controller's TCP on it.
+            T_tcp = T_flange_tcp(arm.cfg.gripper.d)
+            goal = arm.state().T_base_tcp.copy()
+            goal[:3, 3] += [0.05, -0.04, -0.06]
+            lo, hi = np.asarray(arm.cfg.motion.joint_lower), np.asarray(arm.cfg.motion.joint_upper)
+            q = arm.kinematics.ik(goal @ np.linalg.inv(T_tcp), arm.state().joints, lo, hi)
+            q_nominal = kinematics.kinematics_for("ur10e").ik(goal @ np.linalg.inv(T_tcp), q, lo, hi)
+            miss = np.linalg.norm((arm.kinematics.fk(q_nominal) @ T_tcp)[:3, 3] - goal[:3, 3])
+            assert miss > 0.001   # the nominal model's answer would miss by millimetres
+            arm.move_joints(q, 1.0, 2.0)
+            assert _wait(arm).status is MotionStatus.SUCCEEDED
+            np.testing.assert_allclose(ur_to_pose(e.report()["tcp_pose"])[:3, 3], goal[:3, 3], atol=1e-6)
+        finally:
+            arm.disconnect()
+
+
+@pytest.mark.parametrize("stop, name, advice, host", [
+    ("protective", "PROTECTIVE_STOP", "unlock the protective stop on the teach pendant", "127.0.0.33"),
+    ("emergency", "ROBOT_EMERGENCY_STOP", "release the emergency stop button", "127.0.0.34"),
+    ("safeguard", "SAFEGUARD_STOP", "close the safeguard", "127.0.0.35"),
+])
+def test_a_stop_latched_before_connect_is_named_and_kept_until_cleared(stop, name, advice, host):
+    import socket
+
+    from cell.errors import LatchedStopError
+
+    def dashboard(*lines):
+        with socket.create_connection((host, 29999), timeout=5.0) as s:
+            s.recv(1024)
+            for ln in lines:
+                s.sendall(ln.encode() + b"\n")
+                s.recv(1024)
+
+    with URControllerEmulator(host, start_safety=stop, unlock_delay_s=0.2) as e:
+        for _ in range(2):   # the pendant keeps the stop: refused again on the second try
+            arm = URArm(_cfg(host))
+            with pytest.raises(LatchedStopError, match=f"{name}.*latched.*{advice}") as err:
+                arm.connect()
+            assert err.value.safety == name and "did not accept the TCP offset" not in str(err.value)
+            rep = e.report()
+            assert rep["scripts"] == 0 and rep["tcp_offset"] == [0.0] * 6   # nothing written
+        {"protective": lambda: dashboard("close safety popup", "unlock protective stop"),
+         "emergency": lambda: (e.release_emergency_stop(), dashboard("power on", "brake release")),
+         "safeguard": e.reset_safeguard}[stop]()
+        arm = URArm(_cfg(host))
+        arm.connect()   # cleared on the pendant: the cell connects
+        try:
+            assert not arm.state().faulted and arm.kinematics_check().ok
+        finally:
+            arm.disconnect()

@@ -4,6 +4,10 @@ of a sim scene made at test time. Protocol-emulator tests, not hardware tests (s
 
 from __future__ import annotations
 
+import json
+import re
+
+import numpy as np
 import pytest
 
 from cell.config import CellConfig
@@ -15,6 +19,7 @@ from tests.emulators.ur_controller import URControllerEmulator
 pytestmark = [pytest.mark.emulated, pytest.mark.slow]
 
 UR_HOST, RG_HOST, RG_PORT = "127.0.0.70", "127.0.0.71", 15030
+KIN_LINE = re.compile(r"^kinematics: model (\S+), TCP deviation (\d+\.\d) mm, (\d+\.\d\d) deg$", re.M)
 
 
 @pytest.fixture(scope="module")
@@ -35,6 +40,20 @@ def devices():
 
 def _moves(rep: dict) -> int:
     return sum(entry.startswith("move") for entry in rep["log"])
+
+
+def _stops(rep: dict) -> int:
+    return sum(entry in ("stopj", "stopl") for entry in rep["log"])
+
+
+def _cfg_file(tmp_path, recording, ur_host: str = UR_HOST, robot: str = "", extra: str = "") -> str:
+    path = tmp_path / "cell.toml"
+    path.write_text(
+        f'backend = "real"\n{extra}[robot]\nhost = "{ur_host}"\nfrequency = 125.0\n{robot}'
+        f'[gripper]\nmodel = "onrobot_rg2"\nhost = "{RG_HOST}"\nport = {RG_PORT}\n'
+        f'[camera]\nrecording = "{recording}"\nloop_recording = true\n'
+        f'[logging]\ndirectory = "{tmp_path / "logs"}"\n')
+    return str(path)
 
 
 def _cfg(recording, tmp_path) -> CellConfig:
@@ -65,6 +84,71 @@ def test_dry_run_against_the_emulators_prints_every_device(devices, recording, t
     assert "640x480" in out                                  # the camera's stream profile from the recording
     assert "[FAIL]" not in out
     assert _moves(ur.report()) == _moves(before)
+    # The emulated UR10e, taken from what its controller reports (robot.model = auto), proved by one line.
+    lines = KIN_LINE.findall(out)
+    assert len(lines) == 1 and lines[0][0] == "UR10e" and float(lines[0][1]) < 1.0, out
+    assert out.count("kinematics: model") == 1
+    # What the dry run wrote to the controller, and that it left no control script running.
+    assert "wrote to the controller: TCP offset [0.0, 0.0, 0.125" in out and "payload 1.00 kg" in out
+    assert "control script stopped again" in out and ur.report()["runtime_state"] == 1
+
+
+def test_dry_run_with_the_cb3_ur10_forced_on_the_ur10e_fails_naming_the_kinematics(devices, recording, tmp_path,
+                                                                                    capsys):
+    code = main(["--config", _cfg_file(tmp_path, recording, robot='model = "ur10"\n'), "--dry-run"])
+    out = capsys.readouterr().out
+    assert code == 1, out
+    (model, mm, _deg), = KIN_LINE.findall(out)
+    assert model == "UR10" and float(mm) > 5.0
+    fails = [ln for ln in out.splitlines() if "[FAIL]" in ln]
+    assert any("kinematics" in ln and "robot.model" in ln and "TCP offset" in ln and "robot.calibration" in ln
+               for ln in fails), out
+    assert any('set robot.model = "ur10e"' in ln for ln in fails), out     # naming both arms
+
+
+def test_a_run_ends_at_the_park_pose_with_exit_0_and_no_stray_stops(devices, recording, tmp_path):
+    ur, rg = devices
+    rg.hold_object(0.04)
+    park = [1.3, -1.5, 1.5, -1.571, -1.571, 0.0]
+    summary = tmp_path / "s.json"
+    before = ur.report()
+    code = main(["--config", _cfg_file(tmp_path, recording, extra=f"[motion]\npark_joints = {park}\n"),
+                 "--max-cycles", "1", "--planner", "geometric", "--quiet", "--summary", str(summary)])
+    s = json.loads(summary.read_text())
+    assert code == 0 and s["stop_kind"] == "max_cycles", s["stop_reason"]
+    assert s["picked"] == 1 and s["parked"] is True, s["park"]
+    rep = ur.report()
+    np.testing.assert_allclose(rep["q"], park, atol=1e-3)           # the run left the arm at its park pose
+    assert _stops(rep) == _stops(before)                            # and never stopped an arm that was still
+
+
+def test_latched_emergency_stop_at_start_is_named_by_the_run_and_the_dry_run(devices, recording, tmp_path, capsys):
+    with URControllerEmulator("127.0.0.72", start_safety="emergency") as ur:
+        cfg = _cfg_file(tmp_path, recording, ur_host="127.0.0.72")
+        code = main(["--config", cfg, "--max-cycles", "1"])
+        err = capsys.readouterr().err
+        assert code == 3 and "emergency stop" in err and "release the emergency stop button" in err, err
+        assert "did not accept the TCP offset" not in err
+        code = main(["--config", cfg, "--dry-run"])
+        out = capsys.readouterr().out
+        assert code == 1 and "[FAIL] arm: no stop latched on the controller" in out and "ROBOT_EMERGENCY_STOP" in out
+        assert _moves(ur.report()) == 0 and ur.report()["scripts"] == 0
+
+
+def test_protective_stop_without_recovery_ends_the_run_with_exit_3_and_the_arm_left_where_it_stopped(
+        devices, recording, tmp_path):
+    home = CellConfig().motion.home_joints
+    start = (home[0] + 0.4, *home[1:])    # away from home: the first move takes long enough to be stopped
+    with URControllerEmulator("127.0.0.73", q_start=start) as ur:
+        ur.protective_stop_during_next_move("emulated: collision on the way home")
+        summary = tmp_path / "s.json"
+        code = main(["--config", _cfg_file(tmp_path, recording, ur_host="127.0.0.73"), "--max-cycles", "2",
+                     "--quiet", "--summary", str(summary)])
+        s = json.loads(summary.read_text())
+        assert code == 3 and s["stop_kind"] == "safety_stop", s
+        assert "PROTECTIVE_STOP" in s["stop_reason"] and "--confirm-recovery" in s["stop_reason"]
+        assert s["parked"] is False and "stays where it stopped" in s["park"]
+        assert _moves(ur.report()) == 1     # the one move the stop ended; nothing after it
 
 
 def test_one_full_pick_cycle_on_the_real_backend(devices, recording, tmp_path):
@@ -77,6 +161,7 @@ def test_one_full_pick_cycle_on_the_real_backend(devices, recording, tmp_path):
         runner.close()
     assert outcome.kind is OutcomeKind.PICKED, outcome.reason
     assert outcome.attempts == 1 and outcome.grasp is not None
+    assert runner.backend.arm.kinematics.model.name == "UR10e"   # planned with the emulated arm's own model
     # Home, pre-grasp, approach, lift, place: each went through the emulated controller.
     assert _moves(ur.report()) >= 5
 

@@ -126,3 +126,47 @@ def test_killed_run_leaves_a_log_readable_to_its_last_cycle(tmp_path):
     assert log.truncated and not log.summary_present
     cycles = [m.data["cycle"] for m in log.messages if m.topic == "/cycle/summary"]
     assert cycles[:2] == [1, 2]
+
+
+def test_help_documents_the_exit_codes(capsys):
+    from cell.run import EXIT_CODES
+    from cell.types import StopKind
+
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = capsys.readouterr().out
+    for code in ("0 ", "1 ", "2 ", "3 ", "130 "):
+        assert f"\n  {code}" in out
+    for kind in StopKind:   # every stop kind is named in the help under its code
+        if kind is not StopKind.INTERRUPTED:
+            assert kind.value in out, kind
+    assert {EXIT_CODES[k] for k in (StopKind.BIN_EMPTY, StopKind.MAX_CYCLES, StopKind.OPERATOR_STOP)} == {0}
+    assert {EXIT_CODES[k] for k in (StopKind.FAULT, StopKind.SAFETY_STOP, StopKind.LOGGING_FAILED)} == {3}
+
+
+@pytest.mark.slow
+def test_a_run_parks_the_arm_and_exits_0_and_an_emergency_stop_exits_3_unparked(tmp_path, monkeypatch):
+    park = [1.2, -1.6, 1.6, -1.571, -1.571, 0.3]
+    cfg = tmp_path / "cell.toml"
+    cfg.write_text(f"[motion]\npark_joints = {park}\n")
+    common = ["--config", str(cfg), "--backend", "sim", "--objects", "2", "--seed", "1", "--planner", "geometric",
+              "--log-dir", str(tmp_path / "logs"), "--quiet"]
+    s_ok, s_stop = tmp_path / "ok.json", tmp_path / "stop.json"
+    joints = {}
+    import cell.run as run_mod
+
+    real_close = run_mod.CellRunner.close
+
+    def close(self):   # where the arm was left, read just before the run lets go of the sim
+        joints["q"] = np.asarray(self.backend.arm.state().joints)
+        real_close(self)
+
+    monkeypatch.setattr(run_mod.CellRunner, "close", close)
+    code = main([*common, "--max-cycles", "1", "--summary", str(s_ok)])
+    s = json.loads(s_ok.read_text())
+    assert code == 0 and s["stop_kind"] == "max_cycles" and s["parked"] is True, s
+    np.testing.assert_allclose(joints["q"], park, atol=0.01)
+    code = main([*common, "--max-cycles", "3", "--fault", "emergency_stop@1", "--summary", str(s_stop)])
+    s = json.loads(s_stop.read_text())
+    assert code == 3 and s["stop_kind"] == "safety_stop" and s["parked"] is False, s
+    assert float(np.max(np.abs(joints["q"] - np.asarray(park)))) > 0.05   # left where the stop caught it

@@ -245,7 +245,8 @@ def test_full_disk_during_logging_stops_safely_with_the_cause(tmp_path, capsys):
     code, out, err = _main(capsys, ["--objects", "3", "--seed", "3", "--max-cycles", "4", "--fault", "disk_full@2",
                                     "--log-dir", str(tmp_path / "logs"), "--summary", str(summary)])
     s = json.loads(summary.read_text())
-    assert code == 1 and s["stop_reason"].startswith("logging failed") and "No space left" in s["stop_reason"]
+    assert code == 3 and s["stop_kind"] == "logging_failed"   # a fault ended the run
+    assert s["stop_reason"].startswith("logging failed") and "No space left" in s["stop_reason"]
     assert s["cycles"] == 2  # the cycle in which the disk filled was finished, then the run stopped
     assert "logging failed" in out
     log = read_log(s["mcap"])

@@ -166,3 +166,22 @@ def test_gui_without_display_is_a_clear_error():
     cfg = CellConfig().with_overrides(sim={"objects": 0, "gui": True})
     with pytest.raises(CellError):
         make_sim_backend(cfg)
+
+
+def test_the_twin_takes_the_configured_arm_and_its_calibration():
+    cal = {"delta_theta": [0.003, -0.002, 0.004, 0.0, 0.002, 0.0], "delta_d": [0.001, 0.05, -0.05, 0.0, 0.0, 0.0],
+           "delta_alpha": [0.001, 0.0, 0.0, 0.0, 0.002, 0.0]}
+    cfg = CellConfig().with_overrides(sim={"objects": 0}, robot={"model": "ur10e", "calibration": cal})
+    be = make_sim_backend(cfg)
+    try:
+        w, kin = be.world, be.arm.kinematics
+        assert kin.model.name == "UR10e" and kin.calibrated and be.arm.name == "sim UR10e"
+        for q in (np.array([0.4, -1.2, 1.4, -2.0, -1.3, 0.8]), np.array([-2.5, -0.5, 2.2, 1.0, 2.0, -3.0])):
+            w.set_joints(q)
+            np.testing.assert_allclose(w.tool_pose(), kin.fk(q), atol=1e-6)      # the URDF is that arm
+            assert np.linalg.norm(w.tool_pose()[:3, 3] - kinematics.fk(q)[:3, 3]) > 0.02   # not the UR10
+        w.set_joints(np.array(cfg.motion.home_joints))
+        chk = be.arm.kinematics_check()
+        assert chk.level == "ok" and chk.deviation_m < 1e-5 and chk.model == "UR10e"
+    finally:
+        be.world.close()

@@ -199,7 +199,8 @@ def plan_pick(
     - lift: the grasp pose raised straight up to ``bin.top_z + motion.lift_height`` (to ``centre z +
       lift_height`` if the centre is above the bin's top plane), same orientation.
 
-    Joints come from ``kinematics.ik`` (the arm's model; default the nominal UR10) on the flange target ``T_tcp @ inv(T_flange_tcp(d))``
+    Joints come from ``kinematics.ik`` (the arm's model; default the nominal UR10) on the flange target
+    ``T_tcp @ inv(T_flange_tcp(d))``
     within ``motion.joint_lower/upper``: the pregrasp branch closest to ``q_seed`` from which every point of
     the straight approach and lift lines (``step`` apart, each solved from the previous one) is reachable with
     no joint moving more than ``max_joint_step`` between neighbours (farther branches are tried in order when

@@ -3,12 +3,12 @@
 configured, its calibration deltas).
 
 The chain is exactly ``T_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)`` (the UR controller's kinematics, so the
-sim's forward kinematics equals :func:`planning.kinematics.fk`): joint ``i`` turns link ``i`` about the z axis
-of DH frame ``i-1``; the fixed part ``Tz(d_i) Tx(a_i) Rx(alpha_i)`` is the origin of joint ``i+1``. Links are
-capsule-like cylinders along those offsets with the arm's published link masses; calibration deltas go into
-the joint origins (``delta_theta`` as a turn about the joint's z, folded into the next joint's origin); the gripper is a palm box
-on the flange and two force-limited prismatic fingers closing along the flange's x axis, with the TCP (pad
-centres) ``d = palm_depth + finger_length`` below the flange.
+sim's forward kinematics equals the model's FK): joint ``i`` turns link ``i`` about the z axis of DH frame
+``i-1``; the fixed part ``Tz(d_i) Tx(a_i) Rx(alpha_i)`` is the origin of joint ``i+1``. Links are capsule-like
+cylinders along those offsets with the arm's published link masses; calibration deltas go into the joint origins
+(``delta_theta`` as a turn about the joint's z, folded into the next joint's origin; the link shapes stay
+nominal); the gripper is a palm box on the flange and two force-limited prismatic fingers closing along the
+flange's x axis, with the TCP (pad centres) ``d = palm_depth + finger_length`` below the flange.
 """
 
 from __future__ import annotations

@@ -39,8 +39,8 @@ script starts. Everything runs in real time in its own process (the pybind11 con
 GIL while they wait for the handshake, so an emulator in the test process would deadlock).
 
 Fault hooks (:class:`URControllerEmulator`): protective stop (optionally once a move is under way), emergency
-stop, safeguard stop, a dropped RTDE link (the emulator goes silent and refuses connections for a while, like a pulled cable;
-``permanent=True`` for a dead controller), tool digital inputs.
+stop, safeguard stop, a dropped RTDE link (the emulator goes silent and refuses connections for a while, like a
+pulled cable; ``permanent=True`` for a dead controller), tool digital inputs.
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ controller's own TCP against the model's FK at the current joints), a failed che
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -90,6 +90,7 @@ def check_devices(cfg: CellConfig, backend) -> tuple[list[str], list[Check], boo
             for k, v in dev.info().items():
                 lines.append(f"  {k:<18s} {v}")
             if role == "arm":
+                ws = replace(ws, kin=dev.kinematics)   # the connected arm's model (robot.model = auto)
                 wrote = getattr(dev, "written", None)
                 if wrote is not None:
                     lines.append("  wrote to the controller: " + "; ".join(wrote))

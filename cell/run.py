@@ -177,7 +177,10 @@ class CellRunner:
         self._last_tree: tuple | None = None
         self._logged_frame = None
         self._logged_plan = None
-        self.backend.connect()
+        self.backend.connect()   # refuses an arm whose kinematics do not match the model (cell.interfaces)
+        check = self.backend.arm.kinematics_check()
+        if check is not None:
+            self.echo(check.line + (f" (warning: {check.advice})" if check.level == "warn" else ""))
         oracle = self.backend.oracle
         self.stats = RunStats(objects=oracle.objects_in_bin() if oracle is not None else None)
         self.tick_count = 0

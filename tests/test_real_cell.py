@@ -104,6 +104,11 @@ def test_dry_run_with_the_cb3_ur10_forced_on_the_ur10e_fails_naming_the_kinemati
     assert any("kinematics" in ln and "robot.model" in ln and "TCP offset" in ln and "robot.calibration" in ln
                for ln in fails), out
     assert any('set robot.model = "ur10e"' in ln for ln in fails), out     # naming both arms
+    # A run with the same config refuses to start, with the same message (bad input: exit 2).
+    code = main(["--config", _cfg_file(tmp_path, recording, robot='model = "ur10"\n'), "--max-cycles", "1"])
+    err = capsys.readouterr().err
+    assert code == 2 and "kinematics: model UR10, TCP deviation" in err and "robot.calibration" in err, err
+    assert 'set robot.model = "ur10e"' in err
 
 
 def test_a_run_ends_at_the_park_pose_with_exit_0_and_no_stray_stops(devices, recording, tmp_path):

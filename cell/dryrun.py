@@ -57,7 +57,7 @@ def _kinematics_checks(cfg: CellConfig, dev) -> tuple[list[str], list[Check]]:
         checks.append(Check("arm", "robot.model is the controller's arm", not chk.mismatch,
                             chk.mismatch or f"{chk.model}; the controller: {chk.reported}"))
     limit = f"{TCP_FAIL_M * 1000:.0f} mm / {math.degrees(TCP_FAIL_RAD):.0f} deg"
-    what = f"kinematics: the controller's TCP within {limit} of the {chk.model} model's"
+    what = f"kinematics: the arm's own TCP within {limit} of the {chk.model} model's"
     dev_txt = f"{chk.deviation_m * 1000:.2f} mm, {math.degrees(chk.deviation_rad):.3f} deg"
     checks.append(Check("arm", what, chk.ok, chk.advice or dev_txt, warn=chk.level == "warn"))
     return lines, checks
@@ -108,7 +108,9 @@ def check_devices(cfg: CellConfig, backend) -> tuple[list[str], list[Check], boo
                     checks.append(Check(role, "current pose inside limits and workspace", True))
                 except SafetyViolation as err:
                     checks.append(Check(role, "current pose inside limits and workspace", False, str(err)))
-                for name in ("home_joints", "place_joints"):
+                for name in ("home_joints", "place_joints", "park_joints"):
+                    if getattr(cfg.motion, name) is None:
+                        continue
                     try:
                         ws.check_joints(np.asarray(getattr(cfg.motion, name)), f"motion.{name}")
                         checks.append(Check(role, f"motion.{name} inside limits and workspace", True))

@@ -215,8 +215,7 @@ class SimArm(Arm):
 
         q = self.world.joint_positions()
         return compare_tcp(self.kin.model.name, self.kin.fk(q) @ self.T_flange_tcp,
-                           self.world.tool_pose() @ self.T_flange_tcp, calibrated=self.kin.calibrated,
-                           reported=f"sim {self.kin.label}")
+                           self.world.tool_pose() @ self.T_flange_tcp, calibrated=self.kin.calibrated)
 
     # -- safety events (fault injection; a real controller raises these itself) ------------------------------
     def safety_stop(self, status: SafetyStatus, message: str) -> None:

@@ -1,8 +1,15 @@
-"""UR10 forward and analytic inverse kinematics from the published DH parameters.
+"""Forward and analytic inverse kinematics of UR arms from their published DH parameters, optionally corrected by
+the arm's calibration deltas; the commissioning comparison of a controller's TCP with the model's.
+
+The module functions take a :class:`DHParams` (default the UR10's, :data:`UR10_DH`); :class:`Kinematics` is the
+model of one arm (a :mod:`planning.robot_models` table entry plus optional :class:`DHDeltas`) that the planner,
+the safety checks, the sim twin and the real backend compute with. Without deltas it is exactly the module
+functions; with deltas FK is the corrected chain and IK refines each analytic solution with a few damped
+least-squares Newton steps onto it (:func:`refine_ik`).
 
 The base frame is the DH base frame (the UR controller's "base" frame: z up along joint 1; at q = 0 the arm
 is stretched along -x). Joint ``i`` contributes ``T_{i-1,i} = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``; the
-last frame is the tool flange (z out of the flange). The sim builds its URDF from :data:`UR10_DH`, so FK here is
+last frame is the tool flange (z out of the flange). The sim builds its URDF from the same model, so FK here is
 exactly that chain and nothing else.
 
 Inverse kinematics (derivation, with ``O_i``/``x_i``/``y_i``/``z_i`` the origin/axes of frame ``i`` in the

@@ -1,11 +1,11 @@
-"""The real cell: UR10 through ur-rtde, a RealSense through pyrealsense2, and a gripper driver.
+"""The real cell: a UR arm (UR10, UR10e, ...) through ur-rtde, a RealSense through pyrealsense2, and a gripper driver.
 
 Every SDK is imported inside the driver that needs it, so ``import cell.real`` works without them and the error
 on connect names the package to install (``pip install -e .[real]``, or ``.[l515]`` for an L515).
 
 | module            | device                                                          |
 |-------------------|-----------------------------------------------------------------|
-| ``ur_arm``        | UR10: RTDE control/receive/IO and the dashboard (``URArm``)     |
+| ``ur_arm``        | UR arm: RTDE control/receive/IO and the dashboard (``URArm``)   |
 | ``io_gripper``    | a gripper on the tool digital outputs (``DigitalIOGripper``)    |
 | ``onrobot``       | OnRobot RG2/RG6 over Modbus TCP via the Compute Box              |
 | ``robotiq``       | Robotiq 2F-85/140 through the URCap's socket (port 63352)       |

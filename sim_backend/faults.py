@@ -111,6 +111,13 @@ class CommandLog(Arm):
     def __getattr__(self, item):
         return getattr(self.inner, item)
 
+    @property
+    def kinematics(self):
+        return self.inner.kinematics
+
+    def kinematics_check(self):
+        return self.inner.kinematics_check()
+
     def _note(self, kind: str, target=None) -> None:
         t = None if target is None else np.array(target, dtype=float)
         self.commands.append(Command(kind, t, self.injector._sync(), self.injector.seq))
@@ -165,6 +172,13 @@ class FaultyArm(Arm):
 
     def __getattr__(self, item):
         return getattr(self.inner, item)
+
+    @property
+    def kinematics(self):
+        return self.inner.kinematics
+
+    def kinematics_check(self):
+        return self.inner.kinematics_check()
 
     def connect(self) -> None:
         self.inner.connect()

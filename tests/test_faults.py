@@ -252,3 +252,18 @@ def test_full_disk_during_logging_stops_safely_with_the_cause(tmp_path, capsys):
     log = read_log(s["mcap"])
     cycles = [m.data["cycle"] for m in log.messages if m.topic == "/cycle/summary"]
     assert cycles == [1] and log.truncated  # readable up to the last cycle that was written
+
+
+def test_the_fault_wrappers_pass_the_arms_model_through():
+    from cell.factory import guard_backend
+
+    cfg = CellConfig().with_overrides(sim={"objects": 0}, robot={"model": "ur10e"})
+    inj = FaultInjector(schedule=[parse_fault("protective_stop@1")])
+    backend = guard_backend(inj.wrap(make_sim_backend(cfg, np.random.default_rng(0))), cfg)
+    try:
+        backend.connect()
+        assert backend.arm.kinematics.model.name == "UR10e"           # the planner's model
+        assert backend.arm.workspace.kin.model.name == "UR10e"        # the safety checks'
+        assert backend.arm.kinematics_check().model == "UR10e"
+    finally:
+        backend.world.close()

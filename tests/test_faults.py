@@ -245,9 +245,25 @@ def test_full_disk_during_logging_stops_safely_with_the_cause(tmp_path, capsys):
     code, out, err = _main(capsys, ["--objects", "3", "--seed", "3", "--max-cycles", "4", "--fault", "disk_full@2",
                                     "--log-dir", str(tmp_path / "logs"), "--summary", str(summary)])
     s = json.loads(summary.read_text())
-    assert code == 1 and s["stop_reason"].startswith("logging failed") and "No space left" in s["stop_reason"]
+    assert code == 3 and s["stop_kind"] == "logging_failed"   # a fault ended the run
+    assert s["stop_reason"].startswith("logging failed") and "No space left" in s["stop_reason"]
     assert s["cycles"] == 2  # the cycle in which the disk filled was finished, then the run stopped
     assert "logging failed" in out
     log = read_log(s["mcap"])
     cycles = [m.data["cycle"] for m in log.messages if m.topic == "/cycle/summary"]
     assert cycles == [1] and log.truncated  # readable up to the last cycle that was written
+
+
+def test_the_fault_wrappers_pass_the_arms_model_through():
+    from cell.factory import guard_backend
+
+    cfg = CellConfig().with_overrides(sim={"objects": 0}, robot={"model": "ur10e"})
+    inj = FaultInjector(schedule=[parse_fault("protective_stop@1")])
+    backend = guard_backend(inj.wrap(make_sim_backend(cfg, np.random.default_rng(0))), cfg)
+    try:
+        backend.connect()
+        assert backend.arm.kinematics.model.name == "UR10e"           # the planner's model
+        assert backend.arm.workspace.kin.model.name == "UR10e"        # the safety checks'
+        assert backend.arm.kinematics_check().model == "UR10e"
+    finally:
+        backend.world.close()

@@ -245,8 +245,10 @@ class SimConfig(_Section):
     objects: int = Field(10, ge=0, le=60)
     seed: int = 0
     object_scale: tuple[float, float] = (0.55, 0.70)
-    physics_hz: int = Field(240, ge=60, le=2000)
-    solver_iterations: int = Field(20, ge=1, le=500)
+    physics_hz: int = Field(480, ge=60, le=2000,
+                            description="physics steps per sim second; grasps stop changing with the rate from 480 Hz "
+                                        "with 100 solver iterations (docs/benchmarks.md, 'The physics')")
+    solver_iterations: int = Field(100, ge=1, le=500, description="contact solver iterations per step")
     time_scale: float = Field(0.0, ge=0.0, le=10.0, description="0: as fast as possible; 1: real time")
     poll_dt: float = Field(0.05, gt=0.0, le=1.0, description="sim seconds advanced per motion poll")
     gui: bool = False

@@ -74,6 +74,19 @@ PAPER_SCENES = {"pga": 5000, "contacts": 15000}
 OBSTACLE_MARGIN = 0.01
 
 
+#: Physics of the label data sets' drops (see ``--physics-hz``): the rate the shipped networks' data was made
+#: at, so the model cards' commands make the same data; grasps are simulated at the cell's rate, not here.
+DROP_PHYSICS_HZ = 240
+DROP_SOLVER_ITERATIONS = 20
+
+
+def label_cell_config(base: CellConfig | None = None, physics_hz: int | None = None) -> CellConfig:
+    """``base`` (default: the default cell) with the label data sets' drop physics."""
+    return (base or CellConfig()).with_overrides(sim={
+        "physics_hz": physics_hz if physics_hz is not None else DROP_PHYSICS_HZ,
+        "solver_iterations": DROP_SOLVER_ITERATIONS})
+
+
 @dataclass(frozen=True)
 class DatagenSpec:
     """Everything that decides a data set's contents (its fingerprint leaves out ``scenes``, so a data set can
@@ -95,7 +108,7 @@ class DatagenSpec:
     full_spacing: float = 0.003
     label_radius: float = 0.005
     width_classes: int = 10
-    cell: dict = field(default_factory=lambda: CellConfig().model_dump(mode="json"))
+    cell: dict = field(default_factory=lambda: label_cell_config().model_dump(mode="json"))
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -690,7 +703,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scenes made from one drop, removing 1-3 visible objects between captures")
     p.add_argument("--config", type=Path, default=None, help="cell TOML (bin, camera, gripper, perception)")
     p.add_argument("--physics-hz", type=int, default=None,
-                   help="physics rate of the drops (default: the cell's sim.physics_hz, 240; 120 settles ~2.5x faster)")
+                   help="physics rate of the drops (default: 240 Hz with 20 solver iterations, the rate the shipped "
+                        "networks' data was made at, whatever the cell's sim.physics_hz; the drops only settle "
+                        "objects, no grasp is simulated; 120 settles ~2.5x faster)")
     p.add_argument("--pga-model", type=Path, default=None,
                    help="contacts: choose PGAs with a trained PGAs-Net (not implemented yet)")
     p.add_argument("--max-shards", type=int, default=None, help="stop after making this many new shards")
@@ -704,9 +719,7 @@ def spec_from_args(a: argparse.Namespace) -> DatagenSpec:
             f"--pga-model {a.pga_model}: choosing the contacts data set's PGAs with a trained PGAs-Net is not "
             "implemented yet; leave --pga-model out to use the paper's labelling rule (top-k tiles by antipodal "
             "couples), which is what the network is trained to reproduce")
-    cfg = load_config(a.config)
-    if a.physics_hz is not None:
-        cfg = cfg.with_overrides(sim={"physics_hz": a.physics_hz})
+    cfg = label_cell_config(load_config(a.config), a.physics_hz)
     return DatagenSpec(
         kind=a.kind, seed=a.seed, scenes=a.scenes if a.scenes is not None else PAPER_SCENES[a.kind],
         split=a.split, scenes_per_shard=a.scenes_per_shard, captures_per_drop=a.captures_per_drop,

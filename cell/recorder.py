@@ -98,7 +98,7 @@ from cell.types import (
     RobotState,
 )
 
-__all__ = ["JSON_SCHEMAS", "MAX_GRASP_MARKERS", "Recorder", "TOPICS"]
+__all__ = ["JSON_SCHEMAS", "MAX_GRASP_MARKERS", "Recorder", "TOPICS", "topic_schemas"]
 
 TOPICS = {
     "depth": "/camera/depth",
@@ -283,6 +283,41 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
 }
 
 
+#: The message type of each protobuf topic (the rest carry the JSON record named in ``_JSON_TOPICS``).
+_PROTO_TOPICS = {
+    TOPICS["depth"]: RawImage,
+    TOPICS["color"]: CompressedImage,
+    TOPICS["calibration"]: CameraCalibration,
+    TOPICS["tf"]: FrameTransform,
+    TOPICS["cloud"]: PointCloud,
+    TOPICS["pga_annotations"]: ImageAnnotations,
+    TOPICS["grasps"]: SceneUpdate,
+    TOPICS["log"]: Log,
+}
+_JSON_TOPICS = {
+    TOPICS["pga_tiles"]: "binpick.PgaTiles",
+    TOPICS["plan"]: "binpick.PlanRecord",
+    TOPICS["robot"]: "binpick.RobotState",
+    TOPICS["tree"]: "binpick.TreeStatus",
+    TOPICS["cycle"]: "binpick.CycleSummary",
+    TOPICS["run"]: "binpick.RunSummary",
+}
+
+
+def topic_schemas(record_images: bool = True) -> dict[str, tuple[str, str, str, bytes]]:
+    """Every topic the recorder writes: (schema name, message encoding, schema encoding, schema data), the
+    same bytes as the file's Schema records (the live view advertises them before the first message)."""
+    out: dict[str, tuple[str, str, str, bytes]] = {}
+    for topic, cls in _PROTO_TOPICS.items():
+        if not record_images and topic in (TOPICS["depth"], TOPICS["color"]):
+            continue
+        out[topic] = (cls.DESCRIPTOR.full_name, "protobuf", "protobuf",
+                      build_file_descriptor_set(cls).SerializeToString())
+    for topic, name in _JSON_TOPICS.items():
+        out[topic] = (name, "json", "jsonschema", json.dumps(JSON_SCHEMAS[name]).encode())
+    return dict(sorted(out.items()))
+
+
 # --------------------------------------------------------------------------------------------------------------
 # helpers
 
@@ -394,6 +429,8 @@ class Recorder:
 
     ``fsync``: also ``os.fsync`` at each durability point (power-loss safety; SIGKILL safety needs no fsync).
     ``chunk_size``: bytes of uncompressed messages after which a chunk is written even inside a cycle.
+    ``live``: a :class:`cell.live.LiveServer` (or anything with its ``channel``/``publish``) that gets every
+    message written, the same bytes, at the same time; it never raises into the recorder.
     Thread-safe (one lock); after :meth:`close` every ``log_*`` raises :class:`CellError`.
     """
 
@@ -407,8 +444,10 @@ class Recorder:
         chunk_size: int = 8 * 1024 * 1024,
         jpeg_quality: int = 90,
         open_file: Any = None,
+        live: Any = None,
     ) -> None:
         self._path = Path(path)
+        self._live = live
         self._record_images = bool(record_images)
         self._fsync = bool(fsync)
         self._jpeg_quality = int(jpeg_quality)
@@ -511,6 +550,8 @@ class Recorder:
             self._schema_ids[schema_name] = schema_id
         channel_id = self._writer.register_channel(topic=topic, message_encoding=encoding, schema_id=schema_id)
         self._channels[topic] = (channel_id, schema_name)
+        if self._live is not None:
+            self._live.channel(topic, schema_name, encoding, schema_encoding, schema_data())
         return channel_id
 
     def _add(self, topic: str, channel_id: int, data: bytes, t_ns: int) -> None:
@@ -518,6 +559,8 @@ class Recorder:
         self._writer.add_message(channel_id=channel_id, log_time=t_ns, data=data, publish_time=t_ns, sequence=seq)
         self._sequence[topic] = seq + 1
         self._counts[topic] = self._counts.get(topic, 0) + 1
+        if self._live is not None:
+            self._live.publish(topic, data, t_ns)
 
     def _write_proto(self, topic: str, msg: Any, t_ns: int) -> None:
         cls = type(msg)

@@ -529,7 +529,17 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         "when the integrator's risk assessment allows it)")
     p.add_argument("--fault", action="append", default=[], metavar="NAME[@CYCLE]",
                    help="sim: inject a fault at that cycle (default 1); repeatable; names in docs/faults.md")
+    add_live_argument(p)
     return p.parse_args(argv)
+
+
+def add_live_argument(p: argparse.ArgumentParser) -> None:
+    from cell.live import DEFAULT_ADDRESS
+
+    p.add_argument("--live", nargs="?", const=DEFAULT_ADDRESS, default=None, metavar="HOST:PORT",
+                   help=f"serve the run live to Foxglove (read-only WebSocket, the MCAP's topics); without a value "
+                        f"{DEFAULT_ADDRESS} (this machine only); another address only when given, e.g. "
+                        f"0.0.0.0:8765 (docs/live-view.md)")
 
 
 def _fault_injector(cfg: CellConfig, faults: list[str]):
@@ -566,6 +576,7 @@ def main(argv: list[str] | None = None) -> int:
 
     runner = None
     rec = None
+    live = None
     summary = None
     code = 0
     try:
@@ -580,12 +591,16 @@ def main(argv: list[str] | None = None) -> int:
         from cell.recorder import RotatingRecorder
 
         injector = _fault_injector(cfg, args.fault)  # None unless faults are asked for (sim only)
+        if args.live is not None:
+            from cell.live import start_live
+
+            live = start_live(args.live, record_images=cfg.logging.record_images)
         rec = RotatingRecorder.open_run(Path(cfg.logging.directory), metadata={
             "backend": cfg.backend, "planner": args.planner, "seed": str(cfg.sim.seed),
             "objects": str(cfg.sim.objects), "config": cfg.model_dump_json()},
             record_images=cfg.logging.record_images, rotate_mb=cfg.logging.rotate_mb,
             rotate_cycles=cfg.logging.rotate_cycles,
-            open_file=injector.open_file if injector is not None else None)
+            open_file=injector.open_file if injector is not None else None, live=live)
         log = configure_logging(cfg.logging.level, rec)
         echo = (lambda *_: None) if args.quiet else (lambda *a: print(*a, flush=True))  # lines as they happen
         from cell.operator import OperatorCommands
@@ -626,6 +641,8 @@ def main(argv: list[str] | None = None) -> int:
             configure_logging(cfg.logging.level)  # events after the run no longer go into its closed MCAP
         if runner is not None:
             runner.close()
+        if live is not None:
+            live.close()
     if summary is not None:
         print(format_summary(summary))
         if args.summary is not None:

@@ -78,13 +78,18 @@ def run_soak(args: argparse.Namespace, echo=print) -> dict:
     if args.cycles < 1:
         raise ConfigError("--cycles must be at least 1")
     cfg = build_config(args)
+    live = None
+    if getattr(args, "live", None) is not None:
+        from cell.live import start_live
+
+        live = start_live(args.live, record_images=cfg.logging.record_images)
     stats = SoakStats()
     stats.sample(0)
     t0 = time.perf_counter()
     injector = FaultInjector.from_config(cfg.faults, seed=args.seed)
     rec = RotatingRecorder.open_run(Path(cfg.logging.directory), prefix="soak", metadata={
         "backend": "sim", "soak_cycles": str(args.cycles), "seed": str(args.seed), "config": cfg.model_dump_json()},
-        record_images=cfg.logging.record_images, rotate_mb=cfg.logging.rotate_mb)
+        record_images=cfg.logging.record_images, rotate_mb=cfg.logging.rotate_mb, live=live)
     configure_logging(cfg.logging.level, rec)
     log = structlog.get_logger("binpick")
     backend = injector.wrap(make_sim_backend(cfg, np.random.default_rng(args.seed)))
@@ -162,6 +167,8 @@ def run_soak(args: argparse.Namespace, echo=print) -> dict:
     summary["mcap_bytes_total"] = rec.bytes_written()
     summary["mcap_bytes_per_cycle"] = summary["mcap_bytes_total"] / max(stats.cycles, 1)
     runner.close()
+    if live is not None:
+        live.close()
     return summary
 
 
@@ -241,6 +248,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--fast", action="store_true",
                    help="joint moves at 3 rad/s, 8 rad/s^2 and 0.1 s motion polls (approach, close, lift unchanged)")
     p.add_argument("--quiet", action="store_true", help="no per-cycle lines")
+    from cell.run import add_live_argument
+
+    add_live_argument(p)
     return p.parse_args(argv)
 
 

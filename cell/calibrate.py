@@ -313,16 +313,31 @@ def build_config(args: argparse.Namespace) -> CellConfig:
     return parse_config(data, "command line")
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m cell.calibrate", description=__doc__.splitlines()[0])
-    p.add_argument("--backend", choices=("sim", "real"), default=None, help="sim (default) or real")
-    p.add_argument("--config", type=Path, default=None, help="TOML config file (see cell.example.toml)")
-    p.add_argument("--poses", type=int, default=None, help="number of poses (default calibration.poses)")
+def build_parser() -> argparse.ArgumentParser:
+    from cell.cli_style import parser
+
+    p = parser("python -m cell.calibrate", __doc__.splitlines()[0])
+    p.add_argument("--backend", choices=("sim", "real"), default=None,
+                   help="sim: the pybullet twin; real: the devices of --config (default: the config's backend, sim "
+                        "without a config)")
+    p.add_argument("--config", type=Path, default=None, help="TOML config file (see cell.example.toml; default: "
+                                                             "the built-in defaults)")
+    p.add_argument("--poses", type=int, default=None, help="number of poses (default: the config's "
+                                                           "calibration.poses)")
     p.add_argument("--write", action="store_true", help="write camera.T_base_camera into the --config file")
     p.add_argument("--board-image", type=Path, default=None, metavar="PNG",
                    help="only write the configured board as a printable image (no robot moves) and exit")
     p.add_argument("--dpi", type=int, default=300, help="resolution of --board-image (print at 100%% scale)")
-    return p.parse_args(argv)
+    return p
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    from cell.cli_style import check_at_least
+
+    p = build_parser()
+    args = p.parse_args(argv)
+    check_at_least(p, args, 1, "--poses")
+    return args
 
 
 def write_board_image(path: Path, cal: CalibrationConfig, dpi: int = 300) -> tuple[int, int]:

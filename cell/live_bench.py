@@ -143,9 +143,10 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m cell.live_bench", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+def build_parser() -> argparse.ArgumentParser:
+    from cell.cli_style import parser
+
+    p = parser("python -m cell.live_bench", __doc__.split(":", 1)[1].strip())
     p.add_argument("--objects", type=int, default=3, help="objects in the bin (sim)")
     p.add_argument("--cycles", type=int, default=3, help="pick cycles per mode")
     p.add_argument("--seed", type=int, default=1, help="seed of the scene (the same for every mode)")
@@ -157,6 +158,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         "of a process pays for loading the networks and the URDFs)")
     p.add_argument("--planner", default=DEFAULT_PLANNER, help="grasp planner")
     p.add_argument("--out", type=Path, default=None, help="write the rows as JSON here")
+    return p
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = build_parser()
     args = p.parse_args(argv)
     for flag, v in (("--objects", args.objects), ("--cycles", args.cycles), ("--repeats", args.repeats)):
         if v < 1:

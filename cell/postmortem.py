@@ -727,18 +727,38 @@ def format_replay(r: dict) -> str:
 # Command line
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m cell.postmortem", description=__doc__.splitlines()[0])
+#: What the report's figures mean (under --help and in docs/commands.md).
+FIGURES_HELP = """\
+the report's figures:
+  success rate      picked / attempts; a cycle may try several grasps (a failed one is backed off and the next
+                    tried), so a run whose every cycle ended picked can still be under 100 %: the report counts
+                    those retried attempts under the failure reasons
+  completion        picked / objects in the bin at start (sim)
+  failure reasons   cycles that ended without a pick, by outcome and reason (numbers in reasons shown as #)
+  timings           per stage, p50 / p95 over the cycles that planned (s)
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from cell.cli_style import parser
+
+    p = parser("python -m cell.postmortem", __doc__.splitlines()[0], epilog=FIGURES_HELP)
     p.add_argument("mcap", type=Path, help="a run's MCAP file (logs/run-....mcap)")
     p.add_argument("--json", action="store_true", help="machine-readable output on stdout")
-    p.add_argument("--cycle", type=int, default=None, help="everything about cycle N, with pictures")
+    p.add_argument("--cycle", type=int, default=None, help="everything about cycle N, with pictures (default: "
+                                                           "the whole run only)")
     p.add_argument("--plots", action="store_true", help="PNG plots of timings and outcomes over the run")
     p.add_argument("--replay", action="store_true", help="run today's planner on the logged frames and compare")
-    p.add_argument("--planner", default=DEFAULT_PLANNER, help=f"the planner --replay runs (default {DEFAULT_PLANNER})")
+    p.add_argument("--planner", default=DEFAULT_PLANNER, help="the planner --replay runs")
     p.add_argument("--baseline", default=None, metavar="PLANNER",
-                   help="with --replay: compare against this planner replayed on the same frames, not the log")
+                   help="with --replay: compare against this planner replayed on the same frames (default: the "
+                        "log's choices)")
     p.add_argument("--out", type=Path, default=None, help="where PNGs go (default: RUN-postmortem/ beside the file)")
-    return p.parse_args(argv)
+    return p
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:

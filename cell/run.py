@@ -504,17 +504,40 @@ def format_summary(s: dict) -> str:
     ])
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m cell.run", description=__doc__.splitlines()[0])
-    p.add_argument("--backend", choices=None, default=None, help="sim (default) or real")
-    p.add_argument("--config", type=Path, default=None, help="TOML config file (see cell.example.toml)")
-    p.add_argument("--objects", type=int, default=None, help="sim: objects dropped into the bin")
-    p.add_argument("--seed", type=int, default=None, help="sim: seed of the scene and the noise")
-    p.add_argument("--max-cycles", type=int, default=None, help="stop after this many cycles")
-    p.add_argument("--planner", default=DEFAULT_PLANNER, help=f"{', '.join(planner_names())} or module:callable "
-                   f"(default {DEFAULT_PLANNER})")
-    p.add_argument("--summary", type=Path, default=None, help="write the final summary as JSON here")
-    p.add_argument("--log-dir", default=None, help="directory of the MCAP files (default logs/)")
+#: What each figure of the summary means (shown under --help and in docs/commands.md).
+SUMMARY_HELP = """\
+the summary's figures:
+  picked          cycles that delivered an object to the place bin
+  attempts        grasps tried (a cycle may try several candidates: a failed one is backed off and the next tried)
+  success rate    picked / attempts; a failed attempt retried within its cycle lowers it even when every cycle
+                  ended picked (the post-mortem lists those attempts)
+  collision-free  attempts whose gripper and arm touched neither the bin nor another object before the gripper
+                  closed / attempts whose contacts were checked (sim only; n/a on a real cell)
+  completion      picked / objects in the bin at start (sim only)
+  mean cycle      wall time of a cycle, capture to release (sim: also the simulated time)
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from cell.cli_style import parser
+
+    p = parser("python -m cell.run", __doc__.splitlines()[0], epilog=SUMMARY_HELP)
+    p.add_argument("--backend", choices=None, default=None,
+                   help="sim: the pybullet twin; real: the devices of --config (needs --config). Default: the "
+                        "config's backend, sim without a config")
+    p.add_argument("--config", type=Path, default=None,
+                   help="TOML config file (see cell.example.toml); paths in it are relative to the file")
+    p.add_argument("--objects", type=int, default=None, help="sim: objects dropped into the bin (default: the "
+                                                             "config's sim.objects)")
+    p.add_argument("--seed", type=int, default=None, help="sim: seed of the scene and the noise (default: the "
+                                                          "config's sim.seed)")
+    p.add_argument("--max-cycles", type=int, default=None, help="stop after this many cycles (default: the "
+                                                                "config's cycle.max_cycles)")
+    p.add_argument("--planner", default=DEFAULT_PLANNER, help=f"{', '.join(planner_names())} or module:callable")
+    p.add_argument("--summary", type=Path, default=None, help="write the final summary as JSON here (default: "
+                                                              "not written)")
+    p.add_argument("--log-dir", default=None, help="directory of the MCAP files (default: the config's "
+                                                   "logging.directory, logs/)")
     p.add_argument("--no-depth-noise", action="store_true", help="sim: perfect depth")
     p.add_argument("--gui", action="store_true", help="sim: open pybullet's viewer (needs a display)")
     p.add_argument("--quiet", action="store_true", help="no per-cycle lines")
@@ -528,9 +551,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="recover from protective stops without asking (unattended sim runs; on a real cell only "
                         "when the integrator's risk assessment allows it)")
     p.add_argument("--fault", action="append", default=[], metavar="NAME[@CYCLE]",
-                   help="sim: inject a fault at that cycle (default 1); repeatable; names in docs/faults.md")
+                   help="sim: inject a fault at that cycle (cycle 1 when not given); repeatable; names in "
+                        "docs/faults.md")
+    p.add_argument("--show-tree", action="store_true",
+                   help="print the behaviour tree (py_trees' own drawing) and exit; connects to nothing")
     add_live_argument(p)
-    return p.parse_args(argv)
+    return p
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
 
 
 def add_live_argument(p: argparse.ArgumentParser) -> None:
@@ -539,7 +569,23 @@ def add_live_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--live", nargs="?", const=DEFAULT_ADDRESS, default=None, metavar="HOST:PORT",
                    help=f"serve the run live to Foxglove (read-only WebSocket, the MCAP's topics); without a value "
                         f"{DEFAULT_ADDRESS} (this machine only); another address only when given, e.g. "
-                        f"0.0.0.0:8765 (docs/live-view.md)")
+                        f"0.0.0.0:8765 (docs/live-view.md). Default: no live view")
+
+
+def draw_tree(cfg: CellConfig) -> str:
+    """The cell's behaviour tree drawn by py_trees (``unicode_tree``), built without devices or planner."""
+    import py_trees
+
+    from behaviours.tree import build_tree, init_blackboard
+    from cell.interfaces import Backend
+
+    py_trees.blackboard.Blackboard.clear()
+    init_blackboard()
+    # The tree only keeps references to the devices and the planner; building it calls neither.
+    root = build_tree(Backend(camera=None, arm=None, gripper=None), None, cfg)
+    legend = ("legend: [-] sequence, {-} sequence with memory (resumes at its running child), {o} selector with "
+              "memory, -^- decorator (Try candidates: retry), --> behaviour")
+    return py_trees.display.unicode_tree(root, show_status=False).rstrip() + "\n\n" + legend
 
 
 def _fault_injector(cfg: CellConfig, faults: list[str]):
@@ -582,7 +628,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.backend is not None and args.backend not in ("sim", "real"):
             raise ConfigError(f"unknown backend {args.backend!r}; choose 'sim' or 'real'")
+        if args.backend == "real" and args.config is None:
+            raise ConfigError("--backend real needs the cell's config file. Fix: copy cell.real.example.toml to "
+                              "cell.toml, fill in the robot's address, camera and gripper, check it with "
+                              "--config cell.toml --dry-run, then run with --backend real --config cell.toml")
         cfg = build_config(args)
+        if args.show_tree:
+            print(draw_tree(cfg))
+            return 0
         configure_logging(cfg.logging.level)
         if args.dry_run:
             from cell.dryrun import dry_run

@@ -227,31 +227,36 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m cell.soak", description=__doc__.splitlines()[0])
-    p.add_argument("--cycles", type=int, required=True, help="pick cycles to run")
+def build_parser() -> argparse.ArgumentParser:
+    from cell.cli_style import parser
+    from cell.run import add_live_argument
+
+    p = parser("python -m cell.soak", __doc__.splitlines()[0])
+    p.add_argument("--cycles", type=int, required=True, help="pick cycles to run (at least 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of scenes, refills, noise and fault draws")
     p.add_argument("--summary", type=Path, default=None, help="write the summary as JSON here")
-    p.add_argument("--objects", type=int, default=4, help="objects per (re)fill of the bin (default 4)")
+    p.add_argument("--objects", type=int, default=4, help="objects per (re)fill of the bin")
     p.add_argument("--pool", type=int, default=24,
                    help="sim bodies ever loaded; refills re-drop parked ones beyond that (pybullet never frees a "
                         "loaded URDF's memory)")
     p.add_argument("--fault-rate", type=float, default=0.05, help="probability per cycle of one injected fault")
     p.add_argument("--faults", nargs="*", default=None,
                    help="faults drawn by the rate (default: every recoverable one, docs/faults.md)")
-    p.add_argument("--planner", default=DEFAULT_PLANNER)
+    p.add_argument("--planner", default=DEFAULT_PLANNER, help="grasp planner (as cell.run --planner)")
     p.add_argument("--config", type=Path, default=None, help="TOML config (its [sim], [cycle] ... apply)")
-    p.add_argument("--log-dir", type=Path, default=Path("logs"), help="MCAP folder (default logs/)")
-    p.add_argument("--rotate-mb", type=float, default=100.0, help="start a new MCAP file past this size")
+    p.add_argument("--log-dir", type=Path, default=Path("logs"), help="MCAP folder")
+    p.add_argument("--rotate-mb", type=float, default=100.0, help="start a new MCAP file past this size, MB")
     p.add_argument("--no-images", action="store_true", help="log no depth/colour images (smaller logs)")
     p.add_argument("--sample-every", type=int, default=50, help="RSS sample every this many cycles")
     p.add_argument("--fast", action="store_true",
                    help="joint moves at 3 rad/s, 8 rad/s^2 and 0.1 s motion polls (approach, close, lift unchanged)")
     p.add_argument("--quiet", action="store_true", help="no per-cycle lines")
-    from cell.run import add_live_argument
-
     add_live_argument(p)
-    return p.parse_args(argv)
+    return p
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -107,27 +107,48 @@ def datasize(kind: str, data: str, val: str, sizes: list[int], epochs: int, out:
     return report
 
 
+def build_parser() -> argparse.ArgumentParser:
+    from cell.cli_style import parser
+
+    p = parser("python -m perception.evaluate", __doc__)
+    p.add_argument("kind", choices=("pga", "contacts"), help="pga: PGAs-Net weights; contacts: O-PointNet weights")
+    p.add_argument("--weights", required=True, help="the weights file (pgas_net.pt / o_pointnet.pt)")
+    p.add_argument("--data", action="append", required=True, help="a data set; give one per object split")
+    p.add_argument("--out", type=Path, required=True, help="folder of the report (JSON, Markdown, plots)")
+    return p
+
+
+def datasize_parser() -> argparse.ArgumentParser:
+    from cell.cli_style import parser, prog
+
+    p = parser("python -m perception.evaluate datasize",
+               "train on growing subsets of --data and report accuracy on --val (the paper's Fig. 7 right)")
+    p.prog = prog("python -m perception.evaluate") + " datasize"
+    p.add_argument("kind", choices=("pga", "contacts"), help="which network")
+    p.add_argument("--data", required=True, help="training data set")
+    p.add_argument("--val", required=True, help="validation data set")
+    p.add_argument("--sizes", type=int, nargs="+", required=True, help="training-set sizes (samples), e.g. 1000 "
+                                                                      "2000 4000")
+    p.add_argument("--epochs", type=int, default=10, help="epochs per size")
+    p.add_argument("--seed", type=int, default=0, help="seed of the subsets and the initial weights")
+    p.add_argument("--out", type=Path, required=True, help="folder of datasize.json and datasize.png")
+    return p
+
+
 def main(argv: list[str] | None = None) -> int:
+    from cell.cli_style import check_at_least
+
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         if argv[:1] == ["datasize"]:
-            p = argparse.ArgumentParser(prog="python -m perception.evaluate datasize")
-            p.add_argument("kind", choices=("pga", "contacts"))
-            p.add_argument("--data", required=True)
-            p.add_argument("--val", required=True)
-            p.add_argument("--sizes", type=int, nargs="+", required=True)
-            p.add_argument("--epochs", type=int, default=10)
-            p.add_argument("--seed", type=int, default=0)
-            p.add_argument("--out", type=Path, required=True)
+            p = datasize_parser()
             a = p.parse_args(argv[1:])
+            check_at_least(p, a, 1, "--epochs")
+            if min(a.sizes) < 1:
+                p.error(f"--sizes must all be at least 1, got {a.sizes}")
             datasize(a.kind, a.data, a.val, a.sizes, a.epochs, a.out, a.seed)
             return 0
-        p = argparse.ArgumentParser(prog="python -m perception.evaluate", description=__doc__.splitlines()[0])
-        p.add_argument("kind", choices=("pga", "contacts"))
-        p.add_argument("--weights", required=True)
-        p.add_argument("--data", action="append", required=True, help="a data set; give one per object split")
-        p.add_argument("--out", type=Path, required=True)
-        a = p.parse_args(argv)
+        a = build_parser().parse_args(argv)
         r = evaluate_weights(a.kind, a.weights, a.data, a.out)
     except CellError as err:
         print(f"error: {err}", file=sys.stderr)

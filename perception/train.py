@@ -285,31 +285,49 @@ def model_card_md(card: dict) -> str:
         "| metric (validation objects) | value |", "|---|---|", *rows, ""])
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m perception.train", description=__doc__.splitlines()[0])
-    p.add_argument("kind", choices=("pga", "contacts"))
+def build_parser() -> argparse.ArgumentParser:
+    from cell.cli_style import add_quiet, parser
+
+    p = parser("python -m perception.train", __doc__.split(":", 1)[1].strip())
+    p.add_argument("kind", choices=("pga", "contacts"), help="pga: PGAs-Net on depth tiles; contacts: O-PointNet "
+                                                             "on PGA point clouds")
     p.add_argument("--data", required=True, help="training data set (made on training objects)")
-    p.add_argument("--val", default=None, help="validation data set (made on validation objects)")
-    p.add_argument("--out", required=True)
-    p.add_argument("--epochs", type=int, default=None)
-    p.add_argument("--batch", type=int, default=None)
-    p.add_argument("--lr", type=float, default=None)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    p.add_argument("--max-samples", type=int, default=None)
+    p.add_argument("--val", default=None, help="validation data set (made on validation objects; default: none, "
+                                               "no validation metrics)")
+    p.add_argument("--out", required=True, help="folder of the weights, checkpoint and model card")
+    dflt = {k: ", ".join(f"{kind} {DEFAULTS[kind][k]:g}" for kind in DEFAULTS) for k in ("epochs", "batch", "lr")}
+    p.add_argument("--epochs", type=int, default=None, help=f"epochs (default: {dflt['epochs']})")
+    p.add_argument("--batch", type=int, default=None, help=f"batch size (default: {dflt['batch']})")
+    p.add_argument("--lr", type=float, default=None,
+                   help=f"learning rate (default: {dflt['lr']}; pga SGD with momentum 0.9, contacts Adam)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the initial weights and the batch order")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu",
+                   help="torch device: cpu, cuda, cuda:1 ... (default: cuda when torch sees a GPU, else cpu)")
+    p.add_argument("--max-samples", type=int, default=None, help="use at most this many training samples "
+                                                                 "(default: all)")
     p.add_argument("--points", type=int, default=1024, help="contacts: points per cloud")
-    p.add_argument("--threads", type=int, default=None, help="CPU threads for torch")
+    p.add_argument("--threads", type=int, default=None, help="CPU threads for torch (default: torch's choice)")
     p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in --out")
-    p.add_argument("--no-progress", action="store_true")
+    add_quiet(p, "no progress bar", old=("--no-progress",))
     p.add_argument("--pos-weight", type=float, default=None,
                    help=f"weight of positive labels in the score loss (default: negatives/positives, at most "
                         f"{MAX_POS_WEIGHT})")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from cell.cli_style import check_at_least
+
+    p = build_parser()
     args = p.parse_args(argv)
+    check_at_least(p, args, 1, "--epochs", "--batch", "--max-samples", "--points", "--threads")
+    if args.lr is not None and args.lr <= 0:
+        p.error(f"--lr must be above 0, got {args.lr}")
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
         card = train(args.kind, args.data, args.val, args.out, args.epochs, args.batch, args.lr, args.seed,
-                     args.device, args.max_samples, args.restart, args.points, argv=argv, progress=not args.no_progress,
+                     args.device, args.max_samples, args.restart, args.points, argv=argv, progress=not args.quiet,
                      pos_weight=args.pos_weight)
     except CellError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -71,16 +71,26 @@ def measure(planner_name: str, frames, warmup: int = 2, repeats: int = 1) -> dic
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m planning.latency", description=__doc__.splitlines()[0])
-    p.add_argument("--planner", default="learned")
-    p.add_argument("--frames", type=int, default=20)
-    p.add_argument("--objects", type=int, default=10)
-    p.add_argument("--seed", type=int, default=100)
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+def build_parser() -> argparse.ArgumentParser:
+    from cell.cli_style import parser
+
+    p = parser("python -m planning.latency", __doc__.split(":", 1)[1].strip().split("\n\n")[0])
+    p.add_argument("--planner", default="learned", help="the planner to time (as cell.run --planner)")
+    p.add_argument("--frames", type=int, default=20, help="seeded sim frames captured, one scene each")
+    p.add_argument("--objects", type=int, default=10, help="objects per scene")
+    p.add_argument("--seed", type=int, default=100, help="seed of the first scene (frame i: seed + i)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     p.add_argument("--repeats", type=int, default=1, help="plan every frame this many times (all runs count)")
-    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--json", type=Path, default=None, help="write the figures as JSON here")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from cell.cli_style import check_at_least
+
+    p = build_parser()
     a = p.parse_args(argv)
+    check_at_least(p, a, 1, "--frames", "--objects", "--repeats", "--threads")
     if a.threads:
         import torch
 

@@ -275,25 +275,30 @@ def write_results(folder: Path, setting: BenchSetting, rounds: list[RoundRow]) -
     return s
 
 
-def _plots(folder: Path, rounds: list[RoundRow]) -> None:
+def _plots(folder: Path, rounds: list[RoundRow]) -> dict | None:
+    """``plots.png``: planning-time histogram per stage (only stages that took time; the axis from 0 s) and
+    success rate by objects in the bin. Returns what was drawn (stages, time axis) for the tests."""
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:  # pragma: no cover - matplotlib is a dependency
-        return
+        return None
     attempts = [a for r in rounds for a in r.attempt_rows]
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
-    drawn = False
+    stages = []
+    planned = [a for a in attempts if a.total_s > 0]
+    longest = max((a.total_s for a in planned), default=0.0)
     for st in ("pga_s", "contacts_s", "grasps_s", "total_s"):
-        vals = [getattr(a, st) for a in attempts if a.total_s > 0]
+        vals = [getattr(a, st) for a in planned if getattr(a, st) > 0]  # a stage a planner skips took no time
         if vals:
-            ax[0].hist(vals, bins=30, histtype="step", label=st[:-2])
-            drawn = True
+            ax[0].hist(vals, bins=np.linspace(0.0, longest * 1.02, 31), histtype="step", label=st[:-2])
+            stages.append(st)
+    ax[0].set_xlim(0.0, longest * 1.05 if longest > 0 else 1.0)
     ax[0].set_xlabel("planning time (s)")
     ax[0].set_ylabel("attempts")
-    if drawn:
+    if stages:
         ax[0].legend()
     by_left: dict[int, list[bool]] = {}
     for a in attempts:
@@ -303,9 +308,14 @@ def _plots(folder: Path, rounds: list[RoundRow]) -> None:
     ax[1].set_xlabel("objects in the bin before the attempt")
     ax[1].set_ylabel("success rate")
     ax[1].set_ylim(0, 1.05)
+    from matplotlib.ticker import MaxNLocator
+
+    ax[1].xaxis.set_major_locator(MaxNLocator(integer=True))
     fig.tight_layout()
     fig.savefig(folder / "plots.png", dpi=100)
+    drawn = {"stages": stages, "time_axis": tuple(float(v) for v in ax[0].get_xlim())}
     plt.close(fig)
+    return drawn
 
 
 def run_bench(setting: BenchSetting, out: Path, workers: int = 1, resume: Path | None = None,
@@ -355,6 +365,9 @@ def _progress(progress, done: int, total: int, t0: float, new: int) -> None:
     el = time.perf_counter() - t0
     rate = new / el if el > 0 and new > 0 else 0.0
     eta = (total - done) / rate if rate > 0 else float("nan")
+    if hasattr(progress, "rounds_done"):  # a progress bar (the command line's)
+        progress.rounds_done(done, total)
+        return
     progress(f"round {done}/{total}  {rate * 60:.1f} rounds/min  ETA {eta / 60:.1f} min")
 
 
@@ -415,27 +428,100 @@ def fig7_plot(folders: list[Path], out: Path) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m sim_backend.bench", description=__doc__.splitlines()[0])
+class _RoundBar:
+    """The bench's progress bar (tqdm, with ETA), one step per finished round; ``--quiet``: nothing."""
+
+    def __init__(self, quiet: bool, label: str) -> None:
+        self.quiet, self.label, self.bar = quiet, label, None
+
+    def rounds_done(self, done: int, total: int) -> None:
+        if self.quiet:
+            return
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=0, desc=self.label, unit="round", dynamic_ncols=True)
+        self.bar.n = done
+        if done >= total:
+            self.close()  # draws the finished bar, once
+        else:
+            self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+    def __call__(self, text: str) -> None:
+        if not self.quiet:
+            print(text)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from cell.cli_style import add_quiet, parser
+
+    p = parser("python -m sim_backend.bench", __doc__.split(":", 1)[1].strip().split("\n\n")[0],
+               epilog=METRICS_HELP)
     p.add_argument("--planner", default=DEFAULT_PLANNER,
-                   help=f"{', '.join(planner_names())} or package.module:callable (default {DEFAULT_PLANNER})")
-    p.add_argument("--objects", type=int, default=10)
-    p.add_argument("--rounds", type=int, default=100)
-    p.add_argument("--seed", type=int, default=0)
+                   help=f"{', '.join(planner_names())} or package.module:callable")
+    p.add_argument("--objects", type=int, default=10, help="objects dropped into the bin per round (at least 1)")
+    p.add_argument("--rounds", type=int, default=100, help="rounds (seeded scenes; at least 1)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first round's scene (round i: seed + i)")
     p.add_argument("--no-bin", action="store_true", help="a flat tray of the same floor, no walls")
-    p.add_argument("--noise", choices=("on", "off"), default="on")
-    p.add_argument("--objects-split", choices=("all", "train", "val", "test"), default="all")
-    p.add_argument("--max-attempts", type=int, default=None, help="per round (default 2 x objects + 5)")
+    p.add_argument("--noise", choices=("on", "off"), default="on", help="simulated depth noise")
+    p.add_argument("--objects-split", choices=("all", "train", "val", "test"), default="all",
+                   help="which object set the scenes draw from")
+    p.add_argument("--max-attempts", type=int, default=None, help="per round (default: 2 x objects + 5)")
     p.add_argument("--first-only", action="store_true", help="only each round's first attempt (Fig. 7 left)")
     p.add_argument("--planner-timeout", type=float, default=30.0, help="s; a slower plan is a failed attempt")
-    p.add_argument("--config", default=None, help="cell TOML config the rounds start from")
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--out", type=Path, default=Path("bench_results"))
+    p.add_argument("--config", default=None, help="cell TOML config the rounds start from (default: the "
+                                                  "built-in defaults)")
+    p.add_argument("--workers", type=int, default=1, help="rounds run in parallel, one process each")
+    p.add_argument("--out", type=Path, default=Path("bench_results"),
+                   help="parent folder of the timestamped result folder")
     p.add_argument("--resume", type=Path, default=None, help="finish an interrupted result folder")
     p.add_argument("--compare", type=Path, nargs="+", default=None, help="print result folders side by side")
     p.add_argument("--experiment", choices=("table1", "fig7", "ablation", "noise", "objects"), default=None,
                    help="run one of the paper's experiments (several settings) from these options")
+    add_quiet(p, "no progress bar")
+    return p
+
+
+#: What the figures of the table mean (under --help and in docs/commands.md).
+METRICS_HELP = """\
+the table's figures:
+  success rate     attempts whose object was held after lift and transport / attempts
+  collision-free   attempts whose gripper and arm touched neither the bin nor a non-target object before the
+                   gripper closed / attempts (a collision during lift or transport does not count against it)
+  completion       objects removed / objects placed, over all rounds
+  first-grasp      success of each round's first attempt (the paper's Fig. 7 left)
+  plan p50/p95     planning wall time per attempt, by stage
+"""
+
+
+def _remove_unfinished(out: Path, before: set[Path]) -> None:
+    """Result folders this command made that hold no finished round (a start that failed): removed."""
+    import shutil
+
+    if not out.is_dir():
+        return
+    for f in set(out.iterdir()) - before:
+        if f.is_dir() and (f / "setting.json").is_file() and not any((f / "rounds").glob("*.json")):
+            shutil.rmtree(f, ignore_errors=True)
+    if not before and not any(out.iterdir()):
+        out.rmdir()
+
+
+def main(argv: list[str] | None = None) -> int:
+    from cell.cli_style import check_at_least
+
+    p = build_parser()
     args = p.parse_args(argv)
+    check_at_least(p, args, 1, "--objects", "--rounds", "--workers", "--max-attempts")
+    if args.planner_timeout <= 0:
+        p.error(f"--planner-timeout must be above 0 s, got {args.planner_timeout}")
+    if args.resume is not None and not (args.resume / "setting.json").is_file():
+        p.error(f"--resume {args.resume}: not a result folder of this benchmark (no setting.json)")
     if args.compare:
         print(compare(args.compare))
         return 0
@@ -443,9 +529,11 @@ def main(argv: list[str] | None = None) -> int:
                            with_bin=not args.no_bin, noise=args.noise == "on", objects_split=args.objects_split,
                            max_attempts=args.max_attempts, planner_timeout_s=args.planner_timeout,
                            first_only=args.first_only, config=args.config)
+    before = set(args.out.iterdir()) if args.out.is_dir() else set()
+    bar = _RoundBar(args.quiet, f"{setting.planner} {setting.objects} obj")
     try:
         if args.experiment:
-            folders = [run_bench(st, args.out, workers=args.workers)[0]
+            folders = [run_bench(st, args.out, workers=args.workers, progress=bar)[0]
                        for st in experiment_settings(args.experiment, setting)]
             table = compare(folders)
             stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
@@ -456,8 +544,10 @@ def main(argv: list[str] | None = None) -> int:
             print(table)
             print(f"results: {summary_md}")
             return 0
-        folder, s = run_bench(setting, args.out, workers=args.workers, resume=args.resume)
+        folder, s = run_bench(setting, args.out, workers=args.workers, resume=args.resume, progress=bar)
     except CellError as err:
+        bar.close()
+        _remove_unfinished(args.out, before)
         print(f"error: {err}", file=sys.stderr)
         return 2
     print((folder / "table.md").read_text())

@@ -663,20 +663,22 @@ def run_datagen(spec: DatagenSpec, out: Path | str, workers: int | None = None, 
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m sim_backend.datagen", description=(
+    from cell.cli_style import add_quiet, parser
+
+    p = parser("python -m sim_backend.datagen", (
         "Make the synthetic training data of PGAs-Net (pga: labelled depth tiles) or O-PointNet (contacts: "
         "labelled PGA point clouds) from seeded sim scenes. Resumable: rerun the same command to finish it."))
-    p.add_argument("kind", choices=KINDS)
+    p.add_argument("kind", choices=KINDS, help="pga: labelled depth tiles; contacts: labelled PGA point clouds")
     p.add_argument("--out", required=True, type=Path, help="data set directory (manifest.json + shards)")
     p.add_argument("--scenes", type=int, default=None,
                    help="scenes (depth images) in the data set; default the paper's: pga 5000, contacts 15000")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the data set (shard i's scenes follow from it)")
     p.add_argument("--workers", type=int, default=None, help="local worker processes (default: all cores)")
     p.add_argument("--ray", metavar="ADDRESS", default=None,
                    help="run the shards on a Ray cluster (ray.init(address=...)); 'local' starts a local instance")
     p.add_argument("--split", choices=SPLITS, default="train", help="object split the scenes draw from")
-    p.add_argument("--objects-min", type=int, default=1)
-    p.add_argument("--objects-max", type=int, default=30)
+    p.add_argument("--objects-min", type=int, default=1, help="fewest objects dropped per scene")
+    p.add_argument("--objects-max", type=int, default=30, help="most objects dropped per scene")
     p.add_argument("--no-collision-checks", action="store_true",
                    help="contacts: no free-space tests in the labels (the paper's ablation)")
     p.add_argument("--free-radius-floor", type=float, default=None, metavar="M",
@@ -685,16 +687,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--labels-from", choices=("clean", "noisy"), default="clean",
                    help="depth the step-1 rule labels (and ranks PGAs) on; inputs are always noisy")
     p.add_argument("--points", type=int, default=2048, help="contacts: points per cloud")
-    p.add_argument("--scenes-per-shard", type=int, default=20)
+    p.add_argument("--scenes-per-shard", type=int, default=20, help="scenes per shard file (the unit of work "
+                                                                    "and of resuming)")
     p.add_argument("--captures-per-drop", type=int, default=1,
                    help="scenes made from one drop, removing 1-3 visible objects between captures")
-    p.add_argument("--config", type=Path, default=None, help="cell TOML (bin, camera, gripper, perception)")
+    p.add_argument("--config", type=Path, default=None, help="cell TOML (bin, camera, gripper, perception; "
+                                                             "default: the built-in defaults)")
     p.add_argument("--physics-hz", type=int, default=None,
                    help="physics rate of the drops (default: the cell's sim.physics_hz, 240; 120 settles ~2.5x faster)")
     p.add_argument("--pga-model", type=Path, default=None,
                    help="contacts: choose PGAs with a trained PGAs-Net (not implemented yet)")
-    p.add_argument("--max-shards", type=int, default=None, help="stop after making this many new shards")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--max-shards", type=int, default=None, help="stop after making this many new shards "
+                                                                "(default: all)")
+    add_quiet(p, "no progress bar")
     return p
 
 
@@ -716,13 +721,18 @@ def spec_from_args(a: argparse.Namespace) -> DatagenSpec:
 
 
 def main(argv: list[str] | None = None) -> int:
-    a = build_parser().parse_args(argv)
+    from cell.cli_style import check_at_least
+
+    p = build_parser()
+    a = p.parse_args(argv)
+    check_at_least(p, a, 1, "--scenes", "--workers", "--objects-min", "--points", "--scenes-per-shard",
+                   "--captures-per-drop", "--physics-hz", "--max-shards")
     try:
         spec = spec_from_args(a)
         m = run_datagen(spec, a.out, workers=a.workers, ray_address=a.ray, progress=not a.quiet,
                         max_new_shards=a.max_shards)
     except CellError as err:
-        print(f"datagen: {err}", file=sys.stderr)
+        print(f"error: {err}", file=sys.stderr)
         return 2
     what = "tiles" if spec.kind == "pga" else "clouds"
     print(f"{spec.kind}: {m['scenes']} scenes, {m['samples']} {what}, positive fraction "

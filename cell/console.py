@@ -204,38 +204,124 @@ def _fmt(v: float | None, unit: str = "", pct: bool = False) -> str:
     return f"{v:.1%}" if pct else f"{v:.2f}{unit}"
 
 
-def render(s: ConsoleSnapshot):
-    """The whole screen as one rich renderable."""
+def _subtree_end(nodes: list[NodeView], i: int) -> int:
+    j = i + 1
+    while j < len(nodes) and nodes[j].depth > nodes[i].depth:
+        j += 1
+    return j
+
+
+def _running_path(nodes: list[NodeView]) -> set[int]:
+    """Indices of the root, the deepest running node and every node between them."""
+    path = {0} if nodes else set()
+    running = [i for i, n in enumerate(nodes) if n.status == "RUNNING"]
+    if not running:
+        return path
+    i = running[-1]  # pre-order: the last running node is the deepest of the running chain
+    path.add(i)
+    depth = nodes[i].depth
+    for k in range(i - 1, -1, -1):
+        if nodes[k].depth < depth:
+            path.add(k)
+            depth = nodes[k].depth
+    return path
+
+
+#: How far the tree is folded: 0 only branches not entered; 1 the running path with the running node's siblings;
+#: 2 the running path with the running node's children.
+FOLD_LEVELS = (0, 1, 2)
+
+
+def fold_tree(nodes: tuple[NodeView, ...] | list[NodeView], level: int = 0) -> list[tuple[NodeView, int]]:
+    """The nodes to draw at fold ``level`` and, for each, how many nodes below it are not drawn."""
+    nodes = list(nodes)
+    path = _running_path(nodes)
+    deepest = max(path) if path else -1
+    deepest_end = _subtree_end(nodes, deepest) if deepest >= 0 else -1
+    parent = max((k for k in path if k < deepest and nodes[k].depth == nodes[deepest].depth - 1), default=-1)
+    parent_end = _subtree_end(nodes, parent) if parent >= 0 else -1
+    keep = [False] * len(nodes)
+    i = 0
+    while i < len(nodes):
+        n = nodes[i]
+        end = _subtree_end(nodes, i)
+        if level == 1:
+            shown = i in path or (parent < i < parent_end and n.depth == nodes[deepest].depth)
+        elif level >= 2:
+            shown = i in path or (deepest < i < deepest_end and n.depth == nodes[deepest].depth + 1)
+        else:
+            shown = True
+        if not shown:
+            i = end
+            continue
+        keep[i] = True
+        folded = end > i + 1 and (
+            (n.status == "INVALID" and all(m.status == "INVALID" for m in nodes[i + 1:end]))
+            or (level >= 1 and i not in path))
+        i = end if folded else i + 1
+    hidden = [0] * len(nodes)
+    kept_above: list[tuple[int, int]] = []  # (depth, index) of the kept ancestors of the node at hand
+    for i, n in enumerate(nodes):
+        while kept_above and kept_above[-1][0] >= n.depth:
+            kept_above.pop()
+        if keep[i]:
+            kept_above.append((n.depth, i))
+        elif kept_above:
+            hidden[kept_above[-1][1]] += 1
+    return [(nodes[i], hidden[i]) for i in range(len(nodes)) if keep[i]]
+
+
+def _tree(nodes: list[tuple[NodeView, int]]):
     tree: Tree | None = None
     stack: list[Tree] = []
-    nodes = list(s.nodes)
-    skip_below: int | None = None
-    for i, n in enumerate(nodes):
-        if skip_below is not None and n.depth > skip_below:
-            continue
-        skip_below = None
+    for n, hidden in nodes:
         sym, style = _STATUS_STYLE.get(n.status, ("?", ""))
         label = Text(f"{sym} {n.name}", style=style)
-        # A branch the cycle has not entered is one line: "· Back off (+4)".
-        below = 0
-        for m in nodes[i + 1:]:
-            if m.depth <= n.depth:
-                break
-            below += 1
-        if below and n.status == "INVALID" and all(m.status == "INVALID" for m in nodes[i + 1:i + 1 + below]):
-            label.append(f" (+{below})", style="dim")
-            skip_below = n.depth
+        if hidden:
+            label.append(f" (+{hidden})", style="dim")  # a folded branch: "· Back off (+4)"
         if n.status in ("RUNNING", "FAILURE"):
             label.append(f"  {n.status.lower()}", style=style)
-        if n.feedback and n.status in ("RUNNING", "FAILURE", "SUCCESS") and n.feedback.lower() != n.status.lower():
-            label.append(f"  {n.feedback}", style="italic cyan" if n.status == "RUNNING" else "dim")
+        fb = n.feedback.strip()
+        for word in ("running", "success", "failure"):  # py_trees' decorators start with the status: not twice
+            if fb.lower().startswith(word) and n.status.lower() == word:
+                fb = fb[len(word):].strip()
+        if fb and n.status in ("RUNNING", "FAILURE", "SUCCESS"):
+            label.append(f"  {fb}", style="italic cyan" if n.status == "RUNNING" else "dim")
         if tree is None:
             tree = Tree(label, guide_style="dim")
             stack = [tree]
             continue
         del stack[n.depth:]
         stack.append(stack[-1].add(label))
+    return tree if tree is not None else Text("(no tree)")
 
+
+def _stats(s: ConsoleSnapshot, compact: bool):
+    g, f, op = s.last_grasp, s.last_failure, s.operator
+    grasp = ("none yet" if g is None else
+             f"score {g.score:.2f}, width {g.width_m * 1000:.0f} mm, height {g.height_m * 1000:.0f} mm")
+    failure = "none" if f is None else f"cycle {f.cycle} {f.kind}: {f.reason}"
+    safety_style = "green" if s.safety == SafetyStatus.NORMAL.value else "bold red"
+    robot = Text.assemble(f"mode {s.robot_mode}, safety ", (s.safety, safety_style),
+                          f"  {s.safety_message}" if s.safety_message else "")
+    running = f"{s.running or '-'}" + (f": {s.running_feedback}" if s.running_feedback else "")
+    flags = [name for name, on in (("paused", op.paused), ("stop requested", op.stop_requested),
+                                   ("abort", op.abort_requested)) if on]
+    times = f"mean {_fmt(s.mean_cycle_s, ' s')}, last {_fmt(s.last_cycle_s, ' s')}"
+    if compact:  # a few lines, each cut to the width: the counters first
+        rows = [
+            Text.assemble(("cycle ", "bold"), f"{s.cycle} ({s.cycles_done} done)  ", ("picks ", "bold"),
+                          f"{s.picks}  ", ("attempts ", "bold"), f"{s.attempts}  ", ("success rate ", "bold"),
+                          _fmt(s.success_rate, pct=True)),
+            Text.assemble(("cycle time ", "bold"), times, "  ", ("operator ", "bold"), ", ".join(flags) or "running"),
+            Text.assemble(("robot ", "bold"), robot),
+            Text.assemble(("running ", "bold"), running),
+            Text.assemble(("last grasp ", "bold"), grasp),
+            Text.assemble(("last failure ", "bold"), failure),
+        ]
+        for r in rows:
+            r.no_wrap, r.overflow = True, "ellipsis"
+        return Group(*rows)
     stats = Table.grid(padding=(0, 2))
     stats.add_column(style="bold")
     stats.add_column()
@@ -243,33 +329,83 @@ def render(s: ConsoleSnapshot):
     stats.add_row("picks", str(s.picks))
     stats.add_row("attempts", str(s.attempts))
     stats.add_row("success rate", _fmt(s.success_rate, pct=True))
-    stats.add_row("cycle time", f"mean {_fmt(s.mean_cycle_s, ' s')}, last {_fmt(s.last_cycle_s, ' s')}")
-    g = s.last_grasp
-    stats.add_row("last grasp", "none yet" if g is None else
-                  f"score {g.score:.2f}, width {g.width_m * 1000:.0f} mm, height {g.height_m * 1000:.0f} mm")
-    f = s.last_failure
-    stats.add_row("last failure", "none" if f is None else f"cycle {f.cycle} {f.kind}: {f.reason}")
-    safety_style = "green" if s.safety == SafetyStatus.NORMAL.value else "bold red"
-    stats.add_row("robot", Text.assemble(f"mode {s.robot_mode}, safety ", (s.safety, safety_style),
-                                         f"  {s.safety_message}" if s.safety_message else ""))
-    stats.add_row("running", f"{s.running or '-'}" + (f": {s.running_feedback}" if s.running_feedback else ""))
-    op = s.operator
-    flags = [name for name, on in (("paused", op.paused), ("stop requested", op.stop_requested),
-                                   ("abort", op.abort_requested)) if on]
+    stats.add_row("cycle time", times)
+    stats.add_row("last grasp", grasp)
+    stats.add_row("last failure", failure)
+    stats.add_row("robot", robot)
+    stats.add_row("running", running)
     stats.add_row("operator", ", ".join(flags) or "running")
+    return stats
+
+
+def _height(console: Console, renderable, width: int) -> int:
+    return len(console.render_lines(renderable, console.options.update(width=width, height=None), pad=False))
+
+
+#: Narrower than this, the counters go above the tree (compact), not beside it.
+SIDE_BY_SIDE_MIN_WIDTH = 110
+
+
+def render(s: ConsoleSnapshot, width: int | None = None, height: int | None = None, clock: str = ""):
+    """The whole screen as one rich renderable. With ``width`` and ``height`` it fits that screen: the banner and
+    the counters on top always, the tree folded to the running branch when space is short (and cut, with a
+    count, if even that does not fit)."""
     keys = "  ".join(f"[{k}] {v}" for k, v in KEYS.items())
-    parts = []
+    foot = Text(keys + (f"    > {s.note}" if s.note else ""), style="dim")
+    if clock:
+        foot = Text.assemble((clock + "  ", "dim"), foot)
     b = banner(s)
-    if b is not None:
-        parts.append(Panel(Text(b[0], style=b[1], justify="center"), style=b[1]))
-    grid = Table.grid(expand=True, padding=(0, 1))
-    grid.add_column(ratio=1)
-    grid.add_column(ratio=1)
-    grid.add_row(Panel(tree if tree is not None else Text("(no tree)"), title="behaviour tree"),
-                 Panel(stats, title="cell"))
-    parts.append(grid)
-    parts.append(Text(keys + (f"    > {s.note}" if s.note else ""), style="dim"))
-    return Group(*parts)
+    top = [Panel(Text(b[0], style=b[1], justify="center"), style=b[1])] if b is not None else []
+    if width is None or height is None:
+        grid = Table.grid(expand=True, padding=(0, 1))
+        grid.add_column(ratio=1)
+        grid.add_column(ratio=1)
+        grid.add_row(Panel(_tree(fold_tree(s.nodes, 0)), title="behaviour tree"),
+                     Panel(_stats(s, compact=False), title="cell"))
+        return Group(*top, grid, foot)
+    measure = Console(file=io.StringIO(), width=width, height=height, color_system=None, force_terminal=False,
+                      legacy_windows=False)
+    foot.no_wrap, foot.overflow = True, "ellipsis"
+    side = width >= SIDE_BY_SIDE_MIN_WIDTH
+    fixed = sum(_height(measure, x, width) for x in top) + 1  # + the key line
+    if side:
+        stats_panel = Panel(_stats(s, compact=False), title="cell")
+        tree_w = (width - 1) // 2
+        budget = height - fixed
+        floor = _height(measure, stats_panel, width - tree_w - 1)
+    else:
+        stats_panel = Panel(_stats(s, compact=True), title="cell")
+        fixed += _height(measure, stats_panel, width)
+        tree_w = width
+        budget = height - fixed
+        floor = 0
+    tree_panel = None
+    if budget < 3:  # no room for a tree panel at all: one line says so
+        tree_panel = Text("(behaviour tree hidden: the terminal is too small)", style="dim", no_wrap=True,
+                          overflow="ellipsis")
+        budget = 10**6
+    for level in FOLD_LEVELS if budget < 10**6 else ():
+        candidate = Panel(_tree(fold_tree(s.nodes, level)), title="behaviour tree" + (" (folded)" if level else ""))
+        if _height(measure, candidate, tree_w) <= budget:
+            tree_panel = candidate
+            break
+    if tree_panel is None:  # even the running path does not fit: its first lines and a count
+        rows = fold_tree(s.nodes, FOLD_LEVELS[-1])
+        inner = max(budget - 2, 1)
+        lines = measure.render_lines(_tree(rows), measure.options.update(width=tree_w - 4, height=None), pad=False)
+        kept = [Text("".join(seg.text for seg in line)) for line in lines[:max(inner - 1, 0)]]
+        kept.append(Text(f"… {len(lines) - len(kept)} more lines (a taller terminal shows the tree)", style="dim"))
+        tree_panel = Panel(Group(*kept), title="behaviour tree (cut)", height=max(budget, 3))
+    if side:
+        grid = Table.grid(expand=True, padding=(0, 1))
+        grid.add_column(ratio=1)
+        grid.add_column(ratio=1)
+        grid.add_row(tree_panel, stats_panel)
+        body = [grid]
+        del floor
+    else:
+        body = [stats_panel, tree_panel]
+    return Group(*top, *body, foot)
 
 
 def render_text(s: ConsoleSnapshot, width: int = 140) -> str:
@@ -330,6 +466,69 @@ class KeyReader:
 # The console
 
 
+class _Screen:
+    """The console's view at the size of the terminal it is drawn on (measured at each redraw, so a resized
+    terminal is followed), with a clock so that a redraw shows the console is alive."""
+
+    def __init__(self, snap: ConsoleSnapshot, t0: float) -> None:
+        self.snap, self.t0 = snap, t0
+
+    def __rich_console__(self, console: Console, options):
+        clock = f"t={time.monotonic() - self.t0:6.1f} s"
+        if not console.is_terminal:  # a pipe or a file has no screen to fit: the whole view
+            yield render(self.snap, clock=clock)
+            return
+        width = options.max_width
+        height = (options.height or console.height) - 1  # the cursor's line: a full screen would scroll
+        yield render(self.snap, width, max(height, 6), clock=clock)
+
+
+class LoadingScreen:
+    """What the console shows while the cell starts (world, planner, devices): each step with its time, the
+    one in progress with a spinner. Transient: it leaves no lines behind when the console takes over."""
+
+    def __init__(self, console: Console | None = None, title: str = "binpick cell: starting") -> None:
+        self.console = console if console is not None else Console()
+        self.title = title
+        self.done: list[tuple[str, float]] = []
+        self.current = ""
+        self._t = time.monotonic()
+        self._live: Live | None = None
+
+    def __rich_console__(self, console: Console, options):
+        from rich.spinner import Spinner
+
+        rows: list = [Text(self.title, style="bold")]
+        rows += [Text(f"  ✔ {what}  ({dt:.1f} s)", style="green") for what, dt in self.done]
+        if self.current:
+            rows.append(Spinner("dots", text=Text(f" {self.current}  ({time.monotonic() - self._t:.1f} s)"),
+                                style="yellow"))
+        height = max((options.height or console.height) - 1, 3)
+        if len(rows) > height:  # a short terminal: the title and the latest steps
+            rows = rows[:1] + rows[len(rows) - height + 1:]
+        yield Group(*rows)
+
+    def start(self) -> "LoadingScreen":
+        self._live = Live(self, console=self.console, auto_refresh=True, refresh_per_second=8, transient=True,
+                          redirect_stdout=False, redirect_stderr=True, vertical_overflow="crop")
+        self._live.start()
+        return self
+
+    def step(self, what: str) -> None:
+        """``what`` starts now (the previous step is done)."""
+        now = time.monotonic()
+        if self.current:
+            self.done.append((self.current, now - self._t))
+        self.current, self._t = what, now
+        if self._live is not None:
+            self._live.refresh()
+
+    def stop(self) -> None:
+        if self._live is not None:
+            self._live.stop()
+            self._live = None
+
+
 class OperatorConsole:
     """Draws the runner's state and turns keys into operator commands.
 
@@ -354,6 +553,7 @@ class OperatorConsole:
         self._live: Live | None = None
         self._keys: KeyReader | None = None
         self.draws = 0
+        self._t0 = time.monotonic()
 
     # -- keys (called on the key thread) -------------------------------------------------------------------
     def handle_key(self, key: str) -> str:
@@ -419,7 +619,7 @@ class OperatorConsole:
         self._last_draw = time.monotonic()
         self.draws += 1
         if self._live is not None:
-            self._live.update(render(snap), refresh=True)
+            self._live.update(_Screen(snap, self._t0), refresh=True)
         return snap
 
     def text(self, width: int = 140) -> str:
@@ -430,8 +630,11 @@ class OperatorConsole:
     def start(self) -> "OperatorConsole":
         if self.hook not in self.runner.tick_hooks:
             self.runner.tick_hooks.append(self.hook)
-        self._live = Live(console=self.console, auto_refresh=False, transient=False, redirect_stdout=True,
-                          redirect_stderr=True, vertical_overflow="visible")
+        # Redrawn from the tick hook, and 4 times a second by Live's own thread (the clock moves even while a
+        # tick blocks, e.g. the first plan); never taller than the terminal (cropped at the bottom if ever).
+        self._t0 = time.monotonic()
+        self._live = Live(console=self.console, auto_refresh=True, refresh_per_second=4, transient=False,
+                          redirect_stdout=True, redirect_stderr=True, vertical_overflow="crop")
         self._live.start()
         self._relog()
         if self.key_fd is not None:

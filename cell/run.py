@@ -110,7 +110,9 @@ class CellRunner:
     """Owns the backend, planner, tree and recorder of one run; ticks the tree cycle by cycle."""
 
     def __init__(self, cfg: CellConfig, planner_name: str = DEFAULT_PLANNER, echo=print, recorder=None,
-                 backend=None, planner_timeout_s: float = 30.0, operator=None, interactive: bool = False):
+                 backend=None, planner_timeout_s: float = 30.0, operator=None, interactive: bool = False,
+                 on_step=None):
+        """``on_step(text)``: told what is being set up, step by step (the console's start screen)."""
         import py_trees
 
         from behaviours.tree import build_tree, init_blackboard
@@ -118,8 +120,12 @@ class CellRunner:
         from planning.planner import GuardedPlanner, as_staged, make_planner
 
         self.cfg, self.echo = cfg, echo
+        step = on_step if on_step is not None else (lambda _text: None)
+        step("building the sim world (pybullet: bin, objects, UR10, gripper, camera)" if cfg.backend == "sim"
+             else "opening the real devices' drivers")
         self.backend = (guard_backend(backend, cfg) if backend is not None
                         else make_backend(cfg, np.random.default_rng(cfg.sim.seed)))
+        step(f"loading the planner '{planner_name}' (network weights)")
         planner = make_planner(planner_name, cfg)
         if not (callable(getattr(planner, "find_pgas", None)) and callable(getattr(planner, "detect_contacts", None))):
             planner = GuardedPlanner(planner, planner_timeout_s)  # a plan-only (e.g. external) planner
@@ -149,6 +155,7 @@ class CellRunner:
         self._last_tree: tuple | None = None
         self._logged_frame = None
         self._logged_plan = None
+        step("connecting to the camera, arm and gripper")
         self.backend.connect()
         oracle = self.backend.oracle
         self.stats = RunStats(objects=oracle.objects_in_bin() if oracle is not None else None)
@@ -572,6 +579,26 @@ def add_live_argument(p: argparse.ArgumentParser) -> None:
                         f"0.0.0.0:8765 (docs/live-view.md). Default: no live view")
 
 
+def _start_loading(cfg: CellConfig):
+    """The console's start screen (what is loading), instead of a blank terminal while the cell sets up."""
+    import os
+
+    from cell.console import LoadingScreen
+
+    if cfg.backend == "sim":
+        # pybullet prints its build time on import (C stderr): keep it off the console's screen.
+        saved = os.dup(2)
+        try:
+            sys.stderr.flush()
+            with open(os.devnull, "wb") as null:
+                os.dup2(null.fileno(), 2)
+                import pybullet  # noqa: F401
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+    return LoadingScreen().start()
+
+
 def draw_tree(cfg: CellConfig) -> str:
     """The cell's behaviour tree drawn by py_trees (``unicode_tree``), built without devices or planner."""
     import py_trees
@@ -658,9 +685,15 @@ def main(argv: list[str] | None = None) -> int:
         echo = (lambda *_: None) if args.quiet else (lambda *a: print(*a, flush=True))  # lines as they happen
         from cell.operator import OperatorCommands
 
-        runner = CellRunner(cfg, args.planner, echo=echo, recorder=rec,
-                            operator=OperatorCommands(auto_confirm=args.confirm_recovery),
-                            interactive=args.console, backend=_faulty_backend(cfg, injector))
+        loading = _start_loading(cfg) if args.console else None
+        try:
+            runner = CellRunner(cfg, args.planner, echo=echo, recorder=rec,
+                                operator=OperatorCommands(auto_confirm=args.confirm_recovery),
+                                interactive=args.console, backend=_faulty_backend(cfg, injector),
+                                on_step=loading.step if loading is not None else None)
+        finally:
+            if loading is not None:
+                loading.stop()
         if injector is not None:
             injector.attach(runner)
         log.info("run_start", backend=cfg.backend, objects=runner.stats.objects, mcap=str(rec.path))

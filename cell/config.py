@@ -164,8 +164,10 @@ class PerceptionConfig(_Section):
     next_pgas: bool = Field(True, description="learned planner: when the top-k PGAs give no grasp clear of "
                             "collisions, search the next k PGAs (PGAs-Net score >= 0.5), and so on")
     cloud_points: int = Field(1024, ge=64, le=8192, description="points per PGA cloud fed to O-PointNet")
-    pga_model: str = Field("perception/models/pgas_net.pt", description="PGAs-Net weights (relative: to the repo)")
-    contact_model: str = Field("perception/models/o_pointnet.pt", description="O-PointNet weights")
+    pga_model: str = Field("perception/models/pgas_net.pt", description="PGAs-Net weights; in a config file a "
+                           "relative path is relative to that file (the default: the shipped weights)")
+    contact_model: str = Field("perception/models/o_pointnet.pt", description="O-PointNet weights; relative "
+                               "like pga_model")
 
     @model_validator(mode="after")
     def _angles(self) -> "PerceptionConfig":
@@ -399,8 +401,22 @@ def parse_config(data: dict, source: str = "<dict>") -> CellConfig:
         raise ConfigError(_format_validation_error(err, source)) from None
 
 
+#: Fields that name files or folders: a relative value in a config file is relative to that file.
+PATH_FIELDS = (("perception", "pga_model"), ("perception", "contact_model"), ("logging", "directory"))
+
+
+def _paths_relative_to(data: dict, folder: Path) -> dict:
+    for section, key in PATH_FIELDS:
+        sec = data.get(section)
+        if isinstance(sec, dict) and isinstance(sec.get(key), str) and sec[key]:
+            value = Path(sec[key]).expanduser()
+            sec[key] = str(value if value.is_absolute() else folder / value)
+    return data
+
+
 def load_config(path: str | Path | None) -> CellConfig:
-    """Read and validate a TOML config; ``None`` gives the defaults."""
+    """Read and validate a TOML config; ``None`` gives the defaults. Relative paths in the file (model files,
+    the log folder: ``PATH_FIELDS``) are made relative to the file's folder, wherever the command runs."""
     if path is None:
         return CellConfig()
     p = Path(path)
@@ -411,7 +427,7 @@ def load_config(path: str | Path | None) -> CellConfig:
         data = tomllib.loads(p.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ConfigError(f"config file {p} is not valid TOML: {err}; fix the syntax at that line") from None
-    return parse_config(data, str(p))
+    return parse_config(_paths_relative_to(data, p.resolve().parent), str(p))
 
 
 def default_intrinsics(cam: CameraConfig):

@@ -240,7 +240,7 @@ def summarize(run: RunLog, window: int | None = None) -> dict[str, Any]:
         "file": str(run.path),
         "complete": not run.truncated,
         "truncated_detail": run.detail if run.truncated else "",
-        "metadata": {k: v for k, v in run.metadata.items() if k != "config"},
+        "metadata": {k: _typed(v) for k, v in run.metadata.items() if k != "config"},
         "cycles": n,
         "picked": picked,
         "attempts": attempts,
@@ -252,11 +252,26 @@ def summarize(run: RunLog, window: int | None = None) -> dict[str, Any]:
         "duration_s": (all_msgs[-1].log_time_ns - t0) / 1e9 if all_msgs else 0.0,
         "outcomes": dict(outcomes.most_common()),
         "failure_reasons": [{"kind": k, "reason": r, "count": c} for (k, r), c in reasons.most_common()],
+        # Every attempt but the last of its cycle failed and was backed off: they count in the success rate.
+        "retried_attempts": sum(max(int(r.get("attempts") or 0) - 1, 0) for r in recs),
         "timings": timings,
         "success_over_time": over_time,
         "faults": {"cycles": fault_cycles, "safety_events": safety, "log": logs,
                    "recoveries": rs.get("recoveries")},
     }
+
+
+def _typed(v: Any) -> Any:
+    """An MCAP metadata value (always text) as the number or flag it spells, else the text."""
+    if not isinstance(v, str):
+        return v
+    if re.fullmatch(r"-?\d+", v):
+        return int(v)
+    if re.fullmatch(r"-?(\d+\.\d*|\.\d+)([eE][-+]?\d+)?", v):
+        return float(v)
+    if v in ("true", "false"):
+        return v == "true"
+    return v
 
 
 def _f(v, unit: str = "", pct: bool = False, nd: int = 3) -> str:
@@ -275,8 +290,11 @@ def format_summary(s: dict) -> str:
              f"logged {s['duration_s']:.1f} s",
              f"  stopped because {s['stop_reason']}", "", "outcomes"]
     lines += [f"  {k:<12s} {v:4d}" for k, v in s["outcomes"].items()]
-    lines += ["", "failure reasons (numbers as #)"]
+    lines += ["", "failure reasons: cycles that ended without a pick (numbers as #)"]
     lines += [f"  {r['count']:4d}  {r['kind']:<11s} {r['reason']}" for r in s["failure_reasons"]] or ["  none"]
+    if s["retried_attempts"]:
+        lines.append(f"  {s['retried_attempts']:4d}  attempts failed, backed off and retried within their cycle "
+                     "(they count in the success rate: picked / attempts)")
     lines += ["", "timings (s)          p50      p95     n"]
     for st, v in s["timings"].items():
         lines.append(f"  {st:<16s} {_f(v['p50']):>8s} {_f(v['p95']):>8s} {v['n']:5d}")
@@ -365,10 +383,21 @@ def _candidates(c: CycleLog) -> list[tuple[np.ndarray, np.ndarray, float, float]
     return out
 
 
-def _tree_timeline(c: CycleLog) -> list[tuple[float, str, str, str]]:
+def _tree_state_before(run: RunLog, n: int) -> dict[str, str]:
+    """Each node's status in the last /tree/status before cycle ``n`` (the previous cycle's end)."""
+    for c in reversed([c for c in run.cycles if c.cycle < n]):
+        trees = c.topic("/tree/status")
+        if trees:
+            return {x["name"]: x["status"] for x in trees[-1].data.get("nodes", [])}
+    return {}
+
+
+def _tree_timeline(c: CycleLog, before: dict[str, str] | None = None) -> list[tuple[float, str, str, str]]:
     """(t from cycle start, node, status, feedback) whenever a leaf node's status changed (INVALID left out: a
-    node reset for the next cycle). A node that started and finished within one tick shows only its end."""
-    seen: dict[str, str] = {}
+    node reset for the next cycle). A node that started and finished within one tick shows only its end.
+    ``before``: the statuses the cycle started from (py_trees keeps a node's last status until it runs again, so
+    without them every node would seem to change at the cycle's first snapshot)."""
+    seen: dict[str, str] = dict(before or {})
     out = []
     t0 = c.t_start_ns
     composites = {"Cell", "Pick cycle", "Try candidates", "Attempt or back off", "Attempt", "Back off"}
@@ -407,7 +436,8 @@ def cycle_report(run: RunLog, n: int) -> dict[str, Any]:
                   "selected": [t for t in tile_list if t["selected"]],
                   "best": sorted(tile_list, key=lambda t: -(t["score"] or 0))[:5]},
         "candidates_drawn": len(_candidates(c)),
-        "tree": [{"t_s": t, "node": name, "status": st, "feedback": fb} for t, name, st, fb in _tree_timeline(c)],
+        "tree": [{"t_s": t, "node": name, "status": st, "feedback": fb}
+                 for t, name, st, fb in _tree_timeline(c, _tree_state_before(run, n))],
         "log": [{"t_s": (m.log_time_ns - t0) / 1e9, "level": _LOG_LEVEL_NAMES.get(int(m.data.level), "?"),
                  "message": str(m.data.message)} for m in c.topic("/log") if hasattr(m.data, "level")],
         "robot": {"states": len(states), "tcp_samples": len(path),
@@ -444,8 +474,15 @@ def format_cycle(r: dict) -> str:
             lines.append(f"  planner's choice: contact {np.round(ch['contact'], 3).tolist()} width "
                          f"{ch['width'] * 1000:.0f} mm score {_f(ch['score'], nd=2)} tile {ch['tile_index']}")
     tl = r["tiles"]
-    lines.append("  best tiles: " + ", ".join(f"#{x['index']} {_f(x['score'], nd=2)} ({x['n_couples']} couples"
-                                               f"{', selected' if x['selected'] else ''})" for x in tl["best"]))
+    # The rule-based step 1 counts antipodal couples per tile; PGAs-Net gives a score only (no couples counted).
+    counted = any(x["n_couples"] for x in tl["best"])
+
+    def tile_text(x: dict) -> str:
+        notes = ([f"{x['n_couples']} couples"] if counted else []) + (["selected"] if x["selected"] else [])
+        return f"#{x['index']} {_f(x['score'], nd=2)}" + (f" ({', '.join(notes)})" if notes else "")
+
+    lines.append("  best tiles" + ("" if counted else " (score; this planner counts no couples)") + ": "
+                 + ", ".join(tile_text(x) for x in tl["best"]))
     lines.append("  tree:")
     lines += [f"    +{e['t_s']:6.2f}s  {e['node']:<32s} {e['status'].lower():<8s} {e['feedback']}" for e in r["tree"]]
     if r["log"]:
@@ -466,22 +503,56 @@ def _project(frame, pts_base: np.ndarray) -> np.ndarray | None:
     return np.stack([K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]], axis=1)
 
 
+def executed_and_first_choice(c: CycleLog):
+    """(the grasp the cycle executed: its last attempt's, from /cycle/summary; the planner's first choice, from
+    /planning/plan, or None when it is the same grasp)."""
+    executed = _grasp_from_record(c.summary.get("grasp"))
+    plan = c.topic("/planning/plan")
+    first = _grasp_from_record(plan[-1].data.get("chosen")) if plan else None
+    if executed is not None and first is not None and np.allclose(executed.contact, first.contact) and \
+            abs(executed.width - first.width) < 1e-9:
+        first = None
+    return executed, first
+
+
+def tile_labels(tiles: list[dict], font_h: int = 11, char_w: int = 7) -> list[tuple[dict, tuple[int, int, int, int]]]:
+    """The tiles whose score is written and the text box (x0, y0, x1, y1) of each: selected tiles first, then
+    PGAs by score; a label that would overlap one already placed is left out (tiles overlap, their centres
+    crowd), so no two scores are drawn over each other."""
+    order = sorted((t for t in tiles if t["is_pga"] or t["selected"]),
+                   key=lambda t: (not t["selected"], -(t["score"] or 0.0)))
+    placed: list[tuple[dict, tuple[int, int, int, int]]] = []
+    for t in order:
+        w = char_w * 4 + 4
+        x0 = (t["col0"] + t["col1"]) // 2 - w // 2
+        y0 = (t["row0"] + t["row1"]) // 2 - font_h // 2
+        box = (x0, y0, x0 + w, y0 + font_h + 2)
+        if any(box[0] < b[2] and b[0] < box[2] and box[1] < b[3] and b[1] < box[3] for _t, b in placed):
+            continue
+        placed.append((t, box))
+    return placed
+
+
 def _draw_overlay(img: np.ndarray, c: CycleLog, frame) -> np.ndarray:
-    """Tiles with scores, candidate grasps (orange, brighter = higher score) and the chosen one (green)."""
+    """Tiles with scores, candidate grasps (orange, brighter = higher score), the grasp the cycle executed (green)
+    and the planner's first choice when the cycle executed another one (white)."""
     import cv2
 
     out = img.copy()
     tiles = c.topic("/perception/pga_tiles")
-    # Tiles overlap, so only PGAs are outlined (thin yellow; the selected ones thick green), each score written
-    # at its tile's centre.
+    # Tiles overlap, so only PGAs are outlined (thin yellow; the selected ones thick green); scores are written
+    # where they do not cover one another (tile_labels).
     listed = sorted(tiles[-1].data.get("tiles", []) if tiles else [], key=lambda t: t["selected"])
     for t in listed:
         if not (t["is_pga"] or t["selected"]):
             continue
-        colour, th, fs = ((60, 220, 60), 2, 0.45) if t["selected"] else ((0, 200, 255), 1, 0.32)
+        colour, th = ((60, 220, 60), 2) if t["selected"] else ((0, 200, 255), 1)
         cv2.rectangle(out, (t["col0"], t["row0"]), (t["col1"] - 1, t["row1"] - 1), colour, th)
-        centre = ((t["col0"] + t["col1"]) // 2 - 12, (t["row0"] + t["row1"]) // 2 + 4)
-        cv2.putText(out, f"{(t['score'] or 0):.2f}", centre, cv2.FONT_HERSHEY_SIMPLEX, fs, colour, 1, cv2.LINE_AA)
+    for t, (x0, y0, x1, y1) in tile_labels(listed):
+        colour = (60, 220, 60) if t["selected"] else (0, 200, 255)
+        cv2.rectangle(out, (x0, y0), (x1, y1), (0, 0, 0), -1)
+        cv2.putText(out, f"{(t['score'] or 0):.2f}", (x0 + 2, y1 - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.36, colour, 1,
+                    cv2.LINE_AA)
     for centre, b, w, score in _candidates(c):
         uv = _project(frame, np.stack([centre - w / 2 * b, centre + w / 2 * b]))
         if uv is None:
@@ -489,20 +560,49 @@ def _draw_overlay(img: np.ndarray, c: CycleLog, frame) -> np.ndarray:
         shade = float(np.clip(score, 0, 1)) if np.isfinite(score) else 0.3
         colour = (0, int(80 + 100 * shade), 255)  # BGR orange
         cv2.line(out, tuple(int(v) for v in uv[0]), tuple(int(v) for v in uv[1]), colour, 1, cv2.LINE_AA)
-    plan = c.topic("/planning/plan")
-    chosen = _grasp_from_record(plan[-1].data.get("chosen")) if plan else None
-    if chosen is not None:
-        uv = _project(frame, np.stack([chosen.contact, chosen.contact + chosen.width * chosen.baseline]))
-        if uv is not None:
-            a, b = (tuple(int(v) for v in p) for p in uv)
-            cv2.line(out, a, b, (40, 255, 40), 2, cv2.LINE_AA)
-            for p in (a, b):
-                cv2.circle(out, p, 5, (40, 255, 40), 2, cv2.LINE_AA)
-            cv2.putText(out, f"chosen {chosen.width * 1000:.0f} mm", (a[0] + 8, a[1] - 8), cv2.FONT_HERSHEY_SIMPLEX,
-                        0.45, (40, 255, 40), 1, cv2.LINE_AA)
+    executed, first = executed_and_first_choice(c)
+    for g, colour, label in ((first, (255, 255, 255), "first choice"), (executed, (40, 255, 40), "executed")):
+        if g is None:
+            continue
+        uv = _project(frame, np.stack([g.contact, g.contact + g.width * g.baseline]))
+        if uv is None:
+            continue
+        a, b = (tuple(int(v) for v in p) for p in uv)
+        cv2.line(out, a, b, colour, 2, cv2.LINE_AA)
+        for p in (a, b):
+            cv2.circle(out, p, 5, colour, 2, cv2.LINE_AA)
+        cv2.putText(out, f"{label} {g.width * 1000:.0f} mm", (a[0] + 8, a[1] - 8), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.45, colour, 1, cv2.LINE_AA)
     cv2.putText(out, f"cycle {c.cycle}: {c.summary.get('kind')}", (8, out.shape[0] - 10), cv2.FONT_HERSHEY_SIMPLEX,
                 0.55, (255, 255, 255), 1, cv2.LINE_AA)
     return out
+
+
+def depth_colour_bar(height: int, lo_m: float, hi_m: float, width: int = 70) -> np.ndarray:
+    """A vertical colour bar for the depth picture (near at the top, as bright as on the image), labelled in m."""
+    import cv2
+
+    ramp = np.linspace(255, 0, height).astype(np.uint8)[:, None].repeat(18, axis=1)  # near (bright) on top
+    bar = np.zeros((height, width, 3), np.uint8)
+    bar[:, 4:22] = cv2.applyColorMap(ramp, cv2.COLORMAP_VIRIDIS)
+    for frac in (0.0, 0.25, 0.5, 0.75, 1.0):
+        y = int(round(frac * (height - 1)))
+        depth = lo_m + frac * (hi_m - lo_m)
+        cv2.line(bar, (22, y), (26, y), (255, 255, 255), 1)
+        cv2.putText(bar, f"{depth:.3f}", (28, min(max(y + 4, 10), height - 3)), cv2.FONT_HERSHEY_SIMPLEX, 0.33,
+                    (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(bar, "depth m", (2, height - 16 if height > 40 else height - 2), cv2.FONT_HERSHEY_SIMPLEX, 0.3,
+                (200, 200, 200), 1, cv2.LINE_AA)
+    return bar
+
+
+def path_markers(ax, path2d: np.ndarray) -> tuple:
+    """Start (a large open ring, drawn on top) and end (a small filled square): a cycle starts and ends at home,
+    so the two coincide and the start must stay visible around the end."""
+    end, = ax.plot(path2d[-1, 0], path2d[-1, 1], "s", color="tab:red", ms=5, zorder=4, label="end")
+    start, = ax.plot(path2d[0, 0], path2d[0, 1], "o", mfc="none", mec="tab:green", mew=2, ms=13, zorder=5,
+                     label="start")
+    return start, end
 
 
 def write_cycle_pictures(run: RunLog, n: int, out: Path) -> list[Path]:
@@ -524,7 +624,10 @@ def write_cycle_pictures(run: RunLog, n: int, out: Path) -> list[Path]:
         depth_bgr[~valid] = 0
         for name, img in (("depth", depth_bgr), ("color", cv2.cvtColor(np.asarray(frame.color), cv2.COLOR_RGB2BGR))):
             p = out / f"cycle-{n}-{name}.png"
-            cv2.imwrite(str(p), _draw_overlay(img, c, frame))
+            pic = _draw_overlay(img, c, frame)
+            if name == "depth":  # what the colours mean: near bright, far dark, in metres from the camera
+                pic = np.hstack([pic, depth_colour_bar(pic.shape[0], float(lo), float(hi))])
+            cv2.imwrite(str(p), pic)
             written.append(p)
     path = _tcp_path(c)
     if len(path):
@@ -539,8 +642,7 @@ def write_cycle_pictures(run: RunLog, n: int, out: Path) -> list[Path]:
         sx, sy, h = cfg.bin.size_x, cfg.bin.size_y, cfg.bin.wall_height
         for ax, (i, j), lab in ((axes[0], (0, 1), ("x (m)", "y (m)")), (axes[1], (0, 2), ("x (m)", "z (m)"))):
             ax.plot(path[:, i], path[:, j], "-", color="tab:blue", lw=1.5, label="TCP")
-            ax.plot(path[0, i], path[0, j], "o", color="tab:green", label="start")
-            ax.plot(path[-1, i], path[-1, j], "s", color="tab:red", label="end")
+            path_markers(ax, path[:, [i, j]])
             if j == 1:
                 ax.add_patch(plt.Rectangle((cx - sx / 2, cy - sy / 2), sx, sy, fill=False, ec="k", lw=1, label="bin"))
             else:
@@ -567,6 +669,13 @@ def write_cycle_pictures(run: RunLog, n: int, out: Path) -> list[Path]:
 # Plots over the run
 
 
+def _cycle_axis(ax) -> None:
+    """Cycles are whole numbers: ticks only at integers."""
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+
+
 def write_plots(run: RunLog, out: Path) -> list[Path]:
     import matplotlib
 
@@ -588,6 +697,7 @@ def write_plots(run: RunLog, out: Path) -> list[Path]:
         ax.bar(cyc, vals, bottom=bottom, color=colour, label=key[:-2])
         bottom += vals
     ax.plot(cyc, [s["cycle_s"] or 0.0 for s in st], "k.-", label="cycle (wall)")
+    _cycle_axis(ax)
     ax.set_xlabel("cycle")
     ax.set_ylabel("s")
     ax.set_title(f"{run.path.name}: stage timings per cycle")
@@ -606,6 +716,7 @@ def write_plots(run: RunLog, out: Path) -> list[Path]:
     colours = {"picked": "tab:green", "bin_empty": "tab:gray", "aborted": "tab:orange"}
     ax.scatter(cyc, ys, c=[colours.get(k, "tab:red") for k in kinds], s=40, zorder=3)
     ax.set_yticks(range(len(order)), order)
+    _cycle_axis(ax)
     ax.set_xlabel("cycle")
     ax.set_title(f"{run.path.name}: outcomes and success rate")
     ax2 = ax.twinx()
@@ -765,6 +876,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
         run = load_run(args.mcap)
+        if not run.cycles and run.run_summary is None:
+            size = args.mcap.stat().st_size
+            raise InputError(
+                f"{args.mcap} ({size} bytes) holds no finished cycle and no run summary: "
+                + (f"it ends early ({run.detail or 'no footer'}), so the run was killed before its first cycle "
+                   "ended or the file was cut short" if run.truncated else "the run recorded nothing")
+                + ". Nothing to report. Fix: pass the MCAP of a run that finished at least one cycle (logs/run-...)")
         if run.truncated:
             print(run.warning(), file=sys.stderr)
         out_dir = args.out or args.mcap.with_name(f"{args.mcap.stem}-postmortem")

@@ -55,25 +55,47 @@ def save_weights(model: torch.nn.Module, arch: str, hparams: dict, path: str | P
     return path
 
 
+#: The project's root: the shipped weights live under it (perception/models).
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _restore_hint(path: Path) -> str:
+    """How to get a missing/damaged file back: from git only when it is a file of this repository."""
+    try:
+        rel = path.resolve().relative_to(ROOT)
+    except ValueError:
+        return ""
+    if not (ROOT / ".git").exists():
+        return ""
+    return f"restore it from the repository (git checkout -- {rel}, in {ROOT}) or "
+
+
 def load_weights(path: str | Path, arch: str, expect: dict | None = None,
-                 device: str | torch.device = "cpu") -> tuple[torch.nn.Module, dict]:
+                 device: str | torch.device = "cpu", field: str | None = None) -> tuple[torch.nn.Module, dict]:
     """The network stored in ``path`` in eval mode, and its ``meta``. ``expect``: hparams that must match
-    (e.g. the tile size or the width bins the config uses)."""
+    (e.g. the tile size or the width bins the config uses). ``field``: the config field that named the file
+    (put in the messages)."""
     path = Path(path)
     hint = f"train one with `{TRAIN_HINT.get(arch, 'python -m perception.train')}` (see its model card)"
+    where = f"{field} = {str(path)!r}: " if field else ""
+    fix_field = (f"; or point {field} at another file (a relative path in a config file is relative to that "
+                 f"file), or delete the field to use the shipped weights" if field else "")
     if not path.is_file():
-        raise WeightsError(f"{arch} weights file {path} does not exist: restore it from the repository "
-                           f"(git checkout -- {path}) or {hint}")
+        raise WeightsError(f"{where}{arch} weights file {path} does not exist: {_restore_hint(path)}{hint}"
+                           f"{fix_field}")
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # noqa: BLE001 - torch raises many kinds for a bad file
-        raise WeightsError(f"{arch} weights file {path} is not readable ({type(err).__name__}: {err}); it is "
-                           f"truncated or corrupt: restore it from the repository or {hint}") from None
+    except Exception as err:  # noqa: BLE001 - torch raises many kinds for a bad file; its text is for torch devs
+        raise WeightsError(f"{where}{path} is not a weights file (PyTorch cannot load it: {type(err).__name__}); "
+                           f"it is another kind of file, or truncated or corrupt. Fix: "
+                           f"{_restore_hint(path)}{hint}{fix_field}") from None
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
-        raise WeightsError(f"{path} is not a binpick weights file (format {blob.get('format') if isinstance(blob, dict) else type(blob).__name__!r}); {hint}")
+        raise WeightsError(f"{where}{path} is not a binpick weights file (format "
+                           f"{blob.get('format') if isinstance(blob, dict) else type(blob).__name__!r}); {hint}"
+                           f"{fix_field}")
     if blob.get("arch") != arch:
-        raise WeightsError(f"{path} holds {blob.get('arch')!r} weights, but a {arch!r} network was asked for: "
-                           "check the model paths in the config")
+        raise WeightsError(f"{where}{path} holds {blob.get('arch')!r} weights, but a {arch!r} network was asked "
+                           f"for: check {field or 'the model paths in the config'}")
     hparams = dict(blob.get("hparams") or {})
     for key, want in (expect or {}).items():
         have = hparams.get(key)

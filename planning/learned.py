@@ -58,7 +58,9 @@ class _Scored(NamedTuple):
 
 
 def model_path(p: str) -> Path:
-    """Model paths in the config are relative to the project's root (where ``perception/models`` is)."""
+    """A relative model path (the defaults, or a config built in code) is relative to the project's root (where
+    ``perception/models`` is); :func:`cell.config.load_config` has already made a config file's own paths
+    absolute (relative to the file)."""
     path = Path(p)
     return path if path.is_absolute() else ROOT / path
 
@@ -88,9 +90,9 @@ class LearnedPlanner:
             self.name = "learned-nopga"
         pc = cfg.perception
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-        self.pga_net, self.pga_meta = load_weights(model_path(pc.pga_model), "pgas_net",
+        self.pga_net, self.pga_meta = load_weights(model_path(pc.pga_model), "pgas_net", field="perception.pga_model",
                                                    expect={"tile_pixels": pc.tile_pixels}, device=self.device)
-        self.contact_net, self.contact_meta = load_weights(model_path(pc.contact_model), "o_pointnet",
+        self.contact_net, self.contact_meta = load_weights(model_path(pc.contact_model), "o_pointnet", field="perception.contact_model",
                                                            device=self.device)
         # PGAs-Net's 5x5 convolution is its cost: channels-last runs it ~40 % faster on CPU (same logits to
         # ~1e-5, float sums in another order).

@@ -191,6 +191,10 @@ def test_truncated_file_reads_to_its_last_complete_cycle(sim_run, tmp_path, caps
         assert [c.cycle for c in run.cycles] == list(range(1, len(run.cycles) + 1))
         assert len(run.cycles) <= len(ends)
         assert all(c.summary["kind"] == o.kind.value for c, o in zip(run.cycles, outcomes))
+        if not run.cycles:  # nothing to report: refused with a message (exit 2), not an empty report
+            assert main([str(cut)]) == 2
+            assert "holds no finished cycle" in capsys.readouterr().err
+            continue
         assert main([str(cut)]) == 0
         err = capsys.readouterr().err
         assert "warning:" in err and "truncated" in err and f"complete cycle ({len(run.cycles)})" in err

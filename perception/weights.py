@@ -86,7 +86,8 @@ def load_weights(path: str | Path, arch: str, expect: dict | None = None,
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - torch raises many kinds for a bad file; its text is for torch devs
-        raise WeightsError(f"{where}{path} is not a weights file (PyTorch cannot load it: {type(err).__name__}); "
+        raise WeightsError(f"{where}{path} is not readable as a weights file (PyTorch cannot load it: "
+                           f"{type(err).__name__}); "
                            f"it is another kind of file, or truncated or corrupt. Fix: "
                            f"{_restore_hint(path)}{hint}{fix_field}") from None
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:

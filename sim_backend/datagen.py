@@ -457,11 +457,15 @@ def _totals(spec: DatagenSpec, manifest: dict) -> None:
     manifest["objects_used"] = sorted({o for e in entries for o in e.get("objects_used", [])})
 
 
+#: The object split's full lists (every model and scale range of train/val/test), beside the manifest.
+OBJECT_SPLIT_FILE = "object_split.json"
+
+
 def _new_manifest(spec: DatagenSpec, split) -> dict:
     return {
         "format": ds.FORMAT, "kind": spec.kind, "created": _now(), "code_version": ds.git_describe(),
         "fingerprint": spec.fingerprint(), "config": spec.content_dict(), "seed": spec.seed,
-        "split": spec.split, "object_split": split.to_manifest(), "seeding": (
+        "split": spec.split, "object_split": split.to_manifest_summary(OBJECT_SPLIT_FILE), "seeding": (
             "drop d uses numpy SeedSequence(seed, spawn_key=(d, s)): s=0 scene, 1 depth noise, 2 full-cloud "
             "sampling; scene id = d * captures_per_drop + capture"),
         "shards": {}, "runs": [], "seconds": 0.0,
@@ -580,6 +584,11 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def progress_label(kind: str, out: Path) -> str:
+    """The progress bar's label: the kind, and the folder when its name does not already say it."""
+    return kind if out.name == kind else f"{kind} -> {out.name}"
+
+
 def run_datagen(spec: DatagenSpec, out: Path | str, workers: int | None = None, ray_address: str | None = None,
                 progress: bool = True, max_new_shards: int | None = None) -> dict:
     """Make (or resume, or extend) the data set of ``spec`` in ``out``; returns the manifest.
@@ -595,6 +604,7 @@ def run_datagen(spec: DatagenSpec, out: Path | str, workers: int | None = None, 
     manifest = ds.read_manifest(out)
     if manifest is None:
         manifest = _new_manifest(spec, split)
+        ds.atomic_write(out / OBJECT_SPLIT_FILE, json.dumps(split.to_manifest(), separators=(",", ":")).encode())
     else:
         spec = _check_same(manifest, spec, out, split)
     manifest["scenes_requested"] = spec.scenes
@@ -624,7 +634,7 @@ def run_datagen(spec: DatagenSpec, out: Path | str, workers: int | None = None, 
 
         total = sum(min(spec.scenes, spec.shard_drops(i)[1] * spec.captures_per_drop)
                     - spec.shard_drops(i)[0] * spec.captures_per_drop for i in todo)
-        bar = tqdm(total=total, unit="scene", desc=f"{spec.kind} {out.name}", dynamic_ncols=True,
+        bar = tqdm(total=total, unit="scene", desc=progress_label(spec.kind, out), dynamic_ncols=True,
                    file=sys.stderr, smoothing=0.1)
     made = 0
     storage_s = 0.0
@@ -643,8 +653,12 @@ def run_datagen(spec: DatagenSpec, out: Path | str, workers: int | None = None, 
             ds.write_manifest(out, manifest)
             made += 1
             if bar is not None:
-                bar.update(meta["summary"]["scenes"])
-                bar.set_postfix(samples=manifest["samples"], pos=f"{manifest['positive_fraction']:.3f}")
+                bar.set_postfix(samples=manifest["samples"], pos=f"{manifest['positive_fraction']:.3f}",
+                                refresh=False)
+                if made < len(todo):
+                    bar.update(meta["summary"]["scenes"])
+                else:  # the last shard: close() draws the finished bar, once
+                    bar.n += meta["summary"]["scenes"]
     finally:
         if bar is not None:
             bar.close()

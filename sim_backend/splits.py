@@ -94,6 +94,13 @@ class ObjectSplit:
             "fingerprint": self.fingerprint(),
         }
 
+    def to_manifest_summary(self, file: str) -> dict:
+        """What a data set's manifest keeps of the split: seed, rule, sizes and fingerprint; the full lists go
+        to ``file`` beside it (:meth:`to_manifest`), so the manifest stays small."""
+        full = self.to_manifest()
+        return {"seed": full["seed"], "rule": full["rule"], "fingerprint": full["fingerprint"], "file": file,
+                "counts": {s: len(self.objects(s)) for s in SPLITS}}
+
     def fingerprint(self) -> str:
         data = {s: [(o.name, o.urdf, list(o.scale)) for o in self.objects(s)] for s in SPLITS}
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]

@@ -57,10 +57,12 @@ def test_manifest_holds_counts_balance_split_config_and_version(pga_dir):
     assert m["positive_fraction"] == pytest.approx(a["label"].mean())
     assert m["class_balance"]["positive"] + m["class_balance"]["negative"] == m["samples"]
     assert m["seconds"] > 0 and m["compute_seconds"] > 0 and m["code_version"]
-    assert set(m["object_split"]["splits"]) == {"train", "val", "test"}
+    assert set(m["object_split"]["counts"]) == {"train", "val", "test"}
+    full = json.loads((pga_dir / m["object_split"]["file"]).read_text())  # the full lists, beside the manifest
+    assert set(full["splits"]) == {"train", "val", "test"} and full["fingerprint"] == m["object_split"]["fingerprint"]
     assert m["seed"] == 3 and m["split"] == "train" and m["config"]["objects_max"] == 5
     assert m["config"]["noise"]["enabled"] is True
-    assert set(m["objects_used"]) <= {o["name"] for o in m["object_split"]["splits"]["train"]}
+    assert set(m["objects_used"]) <= {o["name"] for o in full["splits"]["train"]}
     for e in m["shards"].values():
         assert len(e["sha256"]) == 64 and e["bytes"] == (pga_dir / e["file"]).stat().st_size
         assert {"physics_s", "render_s", "noise_s", "step1_label_s", "storage_s"} <= set(e["timings"])

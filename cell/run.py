@@ -73,6 +73,9 @@ class RunStats:
             "outcomes": kinds,
             "stop_reason": stop_reason,
             "recoveries": self.recoveries,
+            "collisions": int(sum(self.collisions)),
+            "collision_checked_attempts": len(self.collisions),
+            "retried_attempts": sum(max(o.attempts - 1, 0) for o in self.outcomes),
         }
 
 
@@ -500,9 +503,16 @@ def format_summary(s: dict) -> str:
         f"  picked             {f(s['picked'])}",
         f"  attempts           {f(s['attempts'])}",
         f"  cycles             {f(s['cycles'])}",
-        f"  success rate       {f(s['success_rate'], True)}",
-        f"  collision-free     {f(s['collision_free_rate'], True)}",
-        f"  completion         {f(s['completion'], True)}",
+        f"  success rate       {f(s['success_rate'], True)}" + (
+            f"  ({s['picked']} picked of {s['attempts']} attempts"
+            + (f"; {s['retried_attempts']} failed and retried within their cycle" if s.get("retried_attempts")
+               else "") + ")" if s["attempts"] else ""),
+        f"  collision-free     {f(s['collision_free_rate'], True)}" + (
+            f"  ({s['collisions']} of {s['collision_checked_attempts']} attempts touched the bin or another object "
+            "before the gripper closed)" if s.get("collision_checked_attempts") else
+            "  (no attempt checked; measured in sim only)" if s["collision_free_rate"] is None else ""),
+        f"  completion         {f(s['completion'], True)}" + (
+            f"  ({s['picked']} of {s['objects']} objects)" if s["objects"] else ""),
         f"  mean cycle (wall)  {f(s['cycle_time_mean_s'])} s",
         f"  mean cycle (sim)   {f(s['sim_cycle_time_mean_s'])} s",
         f"  plan p50           {f(s['plan_time_p50_s'])} s",

@@ -195,3 +195,16 @@ def test_summary_help_explains_every_figure():
     assert "collision-free" in run_parser().format_help()
     assert "before the gripper" in run_parser().format_help()
     assert OutcomeKind.PICKED.value == "picked"
+
+
+def test_run_summary_says_what_each_rate_counts():
+    from cell.run import RunStats, format_summary
+
+    stats = RunStats(objects=2)
+    first = replace(tr.outcome(1, tr.make_plan()[1]), attempts=2)
+    stats.add(first, [False, True])  # the second attempt picked, but touched the bin on the way in
+    text = format_summary(stats.summary("run.mcap", "test"))
+    assert "success rate       50.0%  (1 picked of 2 attempts; 1 failed and retried within their cycle)" in text
+    assert "collision-free     50.0%  (1 of 2 attempts touched the bin or another object before the gripper " \
+           "closed)" in text
+    assert "completion         50.0%  (1 of 2 objects)" in text

@@ -61,6 +61,13 @@ def test_the_same_flag_name_for_the_same_thing():
     a = ps["train"].parse_args(["pga", "--data", "d", "--out", "o", "--no-progress"])
     assert a.quiet is True
     assert "--no-progress" not in ps["train"].format_help()
+    # The live view: the same flag on the run and the soak, off by default, 127.0.0.1:8765 when given bare.
+    for name in ("run", "soak"):
+        p = ps[name]
+        extra = ["--cycles", "1"] if name == "soak" else []
+        assert p.parse_args(extra).live is None
+        assert p.parse_args([*extra, "--live"]).live == "127.0.0.1:8765"
+        assert p.parse_args([*extra, "--live", "0.0.0.0:9000"]).live == "0.0.0.0:9000"
 
 
 def test_binpick_version_help_and_subcommand_help():

@@ -468,13 +468,18 @@ class KeyReader:
 
 class _Screen:
     """The console's view at the size of the terminal it is drawn on (measured at each redraw, so a resized
-    terminal is followed), with a clock so that a redraw shows the console is alive."""
+    terminal is followed), with a clock so that a redraw shows the console is alive. Live's own thread draws
+    it; the tree's thread only replaces ``snap`` (one attribute, no lock), so a slow terminal (a congested SSH
+    link) never holds up a tick."""
 
-    def __init__(self, snap: ConsoleSnapshot, t0: float) -> None:
+    def __init__(self, snap: ConsoleSnapshot | None, t0: float) -> None:
         self.snap, self.t0 = snap, t0
 
     def __rich_console__(self, console: Console, options):
         clock = f"t={time.monotonic() - self.t0:6.1f} s"
+        if self.snap is None:
+            yield Text("binpick cell: starting the console", style="bold")
+            return
         if not console.is_terminal:  # a pipe or a file has no screen to fit: the whole view
             yield render(self.snap, clock=clock)
             return
@@ -554,6 +559,7 @@ class OperatorConsole:
         self._keys: KeyReader | None = None
         self.draws = 0
         self._t0 = time.monotonic()
+        self._screen = _Screen(None, self._t0)
 
     # -- keys (called on the key thread) -------------------------------------------------------------------
     def handle_key(self, key: str) -> str:
@@ -618,8 +624,7 @@ class OperatorConsole:
             self._dirty = False
         self._last_draw = time.monotonic()
         self.draws += 1
-        if self._live is not None:
-            self._live.update(_Screen(snap, self._t0), refresh=True)
+        self._screen.snap = snap  # drawn by Live's thread at its next refresh (within 1/8 s)
         return snap
 
     def text(self, width: int = 140) -> str:
@@ -630,11 +635,13 @@ class OperatorConsole:
     def start(self) -> "OperatorConsole":
         if self.hook not in self.runner.tick_hooks:
             self.runner.tick_hooks.append(self.hook)
-        # Redrawn from the tick hook, and 4 times a second by Live's own thread (the clock moves even while a
-        # tick blocks, e.g. the first plan); never taller than the terminal (cropped at the bottom if ever).
-        self._t0 = time.monotonic()
-        self._live = Live(console=self.console, auto_refresh=True, refresh_per_second=4, transient=False,
-                          redirect_stdout=True, redirect_stderr=True, vertical_overflow="crop")
+        # The tick hook takes snapshots (at most refresh_hz a second, at once after a key or a safety change);
+        # Live's own thread draws the latest 8 times a second, so the clock moves even while a tick blocks (the
+        # first plan) and a slow terminal never blocks the tree; never taller than the terminal (cropped at the
+        # bottom if ever).
+        self._t0 = self._screen.t0 = time.monotonic()
+        self._live = Live(self._screen, console=self.console, auto_refresh=True, refresh_per_second=8,
+                          transient=False, redirect_stdout=True, redirect_stderr=True, vertical_overflow="crop")
         self._live.start()
         self._relog()
         if self.key_fd is not None:

@@ -140,8 +140,9 @@ def main(argv: list[str] | None = None) -> int:
     import sys
     import threading
 
-    p = argparse.ArgumentParser(prog="python -m cell.live_client", description=main.__doc__.split(": ", 1)[1],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    from cell.cli_style import parser
+
+    p = parser("python -m cell.live_client", main.__doc__.split(": ", 1)[1])
     p.add_argument("url", help="the server, e.g. ws://127.0.0.1:8765 (what --live printed)")
     p.add_argument("--seconds", type=float, default=30.0, help="listen this long at most")
     p.add_argument("--stall", action="store_true", help="subscribe, then stop reading (a viewer that hangs)")

@@ -7,6 +7,8 @@ from __future__ import annotations
 import io
 from dataclasses import replace
 
+import numpy as np
+
 import pytest
 from rich.console import Console
 
@@ -111,7 +113,7 @@ def test_fold_levels():
 
 def run_in_pty(cols: int, rows: int, argv: list[str], stop_after_cycle_starts: bool, timeout_s: float = 240.0):
     """Run ``python -m cell.run ARGV`` on a pseudo-terminal of cols x rows; returns (exit code, the screens seen
-    while it ran, the final screen, the scrollback)."""
+    while it ran, the final screen, the scrollback, everything it wrote as text)."""
     import fcntl
     import os
     import select
@@ -134,7 +136,9 @@ def run_in_pty(cols: int, rows: int, argv: list[str], stop_after_cycle_starts: b
     scr = pyte.HistoryScreen(cols, rows, history=100000)
     stream = pyte.ByteStream(scr)
     screens: list[list[str]] = []
+    raw = bytearray()
     sent = False
+    last_sample = 0.0
     deadline = time.monotonic() + timeout_s
     try:
         while time.monotonic() < deadline:
@@ -146,10 +150,12 @@ def run_in_pty(cols: int, rows: int, argv: list[str], stop_after_cycle_starts: b
                     break
                 if not data:
                     break
+                raw += data
                 stream.feed(data)
-                if select.select([master], [], [], 0.02)[0]:
-                    continue  # a frame still arriving: look at the screen once the output pauses
+                if select.select([master], [], [], 0.02)[0] and time.monotonic() - last_sample < 0.5:
+                    continue  # a frame still arriving: look at the screen once the output pauses (or every 0.5 s)
                 screens.append(list(scr.display))
+                last_sample = time.monotonic()
                 if stop_after_cycle_starts and not sent and any(f"▶ {m}  running" in ln for ln in scr.display
                                                                        for m in MOTIONS):
                     os.write(master, b"s")
@@ -162,7 +168,7 @@ def run_in_pty(cols: int, rows: int, argv: list[str], stop_after_cycle_starts: b
             proc.kill()
         os.close(master)
     history = ["".join(line[x].data for x in sorted(line)) for line in scr.history.top]
-    return code, screens, list(scr.display), history
+    return code, screens, list(scr.display), history, raw.decode("utf-8", errors="replace")
 
 
 @pytest.mark.sim
@@ -171,7 +177,7 @@ def run_in_pty(cols: int, rows: int, argv: list[str], stop_after_cycle_starts: b
 def test_a_sim_run_keeps_banner_and_counters_on_screen(tmp_path, cols, rows):
     argv = ["--backend", "sim", "--objects", "2", "--seed", "1", "--max-cycles", "3", "--console",
             "--log-dir", str(tmp_path)]
-    code, screens, final, history = run_in_pty(cols, rows, argv, stop_after_cycle_starts=True)
+    code, screens, final, history, raw = run_in_pty(cols, rows, argv, stop_after_cycle_starts=True)
     everything = "\n".join(history + final)
     assert code == 0, everything
     assert "stopped by the operator" in everything
@@ -180,7 +186,9 @@ def test_a_sim_run_keeps_banner_and_counters_on_screen(tmp_path, cols, rows):
     assert any("binpick cell: starting" in "\n".join(s) for s in screens)
     assert any("loading the planner" in "\n".join(s) for s in screens)
     # The console's frames: from its first draw until the run's end prints below it.
-    views = [s for s in screens if any("behaviour tree" in ln for ln in s) and not any("run_end" in ln for ln in s)]
+    # (A screen sampled while a frame was still arriving is left out: it has no key line at its end yet.)
+    views = [s for s in screens if any("behaviour tree" in ln for ln in s) and not any("run_end" in ln for ln in s)
+             and s[-1].strip() == "" and any(ln.startswith("t=") and "[p] pause" in ln for ln in s)]
     assert len(views) > 5
     for s in views:
         text = "\n".join(s)
@@ -188,10 +196,16 @@ def test_a_sim_run_keeps_banner_and_counters_on_screen(tmp_path, cols, rows):
         first = next(i for i, ln in enumerate(s) if ln.startswith("╭"))
         head = "\n".join(s[first:first + 10])
         assert " cell " in head and "picks" in head and "success rate" in head, text
-        assert any(ln.startswith("t=") and "[p] pause" in ln for ln in s[first:]), text  # its last line
         if "STOP REQUESTED" in text:
             assert "STOP REQUESTED" in s[first + 1] and text.count("STOP REQUESTED") == 1, text
         assert "running running" not in text and "running  running" not in text
     assert any("STOP REQUESTED" in "\n".join(s) for s in views)
+    # Redrawn steadily: every frame the console wrote carries its clock, which never jumps by more than a
+    # couple of seconds, even while a tick blocks (read from the byte stream: screens are sampled when it pauses).
+    import re
+
+    clocks = [float(x) for x in re.findall(r"t=\s*([\d.]+) s", raw)]
+    gaps = np.diff(clocks)
+    assert len(clocks) > 20 and gaps.min() >= 0 and gaps.max() < 2.0, clocks
     # No stale copies of the view in the scrollback: at most the last frame, pushed up by the summary.
     assert sum("success rate" in ln and "│" in ln for ln in history) <= 1 + (cols >= 110), "\n".join(history)

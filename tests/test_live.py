@@ -176,3 +176,19 @@ def test_sim_run_serves_every_topic_and_a_vanishing_viewer_does_not_disturb_it(t
         file_cycle = [bytes(m.data) for _s, ch, m in make_reader(f).iter_messages(topics=[TOPICS["cycle"]])]
     assert [p for _t, p in collected.messages[TOPICS["cycle"]]] == file_cycle
     assert decode(by_topic[TOPICS["cycle"]], file_cycle[0])["cycle"] == 1
+
+
+def test_a_taken_port_ends_the_command_at_start_naming_the_flag(tmp_path, capsys):
+    import socket
+
+    from cell.run import main
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        code = main(["--backend", "sim", "--objects", "1", "--max-cycles", "1", "--live", f"127.0.0.1:{port}",
+                     "--log-dir", str(tmp_path / "logs")])
+    err = capsys.readouterr().err
+    assert code == 2 and f"--live 127.0.0.1:{port}" in err and "Fix:" in err and "Traceback" not in err
+    assert not (tmp_path / "logs").exists() or not any((tmp_path / "logs").iterdir())  # nothing recorded

@@ -99,6 +99,9 @@ class RunStats:
             "stop_reason": stop_reason,
             "stop_kind": stop_kind.value if stop_kind is not None else None,
             "recoveries": self.recoveries,
+            "collisions": int(sum(self.collisions)),
+            "collision_checked_attempts": len(self.collisions),
+            "retried_attempts": sum(max(o.attempts - 1, 0) for o in self.outcomes),
         }
 
 
@@ -140,7 +143,9 @@ class CellRunner:
     """Owns the backend, planner, tree and recorder of one run; ticks the tree cycle by cycle."""
 
     def __init__(self, cfg: CellConfig, planner_name: str = DEFAULT_PLANNER, echo=print, recorder=None,
-                 backend=None, planner_timeout_s: float = 30.0, operator=None, interactive: bool = False):
+                 backend=None, planner_timeout_s: float = 30.0, operator=None, interactive: bool = False,
+                 on_step=None):
+        """``on_step(text)``: told what is being set up, step by step (the console's start screen)."""
         import py_trees
 
         from behaviours.tree import build_tree, init_blackboard
@@ -148,8 +153,12 @@ class CellRunner:
         from planning.planner import GuardedPlanner, as_staged, make_planner
 
         self.cfg, self.echo = cfg, echo
+        step = on_step if on_step is not None else (lambda _text: None)
+        step("building the sim world (pybullet: bin, objects, UR10, gripper, camera)" if cfg.backend == "sim"
+             else "opening the real devices' drivers")
         self.backend = (guard_backend(backend, cfg) if backend is not None
                         else make_backend(cfg, np.random.default_rng(cfg.sim.seed)))
+        step(f"loading the planner '{planner_name}' (network weights)")
         planner = make_planner(planner_name, cfg)
         if not (callable(getattr(planner, "find_pgas", None)) and callable(getattr(planner, "detect_contacts", None))):
             planner = GuardedPlanner(planner, planner_timeout_s)  # a plan-only (e.g. external) planner
@@ -181,6 +190,7 @@ class CellRunner:
         self._last_tree: tuple | None = None
         self._logged_frame = None
         self._logged_plan = None
+        step("connecting to the camera, arm and gripper")
         self.backend.connect()   # refuses an arm whose kinematics do not match the model (cell.interfaces)
         check = self.backend.arm.kinematics_check()
         if check is not None:
@@ -586,9 +596,16 @@ def format_summary(s: dict) -> str:
         f"  picked             {f(s['picked'])}",
         f"  attempts           {f(s['attempts'])}",
         f"  cycles             {f(s['cycles'])}",
-        f"  success rate       {f(s['success_rate'], True)}",
-        f"  collision-free     {f(s['collision_free_rate'], True)}",
-        f"  completion         {f(s['completion'], True)}",
+        f"  success rate       {f(s['success_rate'], True)}" + (
+            f"  ({s['picked']} picked of {s['attempts']} attempts"
+            + (f"; {s['retried_attempts']} failed and retried within their cycle" if s.get("retried_attempts")
+               else "") + ")" if s["attempts"] else ""),
+        f"  collision-free     {f(s['collision_free_rate'], True)}" + (
+            f"  ({s['collisions']} of {s['collision_checked_attempts']} attempts touched the bin or another object "
+            "before the gripper closed)" if s.get("collision_checked_attempts") else
+            "  (no attempt checked; measured in sim only)" if s["collision_free_rate"] is None else ""),
+        f"  completion         {f(s['completion'], True)}" + (
+            f"  ({s['picked']} of {s['objects']} objects)" if s["objects"] else ""),
         f"  mean cycle (wall)  {f(s['cycle_time_mean_s'])} s",
         f"  mean cycle (sim)   {f(s['sim_cycle_time_mean_s'])} s",
         f"  plan p50           {f(s['plan_time_p50_s'])} s",
@@ -597,21 +614,44 @@ def format_summary(s: dict) -> str:
     ])
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m cell.run", description=__doc__.splitlines()[0], epilog=EXIT_HELP,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--backend", choices=None, default=None, help="sim (default) or real")
-    p.add_argument("--config", type=Path, default=None, help="TOML config file (see cell.example.toml)")
-    p.add_argument("--objects", type=int, default=None, help="sim: objects dropped into the bin")
-    p.add_argument("--seed", type=int, default=None, help="sim: seed of the scene and the noise")
+#: What each figure of the summary means (shown under --help and in docs/commands.md).
+SUMMARY_HELP = """\
+the summary's figures:
+  picked          cycles that delivered an object to the place bin
+  attempts        grasps tried (a cycle may try several candidates: a failed one is backed off and the next tried)
+  success rate    picked / attempts; a failed attempt retried within its cycle lowers it even when every cycle
+                  ended picked (the post-mortem lists those attempts)
+  collision-free  attempts whose gripper and arm touched neither the bin nor another object before the gripper
+                  closed / attempts whose contacts were checked (sim only; n/a on a real cell)
+  completion      picked / objects in the bin at start (sim only)
+  mean cycle      wall time of a cycle, capture to release (sim: also the simulated time)
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from cell.cli_style import parser
+
+    p = parser("python -m cell.run", __doc__.splitlines()[0], epilog=SUMMARY_HELP + "\n" + EXIT_HELP)
+    p.add_argument("--backend", choices=None, default=None,
+                   help="sim: the pybullet twin; real: the devices of --config (needs --config). Default: the "
+                        "config's backend, sim without a config")
+    p.add_argument("--config", type=Path, default=None,
+                   help="TOML config file (see cell.example.toml); paths in it are relative to the file")
+    p.add_argument("--objects", type=int, default=None, help="sim: objects dropped into the bin (default: the "
+                                                             "config's sim.objects)")
+    p.add_argument("--seed", type=int, default=None, help="sim: seed of the scene and the noise (default: the "
+                                                          "config's sim.seed)")
     p.add_argument("--objects-dir", default=None, metavar="DIR",
                    help="sim: drop your own parts instead of the built-in objects: a folder of STL/OBJ/PLY meshes "
-                        "or URDFs, with an optional objects.toml (scale, density, friction; docs/own-objects.md)")
-    p.add_argument("--max-cycles", type=int, default=None, help="stop after this many cycles")
-    p.add_argument("--planner", default=DEFAULT_PLANNER, help=f"{', '.join(planner_names())} or module:callable "
-                   f"(default {DEFAULT_PLANNER})")
-    p.add_argument("--summary", type=Path, default=None, help="write the final summary as JSON here")
-    p.add_argument("--log-dir", default=None, help="directory of the MCAP files (default logs/)")
+                        "or URDFs, with an optional objects.toml (scale, density, friction; docs/own-objects.md) "
+                        "(default: the built-in objects)")
+    p.add_argument("--max-cycles", type=int, default=None, help="stop after this many cycles (default: the "
+                                                                "config's cycle.max_cycles)")
+    p.add_argument("--planner", default=DEFAULT_PLANNER, help=f"{', '.join(planner_names())} or module:callable")
+    p.add_argument("--summary", type=Path, default=None, help="write the final summary as JSON here (default: "
+                                                              "not written)")
+    p.add_argument("--log-dir", default=None, help="directory of the MCAP files (default: the config's "
+                                                   "logging.directory, logs/)")
     p.add_argument("--no-depth-noise", action="store_true", help="sim: perfect depth")
     p.add_argument("--gui", action="store_true", help="sim: open pybullet's viewer (needs a display)")
     p.add_argument("--quiet", action="store_true", help="no per-cycle lines")
@@ -625,8 +665,61 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="recover from protective stops without asking (unattended sim runs; on a real cell only "
                         "when the integrator's risk assessment allows it)")
     p.add_argument("--fault", action="append", default=[], metavar="NAME[@CYCLE]",
-                   help="sim: inject a fault at that cycle (default 1); repeatable; names in docs/faults.md")
-    return p.parse_args(argv)
+                   help="sim: inject a fault at that cycle (cycle 1 when not given); repeatable; names in "
+                        "docs/faults.md")
+    p.add_argument("--show-tree", action="store_true",
+                   help="print the behaviour tree (py_trees' own drawing) and exit; connects to nothing")
+    add_live_argument(p)
+    return p
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
+
+
+def add_live_argument(p: argparse.ArgumentParser) -> None:
+    from cell.live import DEFAULT_ADDRESS
+
+    p.add_argument("--live", nargs="?", const=DEFAULT_ADDRESS, default=None, metavar="HOST:PORT",
+                   help=f"serve the run live to Foxglove (read-only WebSocket, the MCAP's topics); without a value "
+                        f"{DEFAULT_ADDRESS} (this machine only); another address only when given, e.g. "
+                        f"0.0.0.0:8765 (docs/live-view.md). Default: no live view")
+
+
+def _start_loading(cfg: CellConfig):
+    """The console's start screen (what is loading), instead of a blank terminal while the cell sets up."""
+    import os
+
+    from cell.console import LoadingScreen
+
+    if cfg.backend == "sim":
+        # pybullet prints its build time on import (C stderr): keep it off the console's screen.
+        saved = os.dup(2)
+        try:
+            sys.stderr.flush()
+            with open(os.devnull, "wb") as null:
+                os.dup2(null.fileno(), 2)
+                import pybullet  # noqa: F401
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+    return LoadingScreen().start()
+
+
+def draw_tree(cfg: CellConfig) -> str:
+    """The cell's behaviour tree drawn by py_trees (``unicode_tree``), built without devices or planner."""
+    import py_trees
+
+    from behaviours.tree import build_tree, init_blackboard
+    from cell.interfaces import Backend
+
+    py_trees.blackboard.Blackboard.clear()
+    init_blackboard()
+    # The tree only keeps references to the devices and the planner; building it calls neither.
+    root = build_tree(Backend(camera=None, arm=None, gripper=None), None, cfg)
+    legend = ("legend: [-] sequence, {-} sequence with memory (resumes at its running child), {o} selector with "
+              "memory, -^- decorator (Try candidates: retry), --> behaviour")
+    return py_trees.display.unicode_tree(root, show_status=False).rstrip() + "\n\n" + legend
 
 
 def _fault_injector(cfg: CellConfig, faults: list[str]):
@@ -663,12 +756,20 @@ def main(argv: list[str] | None = None) -> int:
 
     runner = None
     rec = None
+    live = None
     summary = None
     code = 0
     try:
         if args.backend is not None and args.backend not in ("sim", "real"):
             raise ConfigError(f"unknown backend {args.backend!r}; choose 'sim' or 'real'")
+        if args.backend == "real" and args.config is None:
+            raise ConfigError("--backend real needs the cell's config file. Fix: copy cell.real.example.toml to "
+                              "cell.toml, fill in the robot's address, camera and gripper, check it with "
+                              "--config cell.toml --dry-run, then run with --backend real --config cell.toml")
         cfg = build_config(args)
+        if args.show_tree:
+            print(draw_tree(cfg))
+            return 0
         configure_logging(cfg.logging.level)
         if args.dry_run:
             from cell.dryrun import dry_run
@@ -677,19 +778,29 @@ def main(argv: list[str] | None = None) -> int:
         from cell.recorder import RotatingRecorder
 
         injector = _fault_injector(cfg, args.fault)  # None unless faults are asked for (sim only)
+        if args.live is not None:
+            from cell.live import start_live
+
+            live = start_live(args.live, record_images=cfg.logging.record_images)
         rec = RotatingRecorder.open_run(Path(cfg.logging.directory), metadata={
             "backend": cfg.backend, "planner": args.planner, "seed": str(cfg.sim.seed),
             "objects": str(cfg.sim.objects), "config": cfg.model_dump_json()},
             record_images=cfg.logging.record_images, rotate_mb=cfg.logging.rotate_mb,
             rotate_cycles=cfg.logging.rotate_cycles,
-            open_file=injector.open_file if injector is not None else None)
+            open_file=injector.open_file if injector is not None else None, live=live)
         log = configure_logging(cfg.logging.level, rec)
         echo = (lambda *_: None) if args.quiet else (lambda *a: print(*a, flush=True))  # lines as they happen
         from cell.operator import OperatorCommands
 
-        runner = CellRunner(cfg, args.planner, echo=echo, recorder=rec,
-                            operator=OperatorCommands(auto_confirm=args.confirm_recovery),
-                            interactive=args.console, backend=_faulty_backend(cfg, injector))
+        loading = _start_loading(cfg) if args.console else None
+        try:
+            runner = CellRunner(cfg, args.planner, echo=echo, recorder=rec,
+                                operator=OperatorCommands(auto_confirm=args.confirm_recovery),
+                                interactive=args.console, backend=_faulty_backend(cfg, injector),
+                                on_step=loading.step if loading is not None else None)
+        finally:
+            if loading is not None:
+                loading.stop()
         if injector is not None:
             injector.attach(runner)
         log.info("run_start", backend=cfg.backend, objects=runner.stats.objects, mcap=str(rec.path))
@@ -732,6 +843,8 @@ def main(argv: list[str] | None = None) -> int:
             configure_logging(cfg.logging.level)  # events after the run no longer go into its closed MCAP
         if runner is not None:
             runner.close()
+        if live is not None:
+            live.close()
     if summary is not None:
         print(format_summary(summary))
         if args.summary is not None:

@@ -78,13 +78,18 @@ def run_soak(args: argparse.Namespace, echo=print) -> dict:
     if args.cycles < 1:
         raise ConfigError("--cycles must be at least 1")
     cfg = build_config(args)
+    live = None
+    if getattr(args, "live", None) is not None:
+        from cell.live import start_live
+
+        live = start_live(args.live, record_images=cfg.logging.record_images)
     stats = SoakStats()
     stats.sample(0)
     t0 = time.perf_counter()
     injector = FaultInjector.from_config(cfg.faults, seed=args.seed)
     rec = RotatingRecorder.open_run(Path(cfg.logging.directory), prefix="soak", metadata={
         "backend": "sim", "soak_cycles": str(args.cycles), "seed": str(args.seed), "config": cfg.model_dump_json()},
-        record_images=cfg.logging.record_images, rotate_mb=cfg.logging.rotate_mb)
+        record_images=cfg.logging.record_images, rotate_mb=cfg.logging.rotate_mb, live=live)
     configure_logging(cfg.logging.level, rec)
     log = structlog.get_logger("binpick")
     backend = injector.wrap(make_sim_backend(cfg, np.random.default_rng(args.seed)))
@@ -162,6 +167,8 @@ def run_soak(args: argparse.Namespace, echo=print) -> dict:
     summary["mcap_bytes_total"] = rec.bytes_written()
     summary["mcap_bytes_per_cycle"] = summary["mcap_bytes_total"] / max(stats.cycles, 1)
     runner.close()
+    if live is not None:
+        live.close()
     return summary
 
 
@@ -220,28 +227,36 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m cell.soak", description=__doc__.splitlines()[0])
-    p.add_argument("--cycles", type=int, required=True, help="pick cycles to run")
+def build_parser() -> argparse.ArgumentParser:
+    from cell.cli_style import parser
+    from cell.run import add_live_argument
+
+    p = parser("python -m cell.soak", __doc__.splitlines()[0])
+    p.add_argument("--cycles", type=int, required=True, help="pick cycles to run (at least 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of scenes, refills, noise and fault draws")
     p.add_argument("--summary", type=Path, default=None, help="write the summary as JSON here")
-    p.add_argument("--objects", type=int, default=4, help="objects per (re)fill of the bin (default 4)")
+    p.add_argument("--objects", type=int, default=4, help="objects per (re)fill of the bin")
     p.add_argument("--pool", type=int, default=24,
                    help="sim bodies ever loaded; refills re-drop parked ones beyond that (pybullet never frees a "
                         "loaded URDF's memory)")
     p.add_argument("--fault-rate", type=float, default=0.05, help="probability per cycle of one injected fault")
     p.add_argument("--faults", nargs="*", default=None,
                    help="faults drawn by the rate (default: every recoverable one, docs/faults.md)")
-    p.add_argument("--planner", default=DEFAULT_PLANNER)
+    p.add_argument("--planner", default=DEFAULT_PLANNER, help="grasp planner (as cell.run --planner)")
     p.add_argument("--config", type=Path, default=None, help="TOML config (its [sim], [cycle] ... apply)")
-    p.add_argument("--log-dir", type=Path, default=Path("logs"), help="MCAP folder (default logs/)")
-    p.add_argument("--rotate-mb", type=float, default=100.0, help="start a new MCAP file past this size")
+    p.add_argument("--log-dir", type=Path, default=Path("logs"), help="MCAP folder")
+    p.add_argument("--rotate-mb", type=float, default=100.0, help="start a new MCAP file past this size, MB")
     p.add_argument("--no-images", action="store_true", help="log no depth/colour images (smaller logs)")
     p.add_argument("--sample-every", type=int, default=50, help="RSS sample every this many cycles")
     p.add_argument("--fast", action="store_true",
                    help="joint moves at 3 rad/s, 8 rad/s^2 and 0.1 s motion polls (approach, close, lift unchanged)")
     p.add_argument("--quiet", action="store_true", help="no per-cycle lines")
-    return p.parse_args(argv)
+    add_live_argument(p)
+    return p
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -470,11 +470,15 @@ def _totals(spec: DatagenSpec, manifest: dict) -> None:
     manifest["objects_used"] = sorted({o for e in entries for o in e.get("objects_used", [])})
 
 
+#: The object split's full lists (every model and scale range of train/val/test), beside the manifest.
+OBJECT_SPLIT_FILE = "object_split.json"
+
+
 def _new_manifest(spec: DatagenSpec, split) -> dict:
     return {
         "format": ds.FORMAT, "kind": spec.kind, "created": _now(), "code_version": ds.git_describe(),
         "fingerprint": spec.fingerprint(), "config": spec.content_dict(), "seed": spec.seed,
-        "split": spec.split, "object_split": split.to_manifest(), "seeding": (
+        "split": spec.split, "object_split": split.to_manifest_summary(OBJECT_SPLIT_FILE), "seeding": (
             "drop d uses numpy SeedSequence(seed, spawn_key=(d, s)): s=0 scene, 1 depth noise, 2 full-cloud "
             "sampling; scene id = d * captures_per_drop + capture"),
         "shards": {}, "runs": [], "seconds": 0.0,
@@ -593,6 +597,11 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def progress_label(kind: str, out: Path) -> str:
+    """The progress bar's label: the kind, and the folder when its name does not already say it."""
+    return kind if out.name == kind else f"{kind} -> {out.name}"
+
+
 def run_datagen(spec: DatagenSpec, out: Path | str, workers: int | None = None, ray_address: str | None = None,
                 progress: bool = True, max_new_shards: int | None = None) -> dict:
     """Make (or resume, or extend) the data set of ``spec`` in ``out``; returns the manifest.
@@ -608,6 +617,7 @@ def run_datagen(spec: DatagenSpec, out: Path | str, workers: int | None = None, 
     manifest = ds.read_manifest(out)
     if manifest is None:
         manifest = _new_manifest(spec, split)
+        ds.atomic_write(out / OBJECT_SPLIT_FILE, json.dumps(split.to_manifest(), separators=(",", ":")).encode())
     else:
         spec = _check_same(manifest, spec, out, split)
     manifest["scenes_requested"] = spec.scenes
@@ -637,7 +647,7 @@ def run_datagen(spec: DatagenSpec, out: Path | str, workers: int | None = None, 
 
         total = sum(min(spec.scenes, spec.shard_drops(i)[1] * spec.captures_per_drop)
                     - spec.shard_drops(i)[0] * spec.captures_per_drop for i in todo)
-        bar = tqdm(total=total, unit="scene", desc=f"{spec.kind} {out.name}", dynamic_ncols=True,
+        bar = tqdm(total=total, unit="scene", desc=progress_label(spec.kind, out), dynamic_ncols=True,
                    file=sys.stderr, smoothing=0.1)
     made = 0
     storage_s = 0.0
@@ -656,8 +666,12 @@ def run_datagen(spec: DatagenSpec, out: Path | str, workers: int | None = None, 
             ds.write_manifest(out, manifest)
             made += 1
             if bar is not None:
-                bar.update(meta["summary"]["scenes"])
-                bar.set_postfix(samples=manifest["samples"], pos=f"{manifest['positive_fraction']:.3f}")
+                bar.set_postfix(samples=manifest["samples"], pos=f"{manifest['positive_fraction']:.3f}",
+                                refresh=False)
+                if made < len(todo):
+                    bar.update(meta["summary"]["scenes"])
+                else:  # the last shard: close() draws the finished bar, once
+                    bar.n += meta["summary"]["scenes"]
     finally:
         if bar is not None:
             bar.close()
@@ -676,20 +690,22 @@ def run_datagen(spec: DatagenSpec, out: Path | str, workers: int | None = None, 
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m sim_backend.datagen", description=(
+    from cell.cli_style import add_quiet, parser
+
+    p = parser("python -m sim_backend.datagen", (
         "Make the synthetic training data of PGAs-Net (pga: labelled depth tiles) or O-PointNet (contacts: "
         "labelled PGA point clouds) from seeded sim scenes. Resumable: rerun the same command to finish it."))
-    p.add_argument("kind", choices=KINDS)
+    p.add_argument("kind", choices=KINDS, help="pga: labelled depth tiles; contacts: labelled PGA point clouds")
     p.add_argument("--out", required=True, type=Path, help="data set directory (manifest.json + shards)")
     p.add_argument("--scenes", type=int, default=None,
                    help="scenes (depth images) in the data set; default the paper's: pga 5000, contacts 15000")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the data set (shard i's scenes follow from it)")
     p.add_argument("--workers", type=int, default=None, help="local worker processes (default: all cores)")
     p.add_argument("--ray", metavar="ADDRESS", default=None,
                    help="run the shards on a Ray cluster (ray.init(address=...)); 'local' starts a local instance")
     p.add_argument("--split", choices=SPLITS, default="train", help="object split the scenes draw from")
-    p.add_argument("--objects-min", type=int, default=1)
-    p.add_argument("--objects-max", type=int, default=30)
+    p.add_argument("--objects-min", type=int, default=1, help="fewest objects dropped per scene")
+    p.add_argument("--objects-max", type=int, default=30, help="most objects dropped per scene")
     p.add_argument("--no-collision-checks", action="store_true",
                    help="contacts: no free-space tests in the labels (the paper's ablation)")
     p.add_argument("--free-radius-floor", type=float, default=None, metavar="M",
@@ -698,18 +714,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--labels-from", choices=("clean", "noisy"), default="clean",
                    help="depth the step-1 rule labels (and ranks PGAs) on; inputs are always noisy")
     p.add_argument("--points", type=int, default=2048, help="contacts: points per cloud")
-    p.add_argument("--scenes-per-shard", type=int, default=20)
+    p.add_argument("--scenes-per-shard", type=int, default=20, help="scenes per shard file (the unit of work "
+                                                                    "and of resuming)")
     p.add_argument("--captures-per-drop", type=int, default=1,
                    help="scenes made from one drop, removing 1-3 visible objects between captures")
-    p.add_argument("--config", type=Path, default=None, help="cell TOML (bin, camera, gripper, perception)")
+    p.add_argument("--config", type=Path, default=None, help="cell TOML (bin, camera, gripper, perception; "
+                                                             "default: the built-in defaults)")
     p.add_argument("--physics-hz", type=int, default=None,
                    help="physics rate of the drops (default: 240 Hz with 20 solver iterations, the rate the shipped "
                         "networks' data was made at, whatever the cell's sim.physics_hz; the drops only settle "
                         "objects, no grasp is simulated; 120 settles ~2.5x faster)")
     p.add_argument("--pga-model", type=Path, default=None,
                    help="contacts: choose PGAs with a trained PGAs-Net (not implemented yet)")
-    p.add_argument("--max-shards", type=int, default=None, help="stop after making this many new shards")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--max-shards", type=int, default=None, help="stop after making this many new shards "
+                                                                "(default: all)")
+    add_quiet(p, "no progress bar")
     return p
 
 
@@ -729,13 +748,18 @@ def spec_from_args(a: argparse.Namespace) -> DatagenSpec:
 
 
 def main(argv: list[str] | None = None) -> int:
-    a = build_parser().parse_args(argv)
+    from cell.cli_style import check_at_least
+
+    p = build_parser()
+    a = p.parse_args(argv)
+    check_at_least(p, a, 1, "--scenes", "--workers", "--objects-min", "--points", "--scenes-per-shard",
+                   "--captures-per-drop", "--physics-hz", "--max-shards")
     try:
         spec = spec_from_args(a)
         m = run_datagen(spec, a.out, workers=a.workers, ray_address=a.ray, progress=not a.quiet,
                         max_new_shards=a.max_shards)
     except CellError as err:
-        print(f"datagen: {err}", file=sys.stderr)
+        print(f"error: {err}", file=sys.stderr)
         return 2
     what = "tiles" if spec.kind == "pga" else "clouds"
     print(f"{spec.kind}: {m['scenes']} scenes, {m['samples']} {what}, positive fraction "

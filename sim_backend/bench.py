@@ -159,7 +159,7 @@ def run_round(setting: BenchSetting, index: int, runner_factory=_cell_runner) ->
                 end = "bin empty"
                 break
             if o.kind is OutcomeKind.NO_GRASP and not planner_failed:
-                end = "no grasp"
+                end = f"no grasp: {o.reason}"
                 break
             counted = o.attempts > 0 or planner_failed or o.kind is OutcomeKind.UNREACHABLE
             if counted:

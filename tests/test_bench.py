@@ -85,7 +85,7 @@ def test_planner_failures_are_failed_attempts_and_no_grasp_ends_the_round():
     assert r.attempts == 4 and r.successes == 1
     assert [a.reason.startswith(PLANNER_FAILED) for a in r.attempt_rows] == [True, False, True, True]
     r2 = _round(["pick", "nograsp"], objects=5)
-    assert r2.end_reason == "no grasp" and r2.attempts == 1
+    assert r2.end_reason == "no grasp: no potential grasp area" and r2.attempts == 1
 
 
 def test_attempt_cap_and_first_only():
@@ -130,7 +130,7 @@ def test_guarded_planner_turns_raise_hang_and_garbage_into_reasons():
 def test_external_planner_rounds_in_sim_and_results_folder(tmp_path):
     setting = BenchSetting(planner="tests.support.planners:CentreDown", objects=2, rounds=2, seed=4)
     folder, s = run_bench(setting, tmp_path, progress=lambda *_: None)
-    assert s["rounds"] == 2 and s["attempts"] >= 2
+    assert s["rounds"] == 2 and s["attempts"] >= 1  # its grasps are checked against the cloud: some are blocked
     for f in ("attempts.csv", "rounds.csv", "summary.json", "table.md", "plots.png", "setting.json"):
         assert (folder / f).is_file(), f
     saved = json.loads((folder / "summary.json").read_text())

@@ -39,7 +39,8 @@ FACTORS = (
     ("target_mass_kg", "target mass (kg)", (0.0, 0.03, 0.06, 0.1, 0.2, np.inf)),
     ("approach_tilt_deg", "approach tilt from vertical (deg)", (0.0, 5.0, 15.0, 25.0, 35.0, 90.0)),
     ("top_above_pads_m", "pads below the object's top (m)", (-np.inf, 0.005, 0.01, 0.015, 0.02, 0.03, np.inf)),
-    ("extent_ratio", "true extent / grasp width", (0.0, 0.6, 0.8, 0.95, 1.05, np.inf)),
+    # The grasp's width is the rim couple's (top edges seen from above); the pads open wider than it.
+    ("extent_ratio", "true extent / grasp width", (0.0, 0.8, 1.0, 1.2, 1.4, 2.0, np.inf)),
 )
 
 

@@ -76,3 +76,11 @@ def test_example_config_gives_the_real_check_and_names_the_model_fields():
                 assert f"| `{k}` |" in section, f"{name}.{k}"
         else:
             assert f"| `{name}` |" in ref, name
+
+
+def test_the_configuration_reference_is_the_generated_one():
+    from cell.config_doc import reference
+
+    root = Path(__file__).resolve().parents[1]
+    assert (root / "docs" / "config.md").read_text() == reference(), \
+        "docs/config.md is stale: python -m cell.config_doc > docs/config.md"

@@ -90,10 +90,10 @@ def test_a_tall_terminal_shows_the_whole_tree_and_a_short_one_folds_it():
     nodes = tree_nodes()
     big = "\n".join(screen(make_snapshot("Approach"), 200, 50))
     for n in nodes:
-        if n.name != "Back off" and not n.name.startswith(("Attempt started", "Open to back", "Retreat",
-                                                           "Attempt failed")):
+        if n.name != "Back off" and not n.name.startswith(("Attempt started", "Remember failed", "Open to back",
+                                                           "Retreat", "Attempt failed")):
             assert n.name in big, n.name
-    assert "Back off (+4)" in big  # the branch not entered is one line
+    assert "Back off (+5)" in big  # the branch not entered is one line
     small = "\n".join(screen(make_snapshot("Approach"), 80, 24))
     assert "(folded)" in small and "Find PGAs" not in small and "Approach" in small
 

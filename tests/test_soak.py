@@ -174,9 +174,13 @@ def test_soak_100_cycles(tmp_path, monkeypatch, capsys):
 
     monkeypatch.setattr(sb, "PROTECTIVE_UNLOCK_S", 0.3)  # the 5 s rule, shortened for the test's wall time
     out = tmp_path / "soak.json"
+    # What is soaked here is the run's machinery (faults, refills, logs, memory), not the grasps' physics: the
+    # cheaper 240 Hz / 20-iteration physics keeps 100 cycles within the suite's time.
+    cfg = tmp_path / "cheap-physics.toml"
+    cfg.write_text("[sim]\nphysics_hz = 240\nsolver_iterations = 20\n")
     code = main(["--cycles", "100", "--seed", "5", "--objects", "3", "--fast", "--fault-rate", "0.15",
                  "--no-images", "--log-dir", str(tmp_path / "logs"), "--summary", str(out), "--quiet",
-                 "--sample-every", "25", "--rotate-mb", "2"])
+                 "--sample-every", "25", "--rotate-mb", "2", "--config", str(cfg)])
     s = json.loads(out.read_text())
     assert code == 0 and s["cycles"] == 100 and s["stop_reason"] == "completed 100 cycles"
     assert sum(s["outcomes"].values()) == 100 and s["outcomes"].get("picked", 0) >= 20

@@ -280,6 +280,8 @@ class LearnedPlanner:
             reason = f"O-PointNet found no contact above {pc.score_threshold} that makes a grasp in tiles {searched}"
             if sparse:
                 reason += f" (tiles {sparse} had too few points)"
+            if len(steps) > 1:
+                reason += f"; searched: {', '.join(steps)}"
         return ContactStage(tuple(grasps), contacts_s=net_s, reason=reason, searched=tuple(searched),
                             steps=tuple(steps))
 

@@ -995,7 +995,7 @@ class Recorder:
         self.close()
 
 
-# -- rotation and write failures (issue 8) ----------------------------------------------------------------------
+# -- rotation and write failures --------------------------------------------------------------------------------
 
 
 class RotatingRecorder:

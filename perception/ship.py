@@ -4,7 +4,7 @@
 It copies ``DIR/<network>.pt`` (what ``perception.train`` wrote) to ``perception/models/``, evaluates the copy
 on the given data sets (one per object split: validation and never-seen test objects) with
 ``perception.evaluate``, and writes ``<network>.card.json`` (the training card, the commands that made the data,
-the evaluation command and its results) and ``<network>.card.md`` (the same for people, with the issue's goal
+the evaluation command and its results) and ``<network>.card.md`` (the same for people, with the accuracy goal
 against the test-split score and the ``--note`` text, e.g. why the goal is missed), and the evaluation plot.
 """
 
@@ -21,7 +21,7 @@ from perception.train import ARCH
 
 ROOT = Path(__file__).resolve().parents[1]
 MODELS = ROOT / "perception" / "models"
-#: The issue's accuracy goal on held-out objects and the paper's figure, per network.
+#: The accuracy goal on held-out objects and the paper's figure, per network.
 GOALS = {"pga": (0.97, "~99 %"), "contacts": (0.95, "~98 %")}
 
 
@@ -64,7 +64,7 @@ def card_md(card: dict, kind: str, note: str = "") -> str:
     if tests:
         acc = tests[0]["accuracy"]
         verdict = "meets" if acc >= goal else "misses"
-        lines += ["", f"On never-seen test objects the accuracy is {_pct(acc)}: it {verdict} the issue's goal of "
+        lines += ["", f"On never-seen test objects the accuracy is {_pct(acc)}: it {verdict} the accuracy goal of "
                       f"{goal:.0%} (the paper reports {paper})."]
     if note:
         lines += ["", note.strip()]

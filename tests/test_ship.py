@@ -33,7 +33,7 @@ def test_a_trained_network_ships_with_weights_card_and_evaluation(tmp_path):
     assert "--pos-weight 1" in on_disk["command"]
     md = (models / "pgas_net.card.md").read_text()
     assert "python -m sim_backend.datagen pga --scenes 2" in md and "Tiny test run." in md
-    assert "the issue's goal of 97%" in md and shipped["evaluation"]["pga-test"]["accuracy"] is not None
+    assert "the accuracy goal of 97%" in md and shipped["evaluation"]["pga-test"]["accuracy"] is not None
     assert (models / "pgas_net.evaluation.png").stat().st_size > 0
 
 

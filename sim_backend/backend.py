@@ -336,6 +336,7 @@ class SimOracleImpl(SimOracle):
         self._recording = False
         self._target: int | None = None
         self._hits: set[str] = set()
+        self._diag = AttemptDiagnostics()
         self.placed_total = 0
         world.step_hooks.hooks.append(self._on_step)
 
@@ -432,7 +433,7 @@ class SimOracleImpl(SimOracle):
                              width_at_close_m=width)
 
     def diagnostics(self) -> AttemptDiagnostics:
-        return getattr(self, "_diag", AttemptDiagnostics())
+        return self._diag
 
     def _names(self) -> dict[int, str]:
         names = {b: "bin" for b in self.world.bin_bodies}
@@ -457,7 +458,7 @@ class SimOracleImpl(SimOracle):
 
     def attempt_truth(self) -> AttemptTruth:
         held, _ = self._between_pads()
-        self._diag = replace(self.diagnostics(), held_after_lift=held is not None)
+        self._diag = replace(self._diag, held_after_lift=held is not None)
         return AttemptTruth(held_object=held, collision=bool(self._hits), collision_with=tuple(sorted(self._hits)))
 
     def sim_time_s(self) -> float:

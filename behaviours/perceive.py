@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import time
 
 import py_trees
@@ -13,18 +12,8 @@ from cell.config import GripperConfig
 from cell.errors import CellError
 from cell.interfaces import Camera
 from cell.types import BinGeometry, OutcomeKind
-from planning import collision, selection
-from planning.planner import StagedPlanner
-
-
-@contextlib.contextmanager
-def _timed(bb):
-    """Adds the block's wall time to the cycle's selection time (reported as the planner's grasps stage)."""
-    t0 = time.perf_counter()
-    try:
-        yield
-    finally:
-        bb.timing.select_s += time.perf_counter() - t0
+from planning import selection
+from planning.stages import StagedPlanner
 
 
 class Capture(py_trees.behaviour.Behaviour):
@@ -91,7 +80,8 @@ class DetectContacts(py_trees.behaviour.Behaviour):
 
 
 class FilterApproachRegion(py_trees.behaviour.Behaviour):
-    """Eqs. (6)-(8): keep grasps whose approach line crosses the bin's top plane inside the safe rectangle."""
+    """Eqs. (6)-(8): keep grasps whose approach line crosses the bin's top plane inside the safe rectangle
+    (:func:`planning.selection.approach_region_step`)."""
 
     def __init__(self, bin: BinGeometry, name: str = "Filter approach region"):
         super().__init__(name)
@@ -99,30 +89,28 @@ class FilterApproachRegion(py_trees.behaviour.Behaviour):
         self.bb = client(self, reads=("contacts", "failure", "timing"), writes=("filtered", "failure"))
 
     def update(self) -> Status:
-        with _timed(self.bb):
-            kept = selection.filter_approach_region(self.bb.contacts.candidates, self.bin)
-        self.bb.filtered = kept
-        if not kept:
-            return fail(self, self.bb, OutcomeKind.NO_GRASP,
-                        f"all {len(self.bb.contacts.candidates)} candidates approach from outside the safe region")
-        self.feedback_message = f"{len(kept)} of {len(self.bb.contacts.candidates)} kept"
+        step = selection.approach_region_step(self.bb.contacts.candidates, self.bin)
+        self.bb.timing.select_s += step.wall_s
+        self.bb.filtered = step.grasps
+        if not step.grasps:
+            return fail(self, self.bb, OutcomeKind.NO_GRASP, step.reason)
+        self.feedback_message = f"{len(step.grasps)} of {len(self.bb.contacts.candidates)} kept"
         return Status.SUCCESS
 
 
 class SelectHighest(py_trees.behaviour.Behaviour):
     """Rank the remaining grasps highest first (the paper's selection rule), or keep the order of a planner that
-    ranks its own grasps (``ContactStage.keep_order``: an external planner, see docs/planners.md)."""
+    ranks its own grasps (``ContactStage.keep_order``: an external planner, see docs/planners.md;
+    :func:`planning.selection.ranking_step`)."""
 
     def __init__(self, name: str = "Select highest"):
         super().__init__(name)
         self.bb = client(self, reads=("filtered", "contacts", "timing"), writes=("ranked", "candidate_index"))
 
     def update(self) -> Status:
-        with _timed(self.bb):
-            if self.bb.contacts.keep_order:  # a planner that ranks its own grasps: its order is kept
-                self.bb.ranked = tuple(self.bb.filtered)
-            else:
-                self.bb.ranked = selection.rank_by_height(self.bb.filtered)
+        step = selection.ranking_step(self.bb.filtered, keep_order=self.bb.contacts.keep_order)
+        self.bb.timing.select_s += step.wall_s
+        self.bb.ranked = step.grasps
         self.bb.candidate_index = 0
         best = self.bb.ranked[0]
         self.feedback_message = f"best at z={best.center[2]:.3f} m, width {best.width * 1000:.0f} mm"
@@ -130,7 +118,8 @@ class SelectHighest(py_trees.behaviour.Behaviour):
 
 
 class CheckClearance(py_trees.behaviour.Behaviour):
-    """Keep, in rank order, the grasps the open gripper can reach without sweeping through anything."""
+    """Keep, in rank order, the grasps the open gripper can reach without sweeping through anything
+    (:func:`planning.selection.clearance_step`)."""
 
     def __init__(self, bin: BinGeometry, gripper: GripperConfig, keep: int, name: str = "Check clearance"):
         super().__init__(name)
@@ -139,14 +128,12 @@ class CheckClearance(py_trees.behaviour.Behaviour):
                          writes=("ranked", "failure"))
 
     def update(self) -> Status:
-        ranked = self.bb.ranked
-        with _timed(self.bb):
-            clear = collision.first_clear(ranked, self.bb.pgas.bin_points, self.bin, self.gripper, self.keep)
-        self.bb.ranked = clear
-        if not clear:
-            steps = self.bb.contacts.steps if self.bb.contacts is not None else ()
-            return fail(self, self.bb, OutcomeKind.NO_GRASP,
-                        f"all {len(ranked)} candidates are blocked for the gripper's approach"
-                        + (f" (searched: {', '.join(steps)})" if steps else ""))
-        self.feedback_message = f"{len(clear)} clear"
+        searches = self.bb.contacts.steps if self.bb.contacts is not None else ()
+        step = selection.clearance_step(self.bb.ranked, self.bb.pgas.bin_points, self.bin, self.gripper, self.keep,
+                                        searches=searches)
+        self.bb.timing.select_s += step.wall_s
+        self.bb.ranked = step.grasps
+        if not step.grasps:
+            return fail(self, self.bb, OutcomeKind.NO_GRASP, step.reason)
+        self.feedback_message = f"{len(step.grasps)} clear"
         return Status.SUCCESS

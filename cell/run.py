@@ -253,8 +253,8 @@ class CellRunner:
         pgas, contacts = self.bb.pgas, self.bb.contacts
         return PlanTimings(cloud_s=pgas.cloud_s if pgas else 0.0, pga_s=pgas.pga_s if pgas else 0.0,
                            contacts_s=contacts.contacts_s if contacts else 0.0,
-                           grasps_s=(getattr(self.planner, "last_select_s", 0.0)
-                                     + (self.bb.timing.select_s if self.bb.timing else 0.0)) if contacts else 0.0)
+                           grasps_s=(contacts.grasps_s + (self.bb.timing.select_s if self.bb.timing else 0.0))
+                           if contacts else 0.0)
 
     # -- cycles ------------------------------------------------------------------------------------------
     def run_cycle(self, cycle: int) -> PickOutcome:

@@ -380,7 +380,10 @@ class PGAStage:
 @dataclass(frozen=True, eq=False)
 class ContactStage:
     """Result of step 2: grasp candidates reconstructed from the contacts found in the selected tiles.
-    ``searched``: the tiles step 2 looked in when a planner goes past the selected ones (empty: the selected)."""
+    ``searched``: the tiles step 2 looked in when a planner goes past the selected ones (empty: the selected).
+    ``contacts_s`` is the contact search (``PlanTimings.contacts_s``); ``grasps_s`` is step 2's share of the
+    grasps stage (``PlanTimings.grasps_s``, to which the selection pipeline adds its own time): the
+    reconstruction of the grasps, and a planner's own selection within step 2."""
 
     candidates: tuple[Grasp, ...]
     contacts_s: float = 0.0
@@ -392,3 +395,4 @@ class ContactStage:
     #: The searches step 2 made, in order, for the cycle's feedback and reason (e.g. "top 2 PGAs",
     #: "6 further PGAs", "rim couples without O-PointNet in 60 tiles").
     steps: tuple[str, ...] = ()
+    grasps_s: float = 0.0

@@ -39,10 +39,9 @@ from scipy.spatial import cKDTree
 from cell.config import CellConfig
 from cell.errors import InputError
 from cell.types import BinGeometry, ContactStage, Grasp, PGAStage, PGATile, PlanResult, RGBDFrame
-from planning.collision import first_clear
 from planning.grasps import flattest_baseline, grasp_key, reconstruct
-from planning.planner import bin_cloud_stage, plan_in_two_steps
-from planning.selection import select_grasps
+from planning.selection import select
+from planning.stages import bin_cloud_stage, plan_in_two_steps
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -98,7 +97,6 @@ class LearnedPlanner:
         # ~1e-5, float sums in another order).
         self.pga_net = self.pga_net.to(memory_format=torch.channels_last)
         self.w_max = float(self.contact_meta.get("w_max", cfg.gripper.max_width))
-        self.last_select_s = 0.0
 
     # -- step 1 ---------------------------------------------------------------------------------------------
     def find_pgas(self, frame: RGBDFrame, bin: BinGeometry) -> PGAStage:
@@ -233,7 +231,9 @@ class LearnedPlanner:
     def detect_contacts(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage) -> ContactStage:
         """O-PointNet on the selected PGAs and the grasps its positive points make. When none of them is inside
         the approach region and clear of the swept-gripper check, the next PGAs are searched (``next_pgas``):
-        a bin whose best two areas hold nothing the gripper can take still has other objects."""
+        a bin whose best two areas hold nothing the gripper can take still has other objects. ``contacts_s`` is
+        O-PointNet's time; ``grasps_s`` the rest of step 2 (grasps from the positive points, the search for a
+        clear one)."""
         pc = self.cfg.perception
         if not pgas.selected:
             return ContactStage((), reason=pgas.reason or "no potential grasp area selected")
@@ -274,7 +274,7 @@ class LearnedPlanner:
             steps.append(f"rim couples without O-PointNet in {len(more[1])} tiles"
                          + ("" if more[0] else " (none clear)"))
             grasps += more[0]
-        self.last_select_s = time.perf_counter() - t0 - net_s
+        grasps_s = time.perf_counter() - t0 - net_s
         reason = ""
         if not grasps:
             reason = f"O-PointNet found no contact above {pc.score_threshold} that makes a grasp in tiles {searched}"
@@ -283,10 +283,11 @@ class LearnedPlanner:
             if len(steps) > 1:
                 reason += f"; searched: {', '.join(steps)}"
         return ContactStage(tuple(grasps), contacts_s=net_s, reason=reason, searched=tuple(searched),
-                            steps=tuple(steps))
+                            steps=tuple(steps), grasps_s=grasps_s)
 
     def _any_clear(self, grasps, pgas: PGAStage, bin: BinGeometry) -> bool:
-        return bool(first_clear(select_grasps(grasps, bin), pgas.bin_points, bin, self.cfg.gripper, 1))
+        """Whether the selection pipeline (:func:`planning.selection.select`) leaves a grasp of ``grasps``."""
+        return bool(select(grasps, pgas.bin_points, bin, self.cfg.gripper, 1).grasps)
 
     def _rims_everywhere(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage
                          ) -> tuple[list[Grasp], list[int]]:

@@ -1,4 +1,4 @@
-"""Grasp planners: the interface every planner meets, the geometric (rule-based) planner and a registry.
+"""Grasp planners: the geometric (rule-based) planner, plan-only planners in the staged tree, and a registry.
 
 A planner turns one captured frame into ranked grasps::
 
@@ -9,7 +9,10 @@ A planner turns one captured frame into ranked grasps::
 The geometric planner is the method of DESIGN.md section 2 with the networks replaced by their labelling rules
 (``perception.pga_rule`` for step 1 and ``perception.contacts_rule`` for step 2). The behaviour tree runs its
 two steps separately (:class:`StagedPlanner`: :meth:`find_pgas`, :meth:`detect_contacts`) so each shows as a
-node; :meth:`plan` runs both and the selection in one call (benchmark, post-mortem replay).
+node, then the selection pipeline of :mod:`planning.selection` one node per step; :meth:`plan` runs both steps
+and the same pipeline in one call (:func:`planning.stages.plan_in_two_steps`; post-mortem replay, latency).
+The protocols and the parts the two-step planners share are in :mod:`planning.stages`; this module exports
+them too.
 """
 
 from __future__ import annotations
@@ -19,16 +22,14 @@ from concurrent.futures import ThreadPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
 import time
 from collections.abc import Callable
-from typing import Protocol, runtime_checkable
-
-import numpy as np
 
 from cell.config import CellConfig
 from cell.errors import ConfigError, InputError
 from cell.types import BinGeometry, ContactStage, Grasp, PGAStage, PGATile, PlanResult, PlanTimings, RGBDFrame
-from planning.collision import first_clear
 from planning.grasps import grasp_key, reconstruct
-from planning.selection import select_grasps
+from planning.stages import (CLEAR_GRASPS, MIN_OBJECT_POINTS, MIN_VALID_FRACTION, OBJECT_HEIGHT, WALL_MARGIN,
+                             Planner, StagedPlanner, bin_cloud_stage, perception_modules,
+                             plan_in_two_steps)
 
 __all__ = [
     "Planner",
@@ -39,108 +40,19 @@ __all__ = [
     "as_staged",
     "register_planner",
     "planner_names",
+    "GuardedPlanner",
+    "PLANNER_FAILED",
+    "bin_cloud_stage",
+    "plan_in_two_steps",
+    "CLEAR_GRASPS",
     "MIN_VALID_FRACTION",
     "MIN_OBJECT_POINTS",
     "OBJECT_HEIGHT",
+    "WALL_MARGIN",
 ]
 
 #: The planner the cell's commands use unless told otherwise (``--planner``).
 DEFAULT_PLANNER = "learned"
-#: Grasps that ``plan`` returns (clear of collisions, best first); the tree takes as many as it may try.
-CLEAR_GRASPS = 3
-#: A frame with a smaller fraction of valid depth pixels is not planned on.
-MIN_VALID_FRACTION = 0.05
-#: The bin counts as empty when fewer bin-cloud points than this stand more than OBJECT_HEIGHT above its floor.
-MIN_OBJECT_POINTS = 50
-OBJECT_HEIGHT = 0.01
-#: Points this close to a wall (m) do not count for "the bin is not empty".
-WALL_MARGIN = 0.01
-
-
-@runtime_checkable
-class Planner(Protocol):
-    """What every planner provides.
-
-    ``plan(frame, bin)`` takes one captured :class:`RGBDFrame` (metric depth, its intrinsics and
-    ``T_base_camera``) and the bin's geometry, and returns a :class:`PlanResult`: grasps in the base frame,
-    ranked best first and already filtered by the approach region (eqs. 6-8); every candidate before that
-    filter in ``candidates``; the tiles it scored; per-stage timings. It never raises because there is nothing
-    to grasp: it returns an empty result whose ``reason`` says why, with ``bin_empty=True`` when no points
-    stand above the bin floor. Errors it does raise are :class:`cell.errors.CellError` subclasses.
-    """
-
-    name: str
-
-    def plan(self, frame: RGBDFrame, bin: BinGeometry) -> PlanResult: ...
-
-
-@runtime_checkable
-class StagedPlanner(Planner, Protocol):
-    """A planner whose two steps can be run (and shown, timed, logged) one at a time by the behaviour tree.
-
-    ``find_pgas`` is step 1 (frame checks, bin cloud, tiles, top-k PGAs; ``bin_empty``/``reason`` as in
-    :meth:`Planner.plan`); ``detect_contacts`` is step 2 on the PGAs it returned (grasp candidates before the
-    approach-region filter). Neither raises for "nothing found".
-    """
-
-    def find_pgas(self, frame: RGBDFrame, bin: BinGeometry) -> PGAStage: ...
-
-    def detect_contacts(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage) -> ContactStage: ...
-
-
-def _perception():
-    # Imported when used, so that planning/ imports (and its tests run) without perception's heavy deps.
-    from perception import cloud, contacts_rule, edge_contacts, pga_rule
-
-    return cloud, pga_rule, contacts_rule, edge_contacts
-
-
-def bin_cloud_stage(frame: RGBDFrame, bin: BinGeometry) -> tuple[PGAStage | None, np.ndarray, float]:
-    """Step 1's common start, for every two-step planner: check the frame and crop the bin's cloud. Returns
-    ``(stage, bin_points, cloud_s)``; ``stage`` is a finished, empty :class:`PGAStage` (unusable frame, bin out
-    of view, bin empty) or None when planning can go on."""
-    cloud = _perception()[0]
-    empty = np.zeros((0, 3), dtype=np.float32)
-    t0 = time.perf_counter()
-
-    def stop(reason: str) -> tuple[PGAStage, np.ndarray, float]:
-        dt = time.perf_counter() - t0
-        return PGAStage((), (), empty, cloud_s=dt, reason=reason), empty, dt
-
-    vf = frame.valid_fraction
-    if vf < MIN_VALID_FRACTION:
-        return stop(f"depth image has only {vf:.1%} valid pixels (need {MIN_VALID_FRACTION:.0%}): check the camera "
-                    "(cover, exposure, range) before planning")
-    try:
-        r0, r1, c0, c1 = cloud.bin_pixel_box(frame.intrinsics, frame.T_base_camera, bin)
-    except InputError as err:  # part of the bin behind the camera
-        return stop(f"bin not in view: {err}")
-    if r1 <= r0 or c1 <= c0:
-        return stop("the bin is outside the camera's image: check camera.T_base_camera and bin.center")
-    sub = frame.depth[r0:r1, c0:c1]
-    if not np.any(np.isfinite(sub) & (sub > 0)):
-        return stop(f"no valid depth in the bin's image region (rows {r0}-{r1}, cols {c0}-{c1}): check the "
-                    "camera's view of the bin and its depth range")
-    # Only pixels that can see the crop's prism (floor to top + ABOVE_TOP_LIMIT) are back-projected: the same
-    # points in the same order as from the whole image, for a fraction of the work.
-    try:
-        b0, b1, b2, b3 = cloud.bin_pixel_box(frame.intrinsics, frame.T_base_camera, bin,
-                                             above_top=cloud.ABOVE_TOP_LIMIT)
-        mask = cloud.box_mask(frame.intrinsics, (b0 - 1, b1 + 1, b2 - 1, b3 + 1))
-    except InputError:   # the prism's top reaches behind the camera: the whole image
-        mask = None
-    points, _ = cloud.depth_to_points(frame.depth, frame.intrinsics, frame.T_base_camera, mask=mask)
-    bin_points = np.asarray(points)[np.asarray(cloud.crop_to_bin(points, bin), dtype=bool)]
-    bin_points.setflags(write=False)   # shared by the stages (the clearance checks keep answers per cloud)
-    # Away from the walls: their inner faces, seen obliquely, stand above the floor too.
-    n_obj = int(np.count_nonzero((bin_points[:, 2] > bin.floor_z + OBJECT_HEIGHT)
-                                 & bin.contains_xy(bin_points[:, :2], WALL_MARGIN)))
-    cloud_s = time.perf_counter() - t0
-    if n_obj < MIN_OBJECT_POINTS:
-        return PGAStage((), (), bin_points, cloud_s=cloud_s, bin_empty=True, reason=(
-            f"bin empty: {n_obj} points stand more than {OBJECT_HEIGHT * 100:.0f} cm above its floor "
-            f"(< {MIN_OBJECT_POINTS})")), bin_points, cloud_s
-    return None, bin_points, cloud_s
 
 
 class GeometricPlanner:
@@ -151,15 +63,12 @@ class GeometricPlanner:
 
     def __init__(self, cfg: CellConfig):
         self.cfg = cfg
-        #: Wall time of the last grasp stage, s: reconstruction in :meth:`detect_contacts`, reconstruction and
-        #: selection in :meth:`plan` (``PlanTimings.grasps_s``; the tree does its own selection).
-        self.last_select_s = 0.0
 
     # -- step 1 ---------------------------------------------------------------------------------------------
     def find_pgas(self, frame: RGBDFrame, bin: BinGeometry) -> PGAStage:
         """Check the frame, crop the bin's cloud, score the tiles and keep the top-k (``top_tiles``: best score
         first, only tiles with at least one couple)."""
-        cloud, pga_rule, _, _ = _perception()
+        cloud, pga_rule, _, _ = perception_modules()
         pcfg = self.cfg.perception
         done, bin_points, cloud_s = bin_cloud_stage(frame, bin)
         if done is not None:
@@ -177,7 +86,7 @@ class GeometricPlanner:
     def _contacts(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage
                   ) -> tuple[tuple[Grasp, ...], float, float, str]:
         """(candidates, contacts_s, reconstruct_s, reason) for the selected tiles."""
-        cloud, _, contacts_rule, edge_contacts = _perception()
+        cloud, _, contacts_rule, edge_contacts = perception_modules()
         pcfg, gcfg = self.cfg.perception, self.cfg.gripper
         t0 = time.perf_counter()
         found, sparse = [], []
@@ -224,41 +133,15 @@ class GeometricPlanner:
 
     def detect_contacts(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage) -> ContactStage:
         """Contacts in ``pgas.selected`` and the grasps they make, before the approach-region filter
-        (``contacts_s`` is the contact search; reconstruction time goes to :attr:`last_select_s`)."""
+        (``contacts_s`` is the contact search, ``grasps_s`` the reconstruction)."""
         if not pgas.selected:
             return ContactStage((), reason=pgas.reason or "no potential grasp area selected")
         candidates, contacts_s, recon_s, reason = self._contacts(frame, bin, pgas)
-        self.last_select_s = recon_s
-        return ContactStage(candidates, contacts_s=contacts_s, reason=reason)
+        return ContactStage(candidates, contacts_s=contacts_s, reason=reason, grasps_s=recon_s)
 
     # -- the whole plan -------------------------------------------------------------------------------------
     def plan(self, frame: RGBDFrame, bin: BinGeometry) -> PlanResult:
         return plan_in_two_steps(self, self.cfg, frame, bin)
-
-
-def plan_in_two_steps(planner: StagedPlanner, cfg: CellConfig, frame: RGBDFrame, bin: BinGeometry) -> PlanResult:
-    """A staged planner's whole :meth:`Planner.plan`: step 1, step 2, the approach-region filter and ranking
-    (:func:`select_grasps`), then the first :data:`CLEAR_GRASPS` grasps whose swept gripper is free. The
-    planner's ``last_select_s`` (its reconstruction time in step 2) counts toward the grasps stage."""
-    pgas = planner.find_pgas(frame, bin)
-    selected_idx = tuple(t.index for t in pgas.selected)
-    if pgas.bin_empty or not pgas.selected:
-        return PlanResult((), tiles=pgas.tiles, selected_tiles=selected_idx,
-                          timings=PlanTimings(cloud_s=pgas.cloud_s, pga_s=pgas.pga_s),
-                          reason=pgas.reason or "no potential grasp area", bin_empty=pgas.bin_empty)
-    cs = planner.detect_contacts(frame, bin, pgas)
-    candidates, reason = cs.candidates, cs.reason
-    t0 = time.perf_counter()
-    ranked = select_grasps(candidates, bin)
-    grasps = first_clear(ranked, pgas.bin_points, bin, cfg.gripper, CLEAR_GRASPS)
-    grasps_s = getattr(planner, "last_select_s", 0.0) + time.perf_counter() - t0
-    planner.last_select_s = grasps_s
-    if candidates and not ranked:
-        reason = f"all {len(candidates)} candidates approach from outside the bin's safe region (eqs. 6-8)"
-    elif ranked and not grasps:
-        reason = f"all {len(ranked)} candidates are blocked for the gripper's approach"
-    return PlanResult(grasps, tiles=pgas.tiles, selected_tiles=selected_idx, candidates=candidates,
-                      timings=PlanTimings(pgas.cloud_s, pgas.pga_s, cs.contacts_s, grasps_s), reason=reason)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -272,21 +155,20 @@ class _StagedAdapter:
     one whole-image tile (index -1) stands for "the whole image" so the tree goes on to step 2. Its
     ``bin_points`` is the frame's bin cloud, so the clearance check sees the objects as for every planner.
     Step 2 reports the result's ranked grasps in the planner's own order (``keep_order``); a planner with
-    ``rank_by_height = True`` (or one that gave only unranked candidates) is ranked highest first instead.
+    ``rank_by_height = True`` (or one that gave only unranked candidates) is ranked highest first instead. Its
+    ``grasps_s`` is the result's ``timings.grasps_s``.
     """
 
     def __init__(self, planner: Planner):
         self.planner = planner
         self.name = getattr(planner, "name", type(planner).__name__)
         self.rank_by_height = bool(getattr(planner, "rank_by_height", False))
-        self.last_select_s = 0.0
         self._frame: RGBDFrame | None = None
         self._result: PlanResult | None = None
 
     def plan(self, frame: RGBDFrame, bin: BinGeometry) -> PlanResult:
         result = self.planner.plan(frame, bin)
         self._frame, self._result = frame, result
-        self.last_select_s = result.timings.grasps_s
         return result
 
     def _for(self, frame: RGBDFrame, bin: BinGeometry) -> PlanResult:
@@ -308,9 +190,12 @@ class _StagedAdapter:
 
     def detect_contacts(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage) -> ContactStage:
         r = self._for(frame, bin)
+        t = r.timings
         if r.grasps and not self.rank_by_height:
-            return ContactStage(tuple(r.grasps), contacts_s=r.timings.contacts_s, reason=r.reason, keep_order=True)
-        return ContactStage(tuple(r.candidates or r.grasps), contacts_s=r.timings.contacts_s, reason=r.reason)
+            return ContactStage(tuple(r.grasps), contacts_s=t.contacts_s, reason=r.reason, keep_order=True,
+                                grasps_s=t.grasps_s)
+        return ContactStage(tuple(r.candidates or r.grasps), contacts_s=t.contacts_s, reason=r.reason,
+                            grasps_s=t.grasps_s)
 
 
 #: How a PlanResult's reason starts when the planner itself failed (raised, timed out, returned garbage).

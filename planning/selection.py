@@ -4,19 +4,35 @@ Two criteria, in this order: (i) the approach region - the line through the gras
 ``a``, followed back from the centre up to the bin's top plane ``z = h``, must meet that plane inside the safe
 rectangle ``|x - x_c| <= x_limit, |y - y_c| <= y_limit`` (so the gripper enters the bin through its opening,
 not through a wall); (ii) of the grasps that pass, the highest grasp centre first (fewer collisions).
+
+The cell's whole selection pipeline is defined here once, one function per step, each returning a
+:class:`SelectionStep` (the grasps it kept, why none is left, its wall time):
+
+1. :func:`approach_region_step` - eqs. (6)-(8);
+2. :func:`ranking_step` - highest first, or the planner's own order (``ContactStage.keep_order``);
+3. :func:`clearance_step` - the first grasps whose swept gripper is free (:func:`planning.collision.first_clear`).
+
+The behaviour tree runs them as three nodes (``behaviours/perceive.py``); :func:`select` runs all three in one
+call (``Planner.plan``, the learned planner's search for a clear grasp).
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterable
+from dataclasses import dataclass
 
 import numpy as np
 
+from cell.config import GripperConfig
 from cell.errors import InputError
 from cell.types import BinGeometry, Grasp
+from planning.collision import first_clear
 
 __all__ = [
-    "approach_line_point", "in_approach_region", "filter_approach_region", "rank_by_height", "select_grasps"]
+    "approach_line_point", "in_approach_region", "filter_approach_region", "rank_by_height", "select_grasps",
+    "SelectionStep", "Selection", "Reasons", "CYCLE_REASONS", "PLAN_REASONS", "approach_region_step",
+    "ranking_step", "clearance_step", "select"]
 
 #: |a_z| below this counts as a horizontal approach (no intersection with a horizontal plane).
 _HORIZONTAL_EPS = 1e-9
@@ -87,3 +103,103 @@ def distinct_from(grasp: Grasp, tried: Iterable[Grasp], min_distance: float = 0.
     """True when ``grasp``'s centre is at least ``min_distance`` (m) from every grasp in ``tried``: a retry
     after a failed attempt should not repeat (almost) the same grasp."""
     return all(float(np.linalg.norm(grasp.center - t.center)) >= min_distance for t in tried)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The selection pipeline, step by step
+
+
+@dataclass(frozen=True)
+class Reasons:
+    """How the pipeline words "no grasp is left after this step". ``{n}`` is the number of grasps that went into
+    the step; ``list_searches`` appends step 2's searches (``ContactStage.steps``) to the clearance reason."""
+
+    outside_region: str
+    blocked: str
+    list_searches: bool
+
+
+#: The reasons of a cycle's outcome (the behaviour tree: benchmark, cell runs).
+CYCLE_REASONS = Reasons(outside_region="all {n} candidates approach from outside the safe region",
+                        blocked="all {n} candidates are blocked for the gripper's approach", list_searches=True)
+#: The reasons of :meth:`planning.planner.Planner.plan`'s result (post-mortem replay, latency).
+PLAN_REASONS = Reasons(outside_region="all {n} candidates approach from outside the bin's safe region (eqs. 6-8)",
+                       blocked=CYCLE_REASONS.blocked, list_searches=False)
+
+
+@dataclass(frozen=True, eq=False)
+class SelectionStep:
+    """One step's result: the grasps it kept (in order), why none is left (``""`` when some are), and its wall
+    time in seconds (part of ``PlanTimings.grasps_s``)."""
+
+    grasps: tuple[Grasp, ...]
+    reason: str = ""
+    wall_s: float = 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class Selection:
+    """The whole pipeline's result: each step that ran (a step after one that kept nothing does not run)."""
+
+    steps: tuple[SelectionStep, ...]
+
+    @property
+    def grasps(self) -> tuple[Grasp, ...]:
+        """The selected grasps, best first (empty when a step kept nothing)."""
+        return self.steps[-1].grasps if len(self.steps) == 3 else ()
+
+    @property
+    def reason(self) -> str:
+        """The first step's reason that kept nothing; ``""`` when grasps are left."""
+        return next((s.reason for s in self.steps if not s.grasps), "")
+
+    @property
+    def wall_s(self) -> float:
+        return sum(s.wall_s for s in self.steps)
+
+
+def approach_region_step(candidates: Iterable[Grasp], bin: BinGeometry,
+                         reasons: Reasons = CYCLE_REASONS) -> SelectionStep:
+    """Step 1: the candidates inside the approach region (:func:`filter_approach_region`), order kept."""
+    t0 = time.perf_counter()
+    candidates = tuple(candidates)
+    kept = filter_approach_region(candidates, bin)
+    reason = "" if kept else reasons.outside_region.format(n=len(candidates))
+    return SelectionStep(kept, reason, time.perf_counter() - t0)
+
+
+def ranking_step(grasps: Iterable[Grasp], keep_order: bool = False) -> SelectionStep:
+    """Step 2: best first - highest first (:func:`rank_by_height`), or the order given when ``keep_order`` (a
+    planner that ranks its own grasps). Never leaves fewer grasps than it got."""
+    t0 = time.perf_counter()
+    ranked = tuple(grasps) if keep_order else rank_by_height(grasps)
+    return SelectionStep(ranked, "", time.perf_counter() - t0)
+
+
+def clearance_step(ranked: Iterable[Grasp], scene_points: np.ndarray, bin: BinGeometry, gripper: GripperConfig,
+                   keep: int, searches: tuple[str, ...] = (), reasons: Reasons = CYCLE_REASONS) -> SelectionStep:
+    """Step 3: the first ``keep`` grasps of ``ranked`` (in order) whose swept gripper is free of
+    ``scene_points`` and the bin (:func:`planning.collision.first_clear`). ``searches``: step 2's searches
+    (``ContactStage.steps``), named in the reason when ``reasons.list_searches``."""
+    t0 = time.perf_counter()
+    ranked = tuple(ranked)
+    clear = first_clear(ranked, scene_points, bin, gripper, keep)
+    reason = ""
+    if not clear:
+        reason = reasons.blocked.format(n=len(ranked))
+        if reasons.list_searches and searches:
+            reason += f" (searched: {', '.join(searches)})"
+    return SelectionStep(clear, reason, time.perf_counter() - t0)
+
+
+def select(candidates: Iterable[Grasp], scene_points: np.ndarray, bin: BinGeometry, gripper: GripperConfig,
+           keep: int, keep_order: bool = False, searches: tuple[str, ...] = (),
+           reasons: Reasons = CYCLE_REASONS) -> Selection:
+    """The whole pipeline on step 2's candidates: :func:`approach_region_step`, :func:`ranking_step`,
+    :func:`clearance_step`, stopping at the first step that keeps nothing."""
+    region = approach_region_step(candidates, bin, reasons)
+    if not region.grasps:
+        return Selection((region,))
+    ranked = ranking_step(region.grasps, keep_order)
+    return Selection((region, ranked, clearance_step(ranked.grasps, scene_points, bin, gripper, keep, searches,
+                                                     reasons)))

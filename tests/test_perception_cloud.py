@@ -242,9 +242,9 @@ def test_tile_cloud_of_empty_floor_raises():
 
 
 def test_the_planners_bin_cloud_is_the_whole_images_crop():
-    # planning.planner.bin_cloud_stage back-projects only the pixels that can see the crop's prism: the points
+    # planning.stages.bin_cloud_stage back-projects only the pixels that can see the crop's prism: the points
     # must be exactly those of the whole image's crop, in the same order, tall objects at the bin's edge too.
-    from planning.planner import bin_cloud_stage
+    from planning.stages import bin_cloud_stage
 
     intr = default_intrinsics(CameraConfig())
     T = top_down_pose(0.7, 0.0, 1.0)

@@ -12,11 +12,12 @@ import pytest
 import perception
 from cell.config import CellConfig
 from cell.errors import ConfigError, InputError
-from cell.types import CameraIntrinsics, PGATile, PlanResult, RGBDFrame
+from cell.types import CameraIntrinsics, ContactStage, Grasp, PGAStage, PGATile, PlanResult, PlanTimings, RGBDFrame
 from planning.planner import (GeometricPlanner, GuardedPlanner, Planner, StagedPlanner, as_staged, make_planner, planner_names,
                               register_planner)
 from planning.grasps import reconstruct
 from planning.selection import in_approach_region
+from planning.stages import plan_in_two_steps
 
 CFG = CellConfig()
 BIN = CFG.bin.geometry()  # centre (0.7, 0, 0), 0.6 x 0.4, walls 0.15
@@ -172,7 +173,7 @@ def test_staged_steps_agree_with_plan(fake):
     s1 = p.find_pgas(frame, BIN)
     assert [t.index for t in s1.selected] == [0, 3] and len(s1.bin_points) == 160
     s2 = p.detect_contacts(frame, BIN, s1)
-    assert len(s2.candidates) == 2 and s2.reason == "" and p.last_select_s >= 0
+    assert len(s2.candidates) == 2 and s2.reason == "" and s2.grasps_s > 0  # the reconstruction's time
     r = p.plan(frame, BIN)
     assert [g.center.tolist() for g in r.candidates] == [g.center.tolist() for g in s2.candidates]
 
@@ -274,7 +275,7 @@ def test_as_staged_adapter(fake):
     geo = GeometricPlanner(CFG)
     assert as_staged(geo) is geo
     (g,) = reconstruct([[0.68, 0.0, 0.03]], [[1.0, 0.0, 0.0]], [0.04], [1.0])
-    inner = PlanOnly(result=PlanResult((g,), candidates=(g,)))
+    inner = PlanOnly(result=PlanResult((g,), candidates=(g,), timings=PlanTimings(contacts_s=0.5, grasps_s=0.25)))
     staged = as_staged(inner)
     assert isinstance(staged, StagedPlanner)
     frame = _frame(_scene_depth())
@@ -282,6 +283,7 @@ def test_as_staged_adapter(fake):
     assert [t.index for t in s1.selected] == [-1] and (s1.selected[0].row1, s1.selected[0].col1) == (48, 64)
     s2 = staged.detect_contacts(frame, BIN, s1)
     assert s2.candidates == (g,) and s2.keep_order and inner.n == 1  # one plan per frame, its order kept
+    assert (s2.contacts_s, s2.grasps_s) == (0.5, 0.25)   # the planner's own stage times
     staged.find_pgas(_frame(_scene_depth()), BIN)
     assert inner.n == 2
     nothing = as_staged(PlanOnly())
@@ -348,3 +350,59 @@ def test_external_planner_module_callable(tmp_path, monkeypatch):
                       ("ext_planner_mod:", "package.module:callable")):
         with pytest.raises(ConfigError, match=msg):
             make_planner(spec, CFG)
+
+
+class _Staged:
+    """A staged planner whose two steps return fixed stages."""
+
+    name = "staged"
+
+    def __init__(self, candidates, grasps_s=0.0, steps=()):
+        self.candidates, self.grasps_s, self.steps = candidates, grasps_s, steps
+
+    def find_pgas(self, frame, bin):
+        tile = PGATile(index=4, row0=0, col0=0, row1=10, col1=10, score=0.9)
+        return PGAStage((tile,), (tile,), np.zeros((0, 3), np.float32), cloud_s=0.125, pga_s=0.0625)
+
+    def detect_contacts(self, frame, bin, pgas):
+        return ContactStage(tuple(self.candidates), contacts_s=0.5, grasps_s=self.grasps_s, steps=self.steps,
+                            reason="" if self.candidates else "nothing here")
+
+    def plan(self, frame, bin):
+        return plan_in_two_steps(self, CFG, frame, bin)
+
+
+def test_plan_in_two_steps_adds_step_2s_grasp_time_to_the_selection_and_words_its_reasons():
+    frame = _frame(np.ones((48, 64)))
+    low, high = (reconstruct([[0.70, y, z]], [[1.0, 0.0, 0.0]], [0.04], [1.0])[0] for y, z in ((0.0, 0.02),
+                                                                                             (0.05, 0.04)))
+    r = _Staged([low, high], grasps_s=2.0).plan(frame, BIN)
+    assert r.grasps == (high, low) and r.candidates == (low, high) and r.reason == ""
+    t = r.timings
+    assert (t.cloud_s, t.pga_s, t.contacts_s) == (0.125, 0.0625, 0.5) and 2.0 < t.grasps_s < 3.0
+    # Crosses the top plane beyond the +x wall (eq. 8).
+    wall = Grasp(contact=np.array([0.95, 0.0, 0.09]), width=0.04, approach=np.array([-1.0, 0.0, -1.0]) / 2 ** 0.5,
+                 baseline=np.array([1.0, 0.0, -1.0]) / 2 ** 0.5)
+    r = _Staged([wall], steps=("top 2 PGAs",)).plan(frame, BIN)
+    assert r.grasps == () and r.reason == "all 1 candidates approach from outside the bin's safe region (eqs. 6-8)"
+    narrow = reconstruct([[0.69, 0.0, 0.03]], [[1.0, 0.0, 0.0]], [0.02], [1.0])[0]
+    beside = np.array([[0.70 + dx, dy, z] for dx in (-0.02, 0.0, 0.02) for dy in (-0.02, 0.0, 0.02)
+                       for z in (0.0, 0.02, 0.04)], np.float32)   # a finger comes down into these points
+    staged = _Staged([narrow], steps=("top 2 PGAs",))
+    tile = PGATile(4, 0, 0, 10, 10, 0.9)
+    staged.find_pgas = lambda frame, bin: PGAStage((tile,), (tile,), beside)
+    r = staged.plan(frame, BIN)
+    assert r.grasps == () and r.reason == "all 1 candidates are blocked for the gripper's approach"
+    assert _Staged([]).plan(frame, BIN).reason == "nothing here"
+
+
+def test_the_learned_planner_and_the_shared_stages_do_not_import_the_registry():
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "planning"
+    for name in ("learned.py", "stages.py", "selection.py"):
+        tree = ast.parse((root / name).read_text())
+        imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+        imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        assert "planning.planner" not in imported, name

@@ -1,14 +1,18 @@
-"""Approach-region filter (eqs. 6-8) and selection order."""
+"""Approach-region filter (eqs. 6-8), selection order, and the selection pipeline's steps (region, ranking,
+clearance) with their reasons."""
 
 import math
 
 import numpy as np
 import pytest
 
+from cell.config import GripperConfig
 from cell.errors import InputError
 from cell.types import BinGeometry, Grasp
-from planning.selection import (approach_line_point, filter_approach_region, in_approach_region, rank_by_height,
-                                select_grasps)
+from planning.collision import first_clear
+from planning.selection import (CYCLE_REASONS, PLAN_REASONS, approach_line_point, approach_region_step,
+                                clearance_step, filter_approach_region, in_approach_region, rank_by_height,
+                                ranking_step, select, select_grasps)
 
 # bin floor centre (0.7, 0, 0), walls 0.15 m: top plane h = 0.15
 BIN = BinGeometry(center=(0.7, 0.0, 0.0), size_x=0.6, size_y=0.4, wall_height=0.15, x_limit=0.3, y_limit=0.2)
@@ -117,3 +121,69 @@ def test_selection_never_returns_a_grasp_outside_the_region():
             x, y = approach_line_point(g, BIN.top_z)
             assert abs(x - 0.7) <= 0.3 + 1e-12 and abs(y) <= 0.2 + 1e-12
     assert math.isclose(sum(in_approach_region(g, BIN) for g in gs), len(ranked))
+
+
+# ------------------------------------------------------------------------------------------------------------
+# The pipeline, step by step
+
+GRIP = GripperConfig()
+
+
+def _box_surface(lo, hi, step=0.004) -> np.ndarray:
+    """Points on the faces of an axis-aligned box."""
+    axes = [np.arange(a, b + 1e-9, step) for a, b in zip(lo, hi)]
+    X, Y, Z = np.meshgrid(*axes, indexing="ij")
+    P = np.column_stack([X.ravel(), Y.ravel(), Z.ravel()])
+    on_face = np.zeros(len(P), dtype=bool)
+    for d in range(3):
+        on_face |= np.isclose(P[:, d], lo[d]) | np.isclose(P[:, d], axes[d][-1])
+    return P[on_face].astype(np.float32)
+
+
+def test_region_and_ranking_steps_keep_the_grasps_in_order_and_say_why_none_is_left():
+    low = _grasp([0.70, 0.00, 0.02], [0, 0, -1])
+    high = _grasp([0.70, 0.05, 0.08], [0, 0, -1])
+    outside = _grasp([0.95, 0.0, 0.09], [-1, 0, -1])
+    step = approach_region_step([low, outside, high], BIN)
+    assert step.grasps == (low, high) and step.reason == "" and step.wall_s >= 0
+    none = approach_region_step([outside, outside], BIN)
+    assert none.grasps == () and none.reason == "all 2 candidates approach from outside the safe region"
+    assert (approach_region_step([outside], BIN, PLAN_REASONS).reason
+            == "all 1 candidates approach from outside the bin's safe region (eqs. 6-8)")
+    assert ranking_step([low, high]).grasps == (high, low)
+    assert ranking_step([low, high], keep_order=True).grasps == (low, high)   # a planner's own order
+
+
+def test_clearance_step_keeps_the_clear_grasps_and_names_step_2s_searches():
+    box = _box_surface((0.68, -0.02, 0.0), (0.72, 0.02, 0.05))   # 4 cm across x, 5 cm tall
+    b = np.array([1.0, 0.0, 0.0])
+    clear = Grasp(contact=np.array([0.68, 0.0, 0.03]), width=0.04, approach=np.array([0.0, 0.0, -1.0]), baseline=b)
+    narrow = Grasp(contact=np.array([0.69, 0.0, 0.03]), width=0.02, approach=np.array([0.0, 0.0, -1.0]),
+                   baseline=b)   # a finger lands on the box
+    step = clearance_step([narrow, clear], box, BIN, GRIP, 3)
+    assert step.grasps == (clear,) and step.reason == ""
+    blocked = clearance_step([narrow], box, BIN, GRIP, 3, searches=("top 2 PGAs", "6 further PGAs"))
+    assert blocked.grasps == ()
+    assert blocked.reason == ("all 1 candidates are blocked for the gripper's approach "
+                              "(searched: top 2 PGAs, 6 further PGAs)")
+    assert (clearance_step([narrow], box, BIN, GRIP, 3, searches=("top 2 PGAs",), reasons=PLAN_REASONS).reason
+            == "all 1 candidates are blocked for the gripper's approach")
+    assert clearance_step([narrow], box, BIN, GRIP, 3).reason == CYCLE_REASONS.blocked.format(n=1)
+
+
+def test_select_runs_the_three_steps_and_stops_at_the_first_that_keeps_nothing():
+    rng = np.random.default_rng(5)
+    scene = rng.uniform([0.5, -0.15, 0.0], [0.9, 0.15, 0.06], size=(400, 3)).astype(np.float32)
+    gs = [_grasp([rng.uniform(0.45, 0.95), rng.uniform(-0.15, 0.15), rng.uniform(0.02, 0.1)],
+                 [rng.normal(0, 0.3), rng.normal(0, 0.3), -1.0], score=float(rng.uniform()), width=0.05)
+          for _ in range(60)]
+    sel = select(gs, scene, BIN, GRIP, 4)
+    assert len(sel.steps) == 3 and len(sel.grasps) == 4
+    assert sel.grasps == first_clear(select_grasps(gs, BIN), scene, BIN, GRIP, 4)
+    assert sel.steps[0].grasps == filter_approach_region(gs, BIN)
+    assert sel.reason == ("" if sel.grasps else sel.steps[2].reason)
+    assert sel.wall_s == pytest.approx(sum(s.wall_s for s in sel.steps))
+    outside = _grasp([0.95, 0.0, 0.09], [-1, 0, -1])
+    stopped = select([outside], scene, BIN, GRIP, 4)
+    assert len(stopped.steps) == 1 and stopped.grasps == ()
+    assert stopped.reason == "all 1 candidates approach from outside the safe region"

@@ -31,7 +31,7 @@ from planning.collision import first_clear
 
 __all__ = [
     "approach_line_point", "in_approach_region", "filter_approach_region", "rank_by_height", "select_grasps",
-    "SelectionStep", "Selection", "Reasons", "CYCLE_REASONS", "PLAN_REASONS", "approach_region_step",
+    "SelectionStep", "Selection", "OUTSIDE_REGION", "BLOCKED", "approach_region_step",
     "ranking_step", "clearance_step", "select"]
 
 #: |a_z| below this counts as a horizontal approach (no intersection with a horizontal plane).
@@ -109,22 +109,10 @@ def distinct_from(grasp: Grasp, tried: Iterable[Grasp], min_distance: float = 0.
 # The selection pipeline, step by step
 
 
-@dataclass(frozen=True)
-class Reasons:
-    """How the pipeline words "no grasp is left after this step". ``{n}`` is the number of grasps that went into
-    the step; ``list_searches`` appends step 2's searches (``ContactStage.steps``) to the clearance reason."""
-
-    outside_region: str
-    blocked: str
-    list_searches: bool
-
-
-#: The reasons of a cycle's outcome (the behaviour tree: benchmark, cell runs).
-CYCLE_REASONS = Reasons(outside_region="all {n} candidates approach from outside the safe region",
-                        blocked="all {n} candidates are blocked for the gripper's approach", list_searches=True)
-#: The reasons of :meth:`planning.planner.Planner.plan`'s result (post-mortem replay, latency).
-PLAN_REASONS = Reasons(outside_region="all {n} candidates approach from outside the bin's safe region (eqs. 6-8)",
-                       blocked=CYCLE_REASONS.blocked, list_searches=False)
+#: Why no grasp is left after the approach-region step (``{n}``: the grasps that went into it).
+OUTSIDE_REGION = "all {n} candidates approach from outside the safe region"
+#: Why no grasp is left after the clearance step; step 2's searches (``ContactStage.steps``) are appended.
+BLOCKED = "all {n} candidates are blocked for the gripper's approach"
 
 
 @dataclass(frozen=True, eq=False)
@@ -158,13 +146,12 @@ class Selection:
         return sum(s.wall_s for s in self.steps)
 
 
-def approach_region_step(candidates: Iterable[Grasp], bin: BinGeometry,
-                         reasons: Reasons = CYCLE_REASONS) -> SelectionStep:
+def approach_region_step(candidates: Iterable[Grasp], bin: BinGeometry) -> SelectionStep:
     """Step 1: the candidates inside the approach region (:func:`filter_approach_region`), order kept."""
     t0 = time.perf_counter()
     candidates = tuple(candidates)
     kept = filter_approach_region(candidates, bin)
-    reason = "" if kept else reasons.outside_region.format(n=len(candidates))
+    reason = "" if kept else OUTSIDE_REGION.format(n=len(candidates))
     return SelectionStep(kept, reason, time.perf_counter() - t0)
 
 
@@ -177,29 +164,27 @@ def ranking_step(grasps: Iterable[Grasp], keep_order: bool = False) -> Selection
 
 
 def clearance_step(ranked: Iterable[Grasp], scene_points: np.ndarray, bin: BinGeometry, gripper: GripperConfig,
-                   keep: int, searches: tuple[str, ...] = (), reasons: Reasons = CYCLE_REASONS) -> SelectionStep:
+                   keep: int, searches: tuple[str, ...] = ()) -> SelectionStep:
     """Step 3: the first ``keep`` grasps of ``ranked`` (in order) whose swept gripper is free of
     ``scene_points`` and the bin (:func:`planning.collision.first_clear`). ``searches``: step 2's searches
-    (``ContactStage.steps``), named in the reason when ``reasons.list_searches``."""
+    (``ContactStage.steps``), named in the reason."""
     t0 = time.perf_counter()
     ranked = tuple(ranked)
     clear = first_clear(ranked, scene_points, bin, gripper, keep)
     reason = ""
     if not clear:
-        reason = reasons.blocked.format(n=len(ranked))
-        if reasons.list_searches and searches:
+        reason = BLOCKED.format(n=len(ranked))
+        if searches:
             reason += f" (searched: {', '.join(searches)})"
     return SelectionStep(clear, reason, time.perf_counter() - t0)
 
 
 def select(candidates: Iterable[Grasp], scene_points: np.ndarray, bin: BinGeometry, gripper: GripperConfig,
-           keep: int, keep_order: bool = False, searches: tuple[str, ...] = (),
-           reasons: Reasons = CYCLE_REASONS) -> Selection:
+           keep: int, keep_order: bool = False, searches: tuple[str, ...] = ()) -> Selection:
     """The whole pipeline on step 2's candidates: :func:`approach_region_step`, :func:`ranking_step`,
     :func:`clearance_step`, stopping at the first step that keeps nothing."""
-    region = approach_region_step(candidates, bin, reasons)
+    region = approach_region_step(candidates, bin)
     if not region.grasps:
         return Selection((region,))
     ranked = ranking_step(region.grasps, keep_order)
-    return Selection((region, ranked, clearance_step(ranked.grasps, scene_points, bin, gripper, keep, searches,
-                                                     reasons)))
+    return Selection((region, ranked, clearance_step(ranked.grasps, scene_points, bin, gripper, keep, searches)))

@@ -18,7 +18,7 @@ import numpy as np
 from cell.config import CellConfig
 from cell.errors import InputError
 from cell.types import BinGeometry, ContactStage, PGAStage, PlanResult, PlanTimings, RGBDFrame
-from planning.selection import PLAN_REASONS, select
+from planning.selection import select
 
 __all__ = [
     "Planner",
@@ -143,7 +143,7 @@ def plan_in_two_steps(planner: StagedPlanner, cfg: CellConfig, frame: RGBDFrame,
                           reason=pgas.reason or "no potential grasp area", bin_empty=pgas.bin_empty)
     cs = planner.detect_contacts(frame, bin, pgas)
     sel = select(cs.candidates, pgas.bin_points, bin, cfg.gripper, CLEAR_GRASPS, keep_order=cs.keep_order,
-                 reasons=PLAN_REASONS)
+                 searches=cs.steps)
     reason = cs.reason
     if cs.candidates and sel.reason:
         reason = sel.reason

@@ -384,7 +384,7 @@ def test_plan_in_two_steps_adds_step_2s_grasp_time_to_the_selection_and_words_it
     wall = Grasp(contact=np.array([0.95, 0.0, 0.09]), width=0.04, approach=np.array([-1.0, 0.0, -1.0]) / 2 ** 0.5,
                  baseline=np.array([1.0, 0.0, -1.0]) / 2 ** 0.5)
     r = _Staged([wall], steps=("top 2 PGAs",)).plan(frame, BIN)
-    assert r.grasps == () and r.reason == "all 1 candidates approach from outside the bin's safe region (eqs. 6-8)"
+    assert r.grasps == () and r.reason == "all 1 candidates approach from outside the safe region"
     narrow = reconstruct([[0.69, 0.0, 0.03]], [[1.0, 0.0, 0.0]], [0.02], [1.0])[0]
     beside = np.array([[0.70 + dx, dy, z] for dx in (-0.02, 0.0, 0.02) for dy in (-0.02, 0.0, 0.02)
                        for z in (0.0, 0.02, 0.04)], np.float32)   # a finger comes down into these points
@@ -392,7 +392,8 @@ def test_plan_in_two_steps_adds_step_2s_grasp_time_to_the_selection_and_words_it
     tile = PGATile(4, 0, 0, 10, 10, 0.9)
     staged.find_pgas = lambda frame, bin: PGAStage((tile,), (tile,), beside)
     r = staged.plan(frame, BIN)
-    assert r.grasps == () and r.reason == "all 1 candidates are blocked for the gripper's approach"
+    # The same words as the tree's: plan() runs the same selection pipeline.
+    assert r.grasps == () and r.reason == "all 1 candidates are blocked for the gripper's approach (searched: top 2 PGAs)"
     assert _Staged([]).plan(frame, BIN).reason == "nothing here"
 
 

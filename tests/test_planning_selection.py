@@ -10,7 +10,7 @@ from cell.config import GripperConfig
 from cell.errors import InputError
 from cell.types import BinGeometry, Grasp
 from planning.collision import first_clear
-from planning.selection import (CYCLE_REASONS, PLAN_REASONS, approach_line_point, approach_region_step,
+from planning.selection import (BLOCKED, approach_line_point, approach_region_step,
                                 clearance_step, filter_approach_region, in_approach_region, rank_by_height,
                                 ranking_step, select, select_grasps)
 
@@ -148,8 +148,6 @@ def test_region_and_ranking_steps_keep_the_grasps_in_order_and_say_why_none_is_l
     assert step.grasps == (low, high) and step.reason == "" and step.wall_s >= 0
     none = approach_region_step([outside, outside], BIN)
     assert none.grasps == () and none.reason == "all 2 candidates approach from outside the safe region"
-    assert (approach_region_step([outside], BIN, PLAN_REASONS).reason
-            == "all 1 candidates approach from outside the bin's safe region (eqs. 6-8)")
     assert ranking_step([low, high]).grasps == (high, low)
     assert ranking_step([low, high], keep_order=True).grasps == (low, high)   # a planner's own order
 
@@ -166,9 +164,7 @@ def test_clearance_step_keeps_the_clear_grasps_and_names_step_2s_searches():
     assert blocked.grasps == ()
     assert blocked.reason == ("all 1 candidates are blocked for the gripper's approach "
                               "(searched: top 2 PGAs, 6 further PGAs)")
-    assert (clearance_step([narrow], box, BIN, GRIP, 3, searches=("top 2 PGAs",), reasons=PLAN_REASONS).reason
-            == "all 1 candidates are blocked for the gripper's approach")
-    assert clearance_step([narrow], box, BIN, GRIP, 3).reason == CYCLE_REASONS.blocked.format(n=1)
+    assert clearance_step([narrow], box, BIN, GRIP, 3).reason == BLOCKED.format(n=1)
 
 
 def test_select_runs_the_three_steps_and_stops_at_the_first_that_keeps_nothing():

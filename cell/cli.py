@@ -21,7 +21,7 @@ COMMANDS: dict[str, tuple[str, tuple[str, ...], str]] = {
     "evaluate": ("perception.evaluate", (), "evaluate trained weights on data sets"),
     "calibrate": ("cell.calibrate", (), "hand-eye calibration of the camera (T_base_camera)"),
     "soak": ("cell.soak", (), "a long unattended sim run with injected faults"),
-    "latency": ("planning.latency", (), "planner latency, frame to chosen grasp"),
+    "latency": ("sim_backend.latency", (), "planner latency, frame to chosen grasp"),
 }
 
 
@@ -59,11 +59,8 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return cli_style.EXIT_BAD_INPUT
     module, first, _what = COMMANDS[name]
-    cli_style._PROG = name
-    try:
+    with cli_style.subcommand(name):
         code = importlib.import_module(module).main([*first, *rest])
-    finally:
-        cli_style._PROG = None
     return int(code or 0)
 
 

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import argparse
 import sys
+from contextlib import contextmanager
+from typing import Iterator
 
-#: Set by ``binpick`` while it runs a subcommand: the name to show in usage lines instead of ``python -m ...``.
+#: Set by :func:`subcommand` while ``binpick`` runs one: the name usage lines show instead of ``python -m ...``.
 _PROG: str | None = None
 
 #: Exit status of a command refused for bad input (every command).
@@ -40,6 +42,17 @@ class Parser(argparse.ArgumentParser):
     def error(self, message: str):  # noqa: D401 - argparse's hook
         print(f"error: {message}. See '{self.prog} --help'.", file=sys.stderr)
         raise SystemExit(EXIT_BAD_INPUT)
+
+
+@contextmanager
+def subcommand(name: str) -> Iterator[None]:
+    """While ``binpick NAME`` runs: every parser built in it shows ``binpick NAME`` as its program name."""
+    global _PROG
+    _PROG = name
+    try:
+        yield
+    finally:
+        _PROG = None
 
 
 def prog(module_prog: str) -> str:

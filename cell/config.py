@@ -83,13 +83,22 @@ class BinConfig(_Section):
         )
 
 
+#: RealSense depth presets by device family (names of ``rs.rs400_visual_preset`` and ``rs.l500_visual_preset``).
+D400_PRESETS = ("custom", "default", "hand", "high_accuracy", "high_density", "medium_density")
+L500_PRESETS = ("custom", "default", "no_ambient_light", "low_ambient_light", "max_range", "short_range")
+#: The names ``camera.preset`` accepts.
+CAMERA_PRESETS = ("auto",) + tuple(dict.fromkeys(D400_PRESETS + L500_PRESETS))
+#: What ``auto`` means: the preset for a bin about 1 m below the camera.
+AUTO_PRESET = {"D400": "high_accuracy", "L500": "short_range"}
+
+
 class CameraConfig(_Section):
     """Depth camera. Sim defaults model an L515 about 1 m above the bin (640x480; 1024x768 optional)."""
 
     serial: str | None = None
     recording: str | None = Field(None, description="play a .db3/.bag recording instead of a live camera")
     preset: str = Field("auto", description="RealSense depth preset: auto (L515 short_range, D400 high_accuracy) "
-                        "or a name of the device's family (cell/real/realsense.py PRESETS)")
+                        "or a name of the device's family (cell/config.py CAMERA_PRESETS)")
     fps: int = Field(30, description="real: stream rate of depth and colour, Hz (6, 15, 30, 60, 90)")
     loop_recording: bool = Field(False, description="real: play camera.recording again from the start at its end")
     width: int = 640
@@ -105,10 +114,8 @@ class CameraConfig(_Section):
     @field_validator("preset")
     @classmethod
     def _preset(cls, v: str) -> str:
-        from cell.real.realsense import PRESETS  # the names, without importing pyrealsense2
-
-        if v not in PRESETS:
-            raise ValueError(f"camera preset must be one of {', '.join(PRESETS)}")
+        if v not in CAMERA_PRESETS:
+            raise ValueError(f"camera preset must be one of {', '.join(CAMERA_PRESETS)}")
         return v
 
     @field_validator("fps")

@@ -73,7 +73,7 @@ class ContactSet:
         return ContactSet(z3, z3.copy(), np.zeros(0), np.zeros(0), z3.copy(), np.zeros(0, np.int64))
 
 
-def _blocked_pads(pads: np.ndarray, scene: np.ndarray, radius: float) -> np.ndarray:
+def blocked_pads(pads: np.ndarray, scene: np.ndarray, radius: float) -> np.ndarray:
     """(M,) bool: some scene point lies within ``radius`` of the pad centre in xy and above its z - 1 cm."""
     blocked = np.zeros(pads.shape[0], dtype=bool)
     if pads.shape[0] == 0 or scene.shape[0] == 0 or radius <= 0:
@@ -222,7 +222,7 @@ def find_contacts(cloud: TileCloud, scene_points: np.ndarray, bin: BinGeometry, 
     free = bin.contains_xy(pad_p[:, :2], gripper.finger_thickness) & bin.contains_xy(pad_q[:, :2],
                                                                                       gripper.finger_thickness)
     radius = gripper.finger_width / 2 - COLUMN_TOL
-    blocked = _blocked_pads(np.concatenate([pad_p[free], pad_q[free]]), scene, radius)
+    blocked = blocked_pads(np.concatenate([pad_p[free], pad_q[free]]), scene, radius)
     fi = np.flatnonzero(free)
     free[fi[blocked[:fi.size] | blocked[fi.size:]]] = False
     if not free.any():

@@ -32,7 +32,7 @@ from scipy.spatial import cKDTree
 from cell.config import GripperConfig, PerceptionConfig
 from cell.types import BinGeometry, PGATile, RGBDFrame
 from perception.cloud import depth_to_grid
-from perception.contacts_rule import COLUMN_TOL, WIDTH_MARGIN, ContactSet, _blocked_pads
+from perception.contacts_rule import COLUMN_TOL, WIDTH_MARGIN, ContactSet, blocked_pads
 
 #: Neighbourhood (m) in which a rim pixel looks for the drop beside it.
 EDGE_RADIUS = 0.008
@@ -191,7 +191,7 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
     for side in (-1.0, 1.0):  # the first contact's pad, then the partner's
         pad = (c[I] if side < 0 else c[J]) + side * d * off
         free = bin.contains_xy(pad[:, :2], gripper.finger_thickness)
-        free[free] = ~_blocked_pads(pad[free], scene, radius)
+        free[free] = ~blocked_pads(pad[free], scene, radius)
         I, J, d, dist, cp, cq, fw, bw = (a[free] for a in (I, J, d, dist, cp, cq, fw, bw))
         if I.size == 0:
             return ContactSet.empty()

@@ -30,7 +30,7 @@ MAX_CONTOUR_POINTS = 3000
 #: 1 mm depth noise at 1 m (2.2 mm pixels) to ~0.07 m/m rms (a 3x3 Sobel alone: 0.28, above the threshold).
 GRADIENT_SIGMA_PX = 1.0
 SOBEL_KSIZE = 5
-_SOBEL_SCALE = 1.0 / 128.0  # a 5x5 Sobel of a unit ramp is 128: this gives depth change per pixel
+SOBEL_SCALE = 1.0 / 128.0  # a 5x5 Sobel of a unit ramp is 128: this gives depth change per pixel
 #: One-pixel depth rises compared by the object-side test, ahead of a contour pixel (>= MIN_PROBE_PX).
 SIDE_WINDOW_PX = 3
 #: The finger strip beside a contour pixel starts this many pixels out (past the edge's own pixels) and ends
@@ -108,7 +108,7 @@ def union_box(tiles: tuple[PGATile, ...] | list[PGATile]) -> tuple[int, int, int
 # The couple rule
 
 
-def _fill_invalid(depth: np.ndarray, valid: np.ndarray) -> np.ndarray:
+def fill_invalid(depth: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Invalid pixels filled by Navier-Stokes inpainting from their valid surroundings, so holes create
     neither steps (fake contours) nor fake free space."""
     filled = np.where(valid, depth, 0.0).astype(np.float32)
@@ -191,11 +191,11 @@ def find_couples(depth: np.ndarray, intrinsics: CameraIntrinsics, cfg: Perceptio
     crop = np.asarray(depth[R0:R1, C0:C1], dtype=np.float32)
     with np.errstate(invalid="ignore"):
         valid = np.isfinite(crop) & (crop > 0)
-    filled = _fill_invalid(crop, valid)
+    filled = fill_invalid(crop, valid)
     z_safe = np.maximum(filled, 1e-3)
     smooth = cv2.GaussianBlur(filled, (0, 0), GRADIENT_SIGMA_PX)
-    gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=SOBEL_KSIZE, scale=_SOBEL_SCALE) * (fx / z_safe)
-    gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=SOBEL_KSIZE, scale=_SOBEL_SCALE) * (fy / z_safe)
+    gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=SOBEL_KSIZE, scale=SOBEL_SCALE) * (fx / z_safe)
+    gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=SOBEL_KSIZE, scale=SOBEL_SCALE) * (fy / z_safe)
     mag = np.hypot(gx, gy)
 
     cand = valid & (mag > cfg.gradient_threshold)

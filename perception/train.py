@@ -48,7 +48,7 @@ def _floor_z(manifest: dict) -> float:
 
 def load_pga(directory: str | Path, max_samples: int | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """All tiles ``(N, 1, S, S)`` float32 and labels ``(N,)`` of a PGA data set (shards checked)."""
-    from sim_backend.dataset import open_dataset
+    from perception.dataset import open_dataset
 
     ds = open_dataset(directory)
     if ds.kind != "pga":
@@ -68,7 +68,7 @@ def load_contacts(directory: str | Path, n_points: int, max_samples: int | None 
     each cloud resampled (farthest points over its real points) and featurised as at run time."""
     from perception.o_pointnet import point_features
     from planning.learned import resample
-    from sim_backend.dataset import open_dataset
+    from perception.dataset import open_dataset
 
     ds = open_dataset(directory)
     if ds.kind != "contacts":
@@ -104,10 +104,10 @@ def make_model(kind: str, tile_pixels: int = 32) -> tuple[torch.nn.Module, dict]
 
         hp = {"tile_pixels": tile_pixels}
         return PGAsNet(**hp), hp
-    from perception.weights import _build
+    from perception.weights import build
 
     hp = dict(CONTACT_HPARAMS)
-    return _build("o_pointnet", hp), hp
+    return build("o_pointnet", hp), hp
 
 
 def evaluate(kind: str, model: torch.nn.Module, data: tuple, device, batch: int = 256) -> dict:

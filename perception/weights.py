@@ -24,7 +24,7 @@ class WeightsError(CellError):
     """A weights file is missing, unreadable, or made for another network or configuration."""
 
 
-def _build(arch: str, hparams: dict) -> torch.nn.Module:
+def build(arch: str, hparams: dict) -> torch.nn.Module:
     if arch == "pgas_net":
         from perception.pgas_net import PGAsNet
 
@@ -104,7 +104,7 @@ def load_weights(path: str | Path, arch: str, expect: dict | None = None,
                 (list(want) if isinstance(want, (list, tuple)) else want):
             raise WeightsError(f"{path} was trained with {key}={have!r} but the configuration uses {want!r}: "
                                f"change the config back or {hint}")
-    model = _build(arch, hparams)
+    model = build(arch, hparams)
     try:
         state = {k: v.float() if v.is_floating_point() else v for k, v in blob["state_dict"].items()}
         model.load_state_dict(state)

@@ -63,7 +63,7 @@ import numpy as np
 from cell.config import CellConfig, load_config
 from cell.errors import CellError, ConfigError, InputError
 from cell.types import RGBDFrame
-from sim_backend import dataset as ds
+from perception import dataset as ds
 from sim_backend.noise import DepthNoise
 from sim_backend.splits import SPLITS, object_split
 

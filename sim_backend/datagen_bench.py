@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from cell.config import load_config
-from sim_backend import dataset as ds
+from perception import dataset as ds
 from sim_backend.datagen import DatagenSpec, contact_scene, default_workers, pga_scene, run_datagen
 from sim_backend.noise import DepthNoise
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from cell.errors import CellError
-from sim_backend.dataset import open_dataset
+from perception.dataset import open_dataset
 
 
 def _pick(labels: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -42,11 +42,11 @@ def _gradients(depth: np.ndarray, intrinsics) -> tuple[np.ndarray, np.ndarray, n
     from perception import pga_rule as pr
 
     valid = np.isfinite(depth) & (depth > 0)
-    filled = pr._fill_invalid(depth.astype(np.float32), valid)
+    filled = pr.fill_invalid(depth.astype(np.float32), valid)
     z = np.maximum(filled, 1e-3)
     smooth = cv2.GaussianBlur(filled, (0, 0), pr.GRADIENT_SIGMA_PX)
-    gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=pr.SOBEL_KSIZE, scale=pr._SOBEL_SCALE) * (intrinsics.fx / z)
-    gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=pr.SOBEL_KSIZE, scale=pr._SOBEL_SCALE) * (intrinsics.fy / z)
+    gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=pr.SOBEL_KSIZE, scale=pr.SOBEL_SCALE) * (intrinsics.fx / z)
+    gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=pr.SOBEL_KSIZE, scale=pr.SOBEL_SCALE) * (intrinsics.fy / z)
     return np.hypot(gx, gy), gx, gy
 
 

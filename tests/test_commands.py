@@ -24,7 +24,7 @@ def parsers() -> dict[str, argparse.ArgumentParser]:
     import cell.soak
     import perception.evaluate
     import perception.train
-    import planning.latency
+    import sim_backend.latency
     import sim_backend.bench
     import sim_backend.datagen
 
@@ -33,7 +33,7 @@ def parsers() -> dict[str, argparse.ArgumentParser]:
         "datagen": sim_backend.datagen.build_parser(), "train": perception.train.build_parser(),
         "evaluate": perception.evaluate.build_parser(), "evaluate datasize": perception.evaluate.datasize_parser(),
         "calibrate": cell.calibrate.build_parser(), "postmortem": cell.postmortem.build_parser(),
-        "latency": planning.latency.build_parser(), "live_bench": cell.live_bench.build_parser(),
+        "latency": sim_backend.latency.build_parser(), "live_bench": cell.live_bench.build_parser(),
     }
 
 

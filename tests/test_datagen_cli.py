@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from sim_backend import dataset as ds
+from perception import dataset as ds
 from sim_backend.datagen import DatagenSpec, main, run_datagen
 
 pytestmark = pytest.mark.sim

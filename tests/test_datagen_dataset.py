@@ -1,5 +1,5 @@
-"""sim_backend.datagen + dataset: deterministic shards, resume without redoing, corruption detected and redone,
-manifest contents, and samples that equal what the run-time planner computes on the same frame."""
+"""sim_backend.datagen + perception.dataset: deterministic shards, resume without redoing, corruption detected
+and redone, manifest contents, and samples that equal what the run-time planner computes on the same frame."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from cell.errors import ConfigError
 from cell.types import PGATile, RGBDFrame
 from perception.cloud import bin_only_depth, tile_cloud
 from perception.pga_rule import tile_input
-from sim_backend import dataset as ds
+from perception import dataset as ds
 from sim_backend.datagen import DatagenSpec, fixed_count, replay_scene, run_datagen
 
 pytestmark = pytest.mark.sim

@@ -1,10 +1,10 @@
-"""planning.latency: the latency benchmark's command runs a planner on captured sim frames and reports each stage."""
+"""sim_backend.latency: the latency benchmark's command runs a planner on captured sim frames and reports each stage."""
 
 from __future__ import annotations
 
 import json
 
-from planning import latency
+from sim_backend import latency
 
 
 def test_latency_command_reports_every_stage_over_all_repeats(tmp_path, capsys):

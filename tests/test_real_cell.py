@@ -24,7 +24,8 @@ KIN_LINE = re.compile(r"^kinematics: model (\S+), TCP deviation (\d+\.\d) mm, (\
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
-    from cell.real.recording import render_sim_frames, write_recording
+    from cell.real.recording import write_recording
+    from sim_backend.recording import render_sim_frames
 
     path = tmp_path_factory.mktemp("rec") / "scene.db3"
     # A seeded sim scene of 4 objects; the geometric planner finds grasps in it.

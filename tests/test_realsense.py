@@ -1,6 +1,6 @@
-"""The RealSense camera backend through the unmodified pyrealsense2: sim frames recorded at test time with a
-software device (``cell.real.recording``) and played back through :class:`RealSenseCamera` (rs.align included),
-and the live path, which finds no camera on this machine."""
+"""The RealSense camera backend through the unmodified pyrealsense2: sim frames (``sim_backend.recording``)
+recorded at test time with a software device (``cell.real.recording``) and played back through
+:class:`RealSenseCamera` (rs.align included), and the live path, which finds no camera on this machine."""
 
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ from cell.real import recording
 from cell.real.realsense import RealSenseCamera, check_sdk_supports, sdk_version, sidecar_path
 from cell.types import RGBDFrame
 from perception.cloud import depth_to_points
+from sim_backend import recording as sim_recording
 
 pytestmark = [pytest.mark.emulated, pytest.mark.sim]
 
@@ -27,7 +28,7 @@ T_CELL = [[1.0, 0, 0, 0.7], [0, -1.0, 0, 0], [0, 0, -1.0, 1.0], [0, 0, 0, 1]]
 @pytest.fixture(scope="module")
 def sim_frames() -> list[RGBDFrame]:
     # The sim camera as a run sees it: 640x480, the ToF-like noise model, fresh noise per capture.
-    return recording.render_sim_frames(objects=3, seed=2, frames=2)
+    return sim_recording.render_sim_frames(objects=3, seed=2, frames=2)
 
 
 @pytest.fixture(scope="module")
@@ -217,7 +218,7 @@ def test_write_recording_refuses_what_it_cannot_record(sim_frames, tmp_path):
 
 def test_command_records_a_sim_scene_that_plays_back(tmp_path, capsys):
     out = tmp_path / "cli" / "scene.db3"
-    rc = recording.main(["--objects", "1", "--seed", "4", "--frames", "1", "--out", str(out), "--no-depth-noise"])
+    rc = sim_recording.main(["--objects", "1", "--seed", "4", "--frames", "1", "--out", str(out), "--no-depth-noise"])
     assert rc == 0 and "wrote" in capsys.readouterr().out
     meta = json.loads(sidecar_path(out).read_text())
     assert meta["source"]["seed"] == 4 and meta["source"]["objects"] == 1 and meta["source"]["depth_noise"] is False
@@ -230,7 +231,7 @@ def test_command_records_a_sim_scene_that_plays_back(tmp_path, capsys):
         cam.disconnect()
     # Noise-free sim depth, seen straight down: most of the bin's middle is its floor, 1 m below the camera.
     assert np.median(frame.depth[190:290, 220:420]) == pytest.approx(1.0, abs=0.002)
-    assert recording.main(["--frames", "0", "--out", str(tmp_path / "n.db3")]) == 2
+    assert sim_recording.main(["--frames", "0", "--out", str(tmp_path / "n.db3")]) == 2
 
 
 def test_camera_config_fields_are_checked():

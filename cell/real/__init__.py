@@ -10,6 +10,8 @@ on connect names the package to install (``pip install -e .[real]``, or ``.[l515
 | ``onrobot``       | OnRobot RG2/RG6 over Modbus TCP via the Compute Box              |
 | ``robotiq``       | Robotiq 2F-85/140 through the URCap's socket (port 63352)       |
 | ``realsense``     | RealSense D400 / L515, live by serial or from a recording        |
+| ``recording``     | RealSense recordings written from our own frames                 |
+| ``stroke``        | the grippers' check of ``gripper.max_width`` against the stroke  |
 """
 
 from __future__ import annotations
@@ -17,13 +19,6 @@ from __future__ import annotations
 from cell.config import CellConfig
 from cell.errors import ConfigError
 from cell.interfaces import Backend
-
-
-def check_stroke(max_width: float, device: str, stroke: float) -> None:
-    """``gripper.max_width`` must fit the device's stroke, or the planner would plan openings it cannot make."""
-    if max_width > stroke + 1e-9:
-        raise ConfigError(f"gripper.max_width {max_width:.3f} m is wider than the {device}'s {stroke:.3f} m "
-                          f"stroke; set gripper.max_width <= {stroke:.3f}")
 
 
 def make_gripper(cfg: CellConfig, arm):

@@ -24,17 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from cell.config import CellConfig
+from cell.config import AUTO_PRESET, D400_PRESETS, L500_PRESETS, CellConfig
 from cell.errors import CameraError, ConfigError, InputError
 from cell.interfaces import Camera
 from cell.types import CameraIntrinsics, RGBDFrame, check_transform
 
-#: Depth presets by device family (names of ``rs.rs400_visual_preset`` and ``rs.l500_visual_preset``).
-D400_PRESETS = ("custom", "default", "hand", "high_accuracy", "high_density", "medium_density")
-L500_PRESETS = ("custom", "default", "no_ambient_light", "low_ambient_light", "max_range", "short_range")
-PRESETS = ("auto",) + tuple(dict.fromkeys(D400_PRESETS + L500_PRESETS))
-#: What ``auto`` means: the preset for a bin about 1 m below the camera.
-AUTO_PRESET = {"D400": "high_accuracy", "L500": "short_range"}
 
 #: The last librealsense that opens an L515 is 2.53.1; L500 support was removed in 2.54.1.
 L515_LAST_SDK = (2, 53, 1)
@@ -150,7 +144,7 @@ class RealSenseCamera(Camera):
             p = Path(cam.recording)
             if p.suffix.lower() not in (".db3", ".bag"):
                 raise ConfigError(f"camera.recording {cam.recording!r} is not a RealSense recording; give a .db3 "
-                                  "(or .bag) file, e.g. one made by `python -m cell.real.recording`")
+                                  "(or .bag) file, e.g. one made by `python -m sim_backend.recording`")
 
     # ------------------------------------------------------------------------------------------ connect
     def connect(self) -> None:
@@ -264,7 +258,7 @@ class RealSenseCamera(Camera):
         path = Path(cam.recording)
         if not path.is_file():
             raise ConfigError(f"camera.recording {str(path)!r} does not exist; give the path of a .db3/.bag "
-                              "recording (make one with `python -m cell.real.recording --out FILE.db3`)")
+                              "recording (make one with `python -m sim_backend.recording --out FILE.db3`)")
         side = read_sidecar(path)
         T_side = side.get("T_base_camera") if side else None
         T_cfg = self._pose_from_config()
@@ -289,7 +283,7 @@ class RealSenseCamera(Camera):
             self._profile = pipe.start(conf)
         except RuntimeError as err:
             raise CameraError(f"recording {path} cannot be played ({err}); give a RealSense .db3/.bag file, e.g. "
-                              "one made by `python -m cell.real.recording`") from None
+                              "one made by `python -m sim_backend.recording`") from None
         dev = self._profile.get_device()
         self._playback = dev.as_playback()
         if self._playback.is_real_time():  # not the resolved device after all: set it now (may drop frames)

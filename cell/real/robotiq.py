@@ -19,10 +19,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cell.real import check_stroke
 from cell.config import CellConfig
 from cell.errors import ConfigError, GripperError, InputError
 from cell.interfaces import Gripper
+from cell.real.stroke import check_stroke
 from cell.types import GripperState, MotionProgress, MotionStatus
 
 DEFAULT_PORT = 63352

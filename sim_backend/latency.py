@@ -1,4 +1,4 @@
-"""``python -m planning.latency --planner learned|geometric|... [--frames N] [--objects K] [--threads T]
+"""``python -m sim_backend.latency --planner learned|geometric|... [--frames N] [--objects K] [--threads T]
 [--repeats R]``: how long a planner takes from a captured frame to its chosen grasp, per stage (p50 / p95, wall),
 on seeded sim frames captured first (so the physics is not timed). The planner runs its whole ``plan``: step 1,
 step 2, reconstruction, the approach-region filter, ranking and the clearance check. ``best_wall`` is the p50 /
@@ -74,7 +74,7 @@ def measure(planner_name: str, frames, warmup: int = 2, repeats: int = 1) -> dic
 def build_parser() -> argparse.ArgumentParser:
     from cell.cli_style import parser
 
-    p = parser("python -m planning.latency", __doc__.split(":", 1)[1].strip().split("\n\n")[0])
+    p = parser("python -m sim_backend.latency", __doc__.split(":", 1)[1].strip().split("\n\n")[0])
     p.add_argument("--planner", default="learned", help="the planner to time (as cell.run --planner)")
     p.add_argument("--frames", type=int, default=20, help="seeded sim frames captured, one scene each")
     p.add_argument("--objects", type=int, default=10, help="objects per scene")

@@ -48,8 +48,6 @@ BACKEND_FAMILIES = ("sim_backend", "cell.real")
 #: Temporary exceptions, to be removed once the modules they name are reworked: (importing file, what it imports,
 #: the rule it breaks).
 PENDING = {
-    ("planning/planner.py", "planning.learned", "no import cycles"),
-    ("planning/learned.py", "planning.planner", "no import cycles"),
     ("perception/pga_rule.py", "perception.cloud._project", "no private names"),
 }
 

@@ -25,7 +25,7 @@ from typing import Callable
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from cell.config import CalibrationConfig, CellConfig, load_config, parse_config
+from cell.config import CalibrationConfig, CellConfig, ConfigFlag, load_config, parse_config
 from cell.errors import ArmError, CameraError, CellError, ConfigError
 from cell.handeye import (BoardObservation, BoardSpec, HandEyeError, HandEyeLimits, HandEyeResult, HandEyeSample,
                           detect_board, solve_eye_to_hand, transform_error)
@@ -300,13 +300,20 @@ def write_camera_pose(path: Path, T_base_camera: np.ndarray) -> None:
 
 
 # ------------------------------------------------------------------------------------------------------ command
+#: The options and the config field each sets (after --set; an option given wins).
+CALIBRATE_FLAGS = (ConfigFlag("backend", "backend"), ConfigFlag("poses", "calibration.poses"))
+
+
 def build_config(args: argparse.Namespace) -> CellConfig:
-    cfg = load_config(args.config)
-    data = cfg.model_dump()
-    if args.backend is not None:
-        data["backend"] = args.backend
-    if args.poses is not None:
-        data["calibration"]["poses"] = args.poses
+    """The file (``--config``), ``--set``, the flags of :data:`CALIBRATE_FLAGS`; in sim, an empty bin and no
+    depth noise."""
+    from cell.config import flag_overrides, flags_from_overrides, parse_overrides, set_fields
+
+    overrides = parse_overrides(getattr(args, "set", None))
+    flags_from_overrides(args, getattr(args, "given_options", set()), CALIBRATE_FLAGS, overrides)
+    data = load_config(args.config).model_dump()
+    set_fields(data, overrides)
+    set_fields(data, flag_overrides(args, CALIBRATE_FLAGS))
     if data["backend"] == "sim":
         data["sim"]["objects"] = 0  # an empty bin: nothing for the board to hit or hide behind
         data["camera"]["depth_noise"] = False  # calibration reads colour only
@@ -314,7 +321,7 @@ def build_config(args: argparse.Namespace) -> CellConfig:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from cell.cli_style import parser
+    from cell.cli_style import add_set, parser
 
     p = parser("python -m cell.calibrate", __doc__.splitlines()[0])
     p.add_argument("--backend", choices=("sim", "real"), default=None,
@@ -328,14 +335,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--board-image", type=Path, default=None, metavar="PNG",
                    help="only write the configured board as a printable image (no robot moves) and exit")
     p.add_argument("--dpi", type=int, default=300, help="resolution of --board-image (print at 100%% scale)")
+    add_set(p)
     return p
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    from cell.cli_style import check_at_least
+    """The parsed options; ``given_options``: the destinations the command line gave."""
+    from cell.cli_style import check_at_least, parse_given
 
     p = build_parser()
-    args = p.parse_args(argv)
+    args, given = parse_given(p, argv)
+    args.given_options = given
     check_at_least(p, args, 1, "--poses")
     return args
 

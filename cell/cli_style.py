@@ -79,3 +79,34 @@ def check_at_least(p: argparse.ArgumentParser, args: argparse.Namespace, minimum
         if v is not None and v < minimum:
             p.error(f"{flag} must be at least {minimum}, got {v}")
 
+
+
+def _set_item(text: str) -> str:
+    key, sep, _ = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"{text!r} is not KEY=VALUE; write --set section.field=value, e.g. "
+                                         "--set sim.physics_hz=960")
+    return text
+
+
+def add_set(p: argparse.ArgumentParser) -> None:
+    """``--set section.field=value`` (repeatable): any config field, after the config file and before the
+    command's own flags (``cell.config.parse_overrides`` reads and checks them)."""
+    p.add_argument("--set", action="append", default=[], type=_set_item, metavar="SECTION.FIELD=VALUE",
+                   help="set any config field (docs/config.md), after --config and before this command's own "
+                        "flags; the value is TOML: 960, true, '\"text\"' or a bare word, [1, 2]; repeatable, "
+                        "e.g. --set sim.physics_hz=960 --set cycle.max_cycles=3 (default: none)")
+
+
+def parse_given(p: argparse.ArgumentParser, argv: list[str] | None) -> tuple[argparse.Namespace, set[str]]:
+    """The parsed arguments, and the destinations of the options the command line gives (an option given its
+    default value counts as given; one left out does not)."""
+    args = p.parse_args(argv)
+    unset = object()
+    probed = [a.dest for a in p._actions if a.dest != argparse.SUPPRESS
+              and not isinstance(a, (argparse._AppendAction, argparse._CountAction))]
+    # argparse leaves a value already in the namespace alone where an option is not given.
+    probe = p.parse_args(argv, argparse.Namespace(**{d: unset for d in probed}))
+    given = {d for d in probed if getattr(probe, d) is not unset}
+    given |= {a.dest for a in p._actions if isinstance(a, argparse._AppendAction) and getattr(args, a.dest, None)}
+    return args, given

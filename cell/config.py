@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import math
 import sys
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Callable, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -30,7 +31,8 @@ class _Section(BaseModel):
 class GripperConfig(_Section):
     """Parallel two-finger gripper. Defaults: OnRobot RG2 (110 mm stroke), the paper's gripper family."""
 
-    model: Literal["sim", "onrobot_rg2", "onrobot_rg6", "robotiq_2f85", "robotiq_2f140", "digital_io"] = "sim"
+    model: str = Field("sim", description="sim, or a real gripper registered in cell/real/devices.py: "
+                       "onrobot_rg2, onrobot_rg6, robotiq_2f85, robotiq_2f140, digital_io (docs/real-grippers.md)")
     max_width: float = Field(0.110, gt=0.02, le=0.20, description="maximum opening between the pads, m")
     min_width: float = Field(0.0, ge=0.0, description="width when fully closed, m")
     force: float = Field(20.0, gt=0.0, le=200.0, description="closing force, N")
@@ -52,6 +54,18 @@ class GripperConfig(_Section):
     motion_timeout_s: float = Field(6.0, gt=0.0, le=60.0, description="an open/close longer than this fails, s")
     activation_timeout_s: float = Field(10.0, gt=0.0, le=60.0, description="Robotiq activation on connect, s")
     speed: float = Field(1.0, gt=0.0, le=1.0, description="finger speed as a fraction of the maximum (Robotiq)")
+
+    @field_validator("model")
+    @classmethod
+    def _model(cls, v: str) -> str:
+        if v == "sim":
+            return v
+        from cell.real.devices import gripper_models  # the registered names, without importing any SDK
+
+        models = gripper_models()
+        if v not in models:
+            raise ValueError(f"gripper.model must be sim or a registered real gripper: {', '.join(models)}")
+        return v
 
     def pregrasp_opening(self, width: float) -> float:
         """Opening for the approach to a grasp of ``width``: the contacts plus the clearance on each side."""
@@ -515,3 +529,138 @@ def default_intrinsics(cam: CameraConfig):
     fx = cam.fx if cam.fx is not None else (cam.width / 2) / math.tan(math.radians(35.0))
     fy = cam.fy if cam.fy is not None else fx
     return CameraIntrinsics(cam.width, cam.height, fx, fy, (cam.width - 1) / 2, (cam.height - 1) / 2)
+
+
+# ---- Command-line overrides: ``--set section.field=value`` and the commands' convenience flags -----------------
+
+#: One override: the field's dotted key (``sim.physics_hz``, ``robot.calibration.delta_a``, ``backend``) and
+#: its value.
+Override = tuple[str, Any]
+
+
+def _toml_value(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        if not text or any(c in text for c in "[]{}\"'=#"):
+            raise
+        return text  # a bare word: a string (--set gripper.model=robotiq_2f85, as the shell leaves it)
+
+
+def parse_override(text: str) -> Override:
+    """``"sim.physics_hz=960"`` -> ``("sim.physics_hz", 960)``: the value read as a TOML value (number, boolean,
+    quoted string, array); a bare word that is no TOML value is a string."""
+    key, sep, raw = text.partition("=")
+    key, raw = key.strip(), raw.strip()
+    if not sep or not key:
+        raise ConfigError(f"--set {text!r} is not KEY=VALUE; write --set section.field=value, e.g. "
+                          "--set sim.physics_hz=960")
+    try:
+        value = _toml_value(raw)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"--set {text}: {raw!r} is not a TOML value ({err}); write numbers as 960, text as "
+                          "\"text\" (quoted for the shell: 'sec.field=\"text\"'), arrays as [1, 2]") from None
+    check_key(key)
+    return key, value
+
+
+def parse_overrides(texts) -> list[Override]:
+    """Each ``--set`` text parsed (:func:`parse_override`), in order."""
+    return [parse_override(t) for t in (texts or ())]
+
+
+def _model_of(annotation) -> type[BaseModel] | None:
+    """The section model of a field's annotation (``DHCalibrationConfig | None`` -> ``DHCalibrationConfig``)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    for arg in getattr(annotation, "__args__", ()) or ():
+        if isinstance(arg, type) and issubclass(arg, BaseModel):
+            return arg
+    return None
+
+
+def check_key(key: str) -> None:
+    """Refuse a dotted key that names no field of :class:`CellConfig`, listing the fields it could name."""
+    model: type[BaseModel] = CellConfig
+    where = "the top level"
+    parts = key.split(".")
+    for i, part in enumerate(parts):
+        fields = model.model_fields
+        if part not in fields:
+            raise ConfigError(f"unknown field {key}; fields of {where} are {', '.join(fields)}")
+        sub = _model_of(fields[part].annotation)
+        last = i == len(parts) - 1
+        if sub is not None and last:
+            raise ConfigError(f"{key} is a section, not a field; set one of its fields "
+                              f"({', '.join(sub.model_fields)}) as --set {key}.FIELD=VALUE")
+        if sub is None and not last:
+            raise ConfigError(f"unknown field {key}; {'.'.join(parts[:i + 1])} is a field, not a section")
+        if sub is not None:
+            model, where = sub, f"[{'.'.join(parts[:i + 1])}]"
+
+
+def set_fields(data: dict, overrides) -> dict:
+    """Write each ``(key, value)`` into the config dict ``data`` (a ``model_dump()``), in order; returns it."""
+    for key, value in overrides:
+        check_key(key)
+        *sections, name = key.split(".")
+        node = data
+        for sec in sections:
+            if not isinstance(node.get(sec), dict):
+                node[sec] = {}  # an optional section that is None (robot.calibration)
+            node = node[sec]
+        node[name] = value
+    return data
+
+
+def apply_overrides(cfg: CellConfig, overrides, source: str = "--set") -> CellConfig:
+    """A copy of ``cfg`` with ``overrides`` (``(key, value)`` pairs) written in, validated again; a bad value
+    fails with the field's own message (``source`` names where the values came from)."""
+    overrides = list(overrides)
+    if not overrides:
+        return cfg
+    return parse_config(set_fields(cfg.model_dump(), overrides), source)
+
+
+@dataclass(frozen=True)
+class ConfigFlag:
+    """A command's convenience flag and the config field it sets, e.g. ``--objects`` -> ``sim.objects``.
+
+    A command applies its flags after ``--set``: a flag given on the command line wins. A flag left out whose
+    key a ``--set`` names takes that value (so the command, which may read the flag, agrees with the config).
+    """
+
+    dest: str  #: the flag's argparse destination (``objects`` for ``--objects``)
+    key: str  #: the config field (``sim.objects``)
+    #: flag value -> field value; None (the default): the same. A result of None sets nothing.
+    to_config: Callable[[Any], Any] | None = None
+    #: field value -> flag value, for a ``--set`` of the key with the flag left out; None: the same.
+    from_config: Callable[[Any], Any] | None = None
+    #: whether a ``--set`` of the key gives the flag its value (False for a flag's further keys, as ``--fast``'s).
+    follows_set: bool = True
+
+    def value(self, args) -> Any:
+        v = getattr(args, self.dest, None)
+        return self.to_config(v) if self.to_config is not None else v
+
+
+def flag_overrides(args, flags) -> list[Override]:
+    """The overrides the command's flags in ``args`` make (a flag whose value maps to None makes none)."""
+    return [(f.key, v) for f in flags if (v := f.value(args)) is not None]
+
+
+def flags_from_overrides(args, given, flags, overrides) -> None:
+    """Each flag not in ``given`` (the destinations set on the command line) whose key ``overrides`` set takes
+    that value in ``args``, so a ``--set`` of a flag's key means the same as the flag."""
+    last = dict(overrides)
+    for f in flags:
+        if f.follows_set and f.dest not in given and f.key in last:
+            v = last[f.key]
+            setattr(args, f.dest, f.from_config(v) if f.from_config is not None else v)
+
+
+def refuse_overrides(overrides, owned: dict[str, str]) -> None:
+    """Refuse a ``--set`` of a field the command sets itself; ``owned``: key -> what to use instead."""
+    for key, _ in overrides:
+        if key in owned:
+            raise ConfigError(f"--set {key}: this command sets {key} itself; {owned[key]}")

@@ -23,6 +23,13 @@ Paths (`perception.pga_model`, `perception.contact_model`, `logging.directory`, 
 config file are relative to that file, wherever the command is started; their defaults are the shipped weights,
 `logs/` and the built-in objects.
 
+Every command that reads a config (`cell.run`, `cell.soak`, `cell.calibrate`, `sim_backend.bench`,
+`sim_backend.datagen`) also takes `--set SECTION.FIELD=VALUE` (repeatable) for any field below, applied after
+the file and before the command's own flags: `--set sim.physics_hz=960 --set cycle.max_cycles=3
+--set gripper.model=robotiq_2f85`. The value is TOML (`960`, `true`, `"text"` or a bare word,
+`[0.7, 0.0, 0.45]`); a nested table's field is `robot.calibration.delta_a=[...]`. An unknown field or a bad
+value stops the command (exit 2) naming the field.
+
 This page is made by `python -m cell.config_doc > docs/config.md`.
 """
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import structlog
 
-from cell.config import CellConfig, load_config
+from cell.config import CellConfig, ConfigFlag, flags_from_overrides, load_config, parse_overrides
 from cell.errors import CellError, ConfigError, LatchedStopError
 from cell.types import CycleTimings, OutcomeKind, PickOutcome, PlanTimings, RunEnd, StopKind
 from planning.planner import DEFAULT_PLANNER, planner_names
@@ -105,37 +105,35 @@ class RunStats:
         }
 
 
+#: The convenience flags and the config field each one sets (after --set; a flag given wins).
+RUN_FLAGS = (
+    ConfigFlag("backend", "backend"),
+    ConfigFlag("objects", "sim.objects"),
+    ConfigFlag("seed", "sim.seed"),
+    ConfigFlag("gui", "sim.gui", to_config=lambda v: True if v else None),
+    ConfigFlag("max_cycles", "cycle.max_cycles"),
+    ConfigFlag("log_dir", "logging.directory"),
+    ConfigFlag("no_depth_noise", "camera.depth_noise", to_config=lambda v: False if v else None,
+               from_config=lambda v: not v),
+    ConfigFlag("objects_dir", "sim.objects_dir", to_config=lambda v: str(Path(v).resolve()) if v else None),
+)
+
+
 def build_config(args: argparse.Namespace) -> CellConfig:
+    """The run's config: the file (``--config``), then ``--set``, then the flags of :data:`RUN_FLAGS`."""
+    from cell.config import flag_overrides, parse_config, set_fields
+
+    overrides = parse_overrides(getattr(args, "set", None))
+    flags_from_overrides(args, getattr(args, "given_options", set()), RUN_FLAGS, overrides)
     cfg = load_config(args.config)
-    overrides: dict[str, dict] = {}
-    if args.backend is not None:
-        overrides.setdefault("top", {})["backend"] = args.backend
-    if args.objects is not None:
-        overrides.setdefault("sim", {})["objects"] = args.objects
-    if args.seed is not None:
-        overrides.setdefault("sim", {})["seed"] = args.seed
-    if args.gui:
-        overrides.setdefault("sim", {})["gui"] = True
-    if args.max_cycles is not None:
-        overrides.setdefault("cycle", {})["max_cycles"] = args.max_cycles
-    if args.log_dir is not None:
-        overrides.setdefault("logging", {})["directory"] = args.log_dir
-    if args.no_depth_noise:
-        overrides.setdefault("camera", {})["depth_noise"] = False
-    if getattr(args, "objects_dir", None) is not None:
-        overrides.setdefault("sim", {})["objects_dir"] = str(Path(args.objects_dir).resolve())
-    top = overrides.pop("top", {})
     data = cfg.model_dump()
     # Paths in a config file are relative to that file, not to wherever the command was started.
     if args.config is not None and args.log_dir is None and not Path(cfg.logging.directory).is_absolute():
         data["logging"]["directory"] = str((Path(args.config).resolve().parent / cfg.logging.directory))
     if args.config is not None and cfg.sim.objects_dir and not Path(cfg.sim.objects_dir).is_absolute():
         data["sim"]["objects_dir"] = str(Path(args.config).resolve().parent / cfg.sim.objects_dir)
-    data.update(top)
-    for sec, vals in overrides.items():
-        data[sec].update(vals)
-    from cell.config import parse_config
-
+    set_fields(data, overrides)
+    set_fields(data, flag_overrides(args, RUN_FLAGS))
     return parse_config(data, "command line")
 
 
@@ -629,7 +627,7 @@ the summary's figures:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from cell.cli_style import parser
+    from cell.cli_style import add_set, parser
 
     p = parser("python -m cell.run", __doc__.splitlines()[0], epilog=SUMMARY_HELP + "\n" + EXIT_HELP)
     p.add_argument("--backend", choices=None, default=None,
@@ -669,12 +667,18 @@ def build_parser() -> argparse.ArgumentParser:
                         "docs/faults.md")
     p.add_argument("--show-tree", action="store_true",
                    help="print the behaviour tree (py_trees' own drawing) and exit; connects to nothing")
+    add_set(p)
     add_live_argument(p)
     return p
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    return build_parser().parse_args(argv)
+    """The parsed options; ``given_options``: the destinations the command line gave (see :data:`RUN_FLAGS`)."""
+    from cell.cli_style import parse_given
+
+    args, given = parse_given(build_parser(), argv)
+    args.given_options = given
+    return args
 
 
 def add_live_argument(p: argparse.ArgumentParser) -> None:
@@ -760,6 +764,8 @@ def main(argv: list[str] | None = None) -> int:
     summary = None
     code = 0
     try:
+        overrides = parse_overrides(args.set)
+        flags_from_overrides(args, args.given_options, RUN_FLAGS, overrides)  # --set backend=real: --backend real
         if args.backend is not None and args.backend not in ("sim", "real"):
             raise ConfigError(f"unknown backend {args.backend!r}; choose 'sim' or 'real'")
         if args.backend == "real" and args.config is None:

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import structlog
 
+from cell.config import ConfigFlag
 from cell.errors import CellError, ConfigError
 from cell.types import OutcomeKind
 from planning.planner import DEFAULT_PLANNER
@@ -50,20 +51,39 @@ class SoakStats:
         self.rss_samples.append((cycle, round(rss_mb(), 1)))
 
 
-def build_config(args: argparse.Namespace):
-    from cell.config import load_config, parse_config
+#: What a soak sets whatever its options (a --set may change it).
+SOAK_SETTINGS = (("cycle.max_recoveries", 10000), ("logging.level", "warning"))
 
-    cfg = load_config(args.config)
-    data = cfg.model_dump()
-    data["sim"].update(objects=args.objects, seed=args.seed)
-    data["cycle"].update(max_cycles=max(args.cycles, 1), max_recoveries=10000)
-    data["logging"].update(directory=str(args.log_dir), record_images=not args.no_images,
-                           rotate_mb=args.rotate_mb, level="warning")
-    data["faults"].update(rate=args.fault_rate, pool=tuple(args.faults) if args.faults else (), seed=args.seed)
-    if args.fast:
-        # Free-space joint moves at the UR10's usual top speed, coarser polling; grasp motions unchanged.
-        data["motion"].update(joint_speed=3.0, joint_accel=8.0)
-        data["sim"].update(poll_dt=0.1)
+#: The options and the config field each one sets (after --set; an option given wins, one left out takes the
+#: value of a --set of its key, else its default).
+SOAK_FLAGS = (
+    ConfigFlag("objects", "sim.objects"),
+    ConfigFlag("seed", "sim.seed"),
+    ConfigFlag("cycles", "cycle.max_cycles", to_config=lambda v: max(v, 1)),
+    ConfigFlag("log_dir", "logging.directory", to_config=str, from_config=Path),
+    ConfigFlag("no_images", "logging.record_images", to_config=lambda v: not v, from_config=lambda v: not v),
+    ConfigFlag("rotate_mb", "logging.rotate_mb"),
+    ConfigFlag("fault_rate", "faults.rate"),
+    ConfigFlag("faults", "faults.pool", to_config=lambda v: tuple(v) if v else (), from_config=lambda v: list(v)),
+    ConfigFlag("seed", "faults.seed", follows_set=False),
+    # Free-space joint moves at the UR10's usual top speed, coarser polling; grasp motions unchanged.
+    ConfigFlag("fast", "motion.joint_speed", to_config=lambda v: 3.0 if v else None, follows_set=False),
+    ConfigFlag("fast", "motion.joint_accel", to_config=lambda v: 8.0 if v else None, follows_set=False),
+    ConfigFlag("fast", "sim.poll_dt", to_config=lambda v: 0.1 if v else None, follows_set=False),
+)
+
+
+def build_config(args: argparse.Namespace):
+    """The soak's config: the file (``--config``), :data:`SOAK_SETTINGS`, ``--set``, then :data:`SOAK_FLAGS`."""
+    from cell.config import (flag_overrides, flags_from_overrides, load_config, parse_config, parse_overrides,
+                             set_fields)
+
+    overrides = parse_overrides(getattr(args, "set", None))
+    flags_from_overrides(args, getattr(args, "given_options", set()), SOAK_FLAGS, overrides)
+    data = load_config(args.config).model_dump()
+    set_fields(data, SOAK_SETTINGS)
+    set_fields(data, overrides)
+    set_fields(data, flag_overrides(args, SOAK_FLAGS))
     return parse_config(data, "cell.soak options")
 
 
@@ -228,7 +248,7 @@ def format_summary(s: dict) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from cell.cli_style import parser
+    from cell.cli_style import add_set, parser
     from cell.run import add_live_argument
 
     p = parser("python -m cell.soak", __doc__.splitlines()[0])
@@ -251,12 +271,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fast", action="store_true",
                    help="joint moves at 3 rad/s, 8 rad/s^2 and 0.1 s motion polls (approach, close, lift unchanged)")
     p.add_argument("--quiet", action="store_true", help="no per-cycle lines")
+    add_set(p)
     add_live_argument(p)
     return p
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    return build_parser().parse_args(argv)
+    """The parsed options; ``given_options``: the destinations the command line gave (see :data:`SOAK_FLAGS`)."""
+    from cell.cli_style import parse_given
+
+    args, given = parse_given(build_parser(), argv)
+    args.given_options = given
+    return args
 
 
 def main(argv: list[str] | None = None) -> int:

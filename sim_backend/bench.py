@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cell.config import ConfigFlag, flags_from_overrides, parse_overrides, refuse_overrides
 from cell.errors import CellError, ConfigError
 from planning.planner import DEFAULT_PLANNER, PLANNER_FAILED, planner_names
 
@@ -58,6 +59,8 @@ class BenchSetting:
     first_only: bool = False
     config: str | None = None
     objects_dir: str | None = None
+    #: ``--set`` options (``section.field=value``), applied to the config file before the round's own fields.
+    overrides: tuple[str, ...] = ()
 
     @property
     def attempt_cap(self) -> int:
@@ -111,21 +114,46 @@ class RoundRow:
     attempt_rows: tuple[AttemptRow, ...] = field(default=(), repr=False)
 
 
+#: The setting's fields and the config field each sets in every round; a ``--set`` of one of these keys sets the
+#: field (as its flag would) unless the flag is given.
+ROUND_FIELDS = (
+    ConfigFlag("objects", "sim.objects"),
+    ConfigFlag("objects_split", "sim.object_split"),
+    ConfigFlag("objects_dir", "sim.objects_dir", from_config=lambda v: str(Path(v).resolve())),
+    ConfigFlag("noise", "camera.depth_noise"),
+    ConfigFlag("with_bin", "bin.wall_height", to_config=lambda v: None if v else 0.001, follows_set=False),
+)
+
+#: Fields every round sets from the bench's rules, which ``--set`` may not change: key -> what to use instead.
+ROUND_RULES = {
+    "sim.seed": "use --seed (round i's scene seed is seed x 100003 + i)",
+    "cycle.retries_per_capture": "a round makes one attempt per cycle",
+    "cycle.max_cycles": "use --max-attempts",
+    "cycle.max_consecutive_failures": f"a round ends after {CONSECUTIVE_FAILURES} failed attempts in a row",
+    "cycle.no_grasp_limit": "a round ends at the first cycle without a grasp",
+}
+
+
 def round_config(setting: BenchSetting, seed: int):
-    """The cell configuration of one round: the setting's scene, one attempt per cycle."""
-    from cell.config import load_config
+    """The cell configuration of one round: the config file, the setting's ``--set`` options, then the setting's
+    scene (:data:`ROUND_FIELDS`) and the round's rules (one attempt per cycle)."""
+    from cell.config import apply_overrides, flag_overrides, load_config, parse_overrides
 
     base = load_config(setting.config)
-    bin_over = {} if setting.with_bin else {"wall_height": 0.001}
-    sim = {"objects": setting.objects, "seed": seed, "object_split": setting.objects_split}
-    if setting.objects_dir is not None:
-        sim["objects_dir"] = setting.objects_dir
-    return base.with_overrides(
-        sim=sim,
-        camera={"depth_noise": setting.noise},
-        cycle={"retries_per_capture": 0, "max_cycles": setting.attempt_cap + 5,
-               "max_consecutive_failures": 100, "no_grasp_limit": 1},
-        **({"bin": bin_over} if bin_over else {}))
+    overrides = parse_overrides(setting.overrides)
+    refuse_overrides(overrides, ROUND_RULES)
+    return apply_overrides(base, [
+        *overrides, *flag_overrides(setting, ROUND_FIELDS), ("sim.seed", seed),
+        ("cycle.retries_per_capture", 0), ("cycle.max_cycles", setting.attempt_cap + 5),
+        ("cycle.max_consecutive_failures", 100), ("cycle.no_grasp_limit", 1)], "the bench's options")
+
+
+def setting_dict(setting: BenchSetting) -> dict:
+    """The setting as ``setting.json`` holds it (no ``overrides`` key without ``--set``)."""
+    d = json.loads(json.dumps(asdict(setting)))
+    if not d["overrides"]:
+        del d["overrides"]
+    return d
 
 
 def _cell_runner(cfg, setting: BenchSetting):
@@ -288,7 +316,7 @@ def table_md(setting: BenchSetting, s: dict) -> str:
 def write_results(folder: Path, setting: BenchSetting, rounds: list[RoundRow]) -> dict:
     rounds = sorted(rounds, key=lambda r: r.round)
     s = summarize(rounds)
-    s["setting"] = asdict(setting)
+    s["setting"] = setting_dict(setting)
     attempts = [a for r in rounds for a in r.attempt_rows]
     with open(folder / "attempts.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(AttemptRow.__dataclass_fields__))
@@ -353,14 +381,14 @@ def run_bench(setting: BenchSetting, out: Path, workers: int = 1, resume: Path |
     if resume is not None:
         folder = resume
         saved = json.loads((folder / "setting.json").read_text())
-        if saved != asdict(setting):
+        if saved != setting_dict(setting):
             raise ConfigError(f"{folder} was started with another setting ({saved}); resume with the same options")
     else:
         stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
         folder = out / f"{stamp}-{setting.planner.replace(':', '_').replace('/', '_')}-{setting.objects}obj" \
                        f"{'' if setting.with_bin else '-nobin'}"
         folder.mkdir(parents=True, exist_ok=False)
-        (folder / "setting.json").write_text(json.dumps(asdict(setting)))
+        (folder / "setting.json").write_text(json.dumps(setting_dict(setting)))
     done: dict[int, RoundRow] = {}
     for i in range(setting.rounds):
         r = _load_round(_round_path(folder, i)) if _round_path(folder, i).exists() else None
@@ -494,7 +522,7 @@ class _RoundBar:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from cell.cli_style import add_quiet, parser
+    from cell.cli_style import add_quiet, add_set, parser
 
     p = parser("python -m sim_backend.bench", __doc__.split(":", 1)[1].strip().split("\n\n")[0],
                epilog=METRICS_HELP)
@@ -526,6 +554,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="after the run, rank the failed attempts' causes from what the simulator knew "
                         "(diagnose.md and diagnose.png in the result folder; for an existing folder: "
                         "python -m sim_backend.diagnose DIR)")
+    add_set(p)
     add_quiet(p, "no progress bar")
     return p
 
@@ -555,11 +584,27 @@ def _remove_unfinished(out: Path, before: set[Path]) -> None:
         out.rmdir()
 
 
+def setting_from_args(args: argparse.Namespace, given: set[str] = frozenset()) -> BenchSetting:
+    """The bench's setting from its options; ``given``: the destinations the command line gave (a ``--set`` of a
+    :data:`ROUND_FIELDS` key sets that field when its flag is left out)."""
+    setting = BenchSetting(planner=args.planner, objects=args.objects, rounds=args.rounds, seed=args.seed,
+                           with_bin=not args.no_bin, noise=args.noise == "on", objects_split=args.objects_split,
+                           max_attempts=args.max_attempts, planner_timeout_s=args.planner_timeout,
+                           first_only=args.first_only, config=args.config,
+                           objects_dir=str(Path(args.objects_dir).resolve()) if args.objects_dir else None,
+                           overrides=tuple(args.set))
+    overrides = parse_overrides(setting.overrides)
+    refuse_overrides(overrides, ROUND_RULES)
+    fields = argparse.Namespace(**asdict(setting))
+    flags_from_overrides(fields, given, ROUND_FIELDS, overrides)
+    return BenchSetting(**vars(fields))
+
+
 def main(argv: list[str] | None = None) -> int:
-    from cell.cli_style import check_at_least
+    from cell.cli_style import check_at_least, parse_given
 
     p = build_parser()
-    args = p.parse_args(argv)
+    args, given = parse_given(p, argv)
     check_at_least(p, args, 1, "--objects", "--rounds", "--workers", "--max-attempts")
     if args.planner_timeout <= 0:
         p.error(f"--planner-timeout must be above 0 s, got {args.planner_timeout}")
@@ -568,11 +613,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.compare:
         print(compare(args.compare))
         return 0
-    setting = BenchSetting(planner=args.planner, objects=args.objects, rounds=args.rounds, seed=args.seed,
-                           with_bin=not args.no_bin, noise=args.noise == "on", objects_split=args.objects_split,
-                           max_attempts=args.max_attempts, planner_timeout_s=args.planner_timeout,
-                           first_only=args.first_only, config=args.config,
-                           objects_dir=str(Path(args.objects_dir).resolve()) if args.objects_dir else None)
+    try:
+        setting = setting_from_args(args, given)
+        round_config(setting, 0)  # a bad --config or --set is refused before any result folder exists
+    except CellError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     before = set(args.out.iterdir()) if args.out.is_dir() else set()
     bar = _RoundBar(args.quiet, f"{setting.planner} {setting.objects} obj")
     try:

@@ -60,7 +60,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cell.config import CellConfig, load_config
+from cell.config import (CellConfig, ConfigFlag, apply_overrides, flags_from_overrides, load_config,
+                         parse_overrides, refuse_overrides)
 from cell.errors import CellError, ConfigError, InputError
 from cell.types import RGBDFrame
 from sim_backend import dataset as ds
@@ -690,7 +691,7 @@ def run_datagen(spec: DatagenSpec, out: Path | str, workers: int | None = None, 
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from cell.cli_style import add_quiet, parser
+    from cell.cli_style import add_quiet, add_set, parser
 
     p = parser("python -m sim_backend.datagen", (
         "Make the synthetic training data of PGAs-Net (pga: labelled depth tiles) or O-PointNet (contacts: "
@@ -728,17 +729,29 @@ def build_parser() -> argparse.ArgumentParser:
                    help="contacts: choose PGAs with a trained PGAs-Net (not implemented yet)")
     p.add_argument("--max-shards", type=int, default=None, help="stop after making this many new shards "
                                                                 "(default: all)")
+    add_set(p)
     add_quiet(p, "no progress bar")
     return p
 
 
-def spec_from_args(a: argparse.Namespace) -> DatagenSpec:
+#: The options and the config field each sets (``--physics-hz``: the drops' rate, sim.physics_hz).
+DATAGEN_FLAGS = (ConfigFlag("physics_hz", "sim.physics_hz"),)
+#: Fields the drops set, which ``--set`` may not change: key -> why.
+DROP_RULES = {"sim.solver_iterations": f"the drops use {DROP_SOLVER_ITERATIONS} solver iterations"}
+
+
+def spec_from_args(a: argparse.Namespace, given: set[str] = frozenset()) -> DatagenSpec:
+    """The data set's spec from the options: the config file, ``--set``, then the drops' physics (a ``--set``
+    of sim.physics_hz means ``--physics-hz`` when that is left out)."""
     if a.pga_model is not None:
         raise ConfigError(
             f"--pga-model {a.pga_model}: choosing the contacts data set's PGAs with a trained PGAs-Net is not "
             "implemented yet; leave --pga-model out to use the paper's labelling rule (top-k tiles by antipodal "
             "couples), which is what the network is trained to reproduce")
-    cfg = label_cell_config(load_config(a.config), a.physics_hz)
+    overrides = parse_overrides(getattr(a, "set", None))
+    refuse_overrides(overrides, DROP_RULES)
+    flags_from_overrides(a, given, DATAGEN_FLAGS, overrides)
+    cfg = label_cell_config(apply_overrides(load_config(a.config), overrides), a.physics_hz)
     return DatagenSpec(
         kind=a.kind, seed=a.seed, scenes=a.scenes if a.scenes is not None else PAPER_SCENES[a.kind],
         split=a.split, scenes_per_shard=a.scenes_per_shard, captures_per_drop=a.captures_per_drop,
@@ -748,14 +761,14 @@ def spec_from_args(a: argparse.Namespace) -> DatagenSpec:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from cell.cli_style import check_at_least
+    from cell.cli_style import check_at_least, parse_given
 
     p = build_parser()
-    a = p.parse_args(argv)
+    a, given = parse_given(p, argv)
     check_at_least(p, a, 1, "--scenes", "--workers", "--objects-min", "--points", "--scenes-per-shard",
                    "--captures-per-drop", "--physics-hz", "--max-shards")
     try:
-        spec = spec_from_args(a)
+        spec = spec_from_args(a, given)
         m = run_datagen(spec, a.out, workers=a.workers, ray_address=a.ray, progress=not a.quiet,
                         max_new_shards=a.max_shards)
     except CellError as err:

@@ -182,3 +182,157 @@ def test_bench_failed_start_leaves_no_result_folder(tmp_path, capsys):
     (out / "old" / "setting.json").write_text(json.dumps({}))
     assert bench.main(["--planner", "nosuch", "--rounds", "1", "--objects", "2", "--out", str(out)]) == 2
     assert [p.name for p in out.iterdir()] == ["old"]
+
+
+# ---- --set section.field=value on every command that takes a config -------------------------------------------
+
+
+def test_set_in_cell_run_after_the_config_file_and_before_the_flags(tmp_path):
+    from cell.run import build_config, parse_args
+
+    f = tmp_path / "cell.toml"
+    f.write_text("[sim]\nphysics_hz = 480\nobjects = 7\n")
+    cfg = build_config(parse_args(["--config", str(f), "--set", "sim.physics_hz=960", "--set", "cycle.max_cycles=3",
+                                   "--set", "gripper.model=robotiq_2f85", "--set", "gripper.max_width=0.085"]))
+    assert cfg.sim.physics_hz == 960 and cfg.cycle.max_cycles == 3 and cfg.gripper.model == "robotiq_2f85"
+    assert cfg.sim.objects == 7  # the file's, untouched
+    # A flag given wins over a --set of its field.
+    assert build_config(parse_args(["--set", "sim.objects=2", "--objects", "5"])).sim.objects == 5
+
+
+@pytest.mark.parametrize("flag, setting, key", [
+    (["--objects", "3"], "sim.objects=3", "sim.objects"),
+    (["--seed", "11"], "sim.seed=11", "sim.seed"),
+    (["--max-cycles", "4"], "cycle.max_cycles=4", "cycle.max_cycles"),
+    (["--no-depth-noise"], "camera.depth_noise=false", "camera.depth_noise"),
+    (["--backend", "sim"], 'backend="sim"', "backend"),
+])
+def test_a_run_flag_and_a_set_of_its_field_agree(flag, setting, key):
+    from cell.run import build_config, parse_args
+
+    def field(cfg):
+        node = cfg
+        for part in key.split("."):
+            node = getattr(node, part)
+        return node
+
+    by_flag = build_config(parse_args(flag))
+    by_set = build_config(parse_args(["--set", setting]))
+    assert field(by_flag) == field(by_set) and by_flag == by_set
+    assert field(by_flag) != field(build_config(parse_args([]))) or key == "backend"
+
+
+def test_set_backend_real_without_a_config_asks_for_one_as_the_flag_does(capsys):
+    from cell.run import main
+
+    assert main(["--set", "backend=real"]) == 2
+    assert "--backend real needs the cell's config file" in capsys.readouterr().err
+
+
+def test_set_in_cell_calibrate_and_its_poses_flag_agree():
+    from cell.calibrate import build_config, parse_args
+
+    by_set = build_config(parse_args(["--set", "calibration.poses=8", "--set", "calibration.tilt_deg=15"]))
+    assert by_set.calibration.poses == 8 and by_set.calibration.tilt_deg == 15
+    assert by_set == build_config(parse_args(["--poses", "8", "--set", "calibration.tilt_deg=15"]))
+    assert build_config(parse_args(["--set", "calibration.poses=8", "--poses", "9"])).calibration.poses == 9
+
+
+def test_set_in_cell_soak_builds_the_config_the_soak_would_run(tmp_path):
+    from cell.soak import build_config, parse_args
+
+    args = parse_args(["--cycles", "3", "--set", "sim.physics_hz=960", "--set", "logging.level=debug",
+                       "--set", "sim.seed=9", "--log-dir", str(tmp_path)])
+    cfg = build_config(args)
+    assert cfg.sim.physics_hz == 960 and cfg.logging.level == "debug"  # the soak's own warning level overridden
+    # The soak reads --seed itself (scene, refills, fault draws): a --set of sim.seed is --seed 9.
+    assert args.seed == 9 and cfg.sim.seed == 9 and cfg.faults.seed == 9
+    assert cfg == build_config(parse_args(["--cycles", "3", "--seed", "9", "--log-dir", str(tmp_path),
+                                           "--set", "sim.physics_hz=960", "--set", "logging.level=debug"]))
+    # Without --set the soak's defaults stand; a flag given beats a --set.
+    plain = build_config(parse_args(["--cycles", "3", "--set", "sim.objects=6", "--objects", "2"]))
+    assert plain.sim.objects == 2 and plain.sim.seed == 0 and plain.logging.level == "warning"
+
+
+def test_set_in_the_bench_reaches_every_rounds_config():
+    from cell.cli_style import parse_given
+    from sim_backend.bench import build_parser, round_config, setting_from_args
+
+    args, given = parse_given(build_parser(), ["--set", "sim.physics_hz=960", "--set", "sim.objects=3",
+                                               "--set", "camera.depth_noise=false"])
+    setting = setting_from_args(args, given)
+    assert setting.objects == 3 and setting.noise is False  # as --objects 3 --noise off
+    for i in (0, 5):
+        cfg = round_config(setting, i)
+        assert cfg.sim.physics_hz == 960 and cfg.sim.objects == 3 and cfg.camera.depth_noise is False
+        assert cfg.sim.seed == i  # the round's own seed
+    by_flag = setting_from_args(*parse_given(build_parser(), ["--objects", "3", "--noise", "off",
+                                                              "--set", "sim.physics_hz=960"]))
+    assert round_config(by_flag, 4) == round_config(setting, 4)
+    # A flag given wins over a --set of its field.
+    args, given = parse_given(build_parser(), ["--objects", "4", "--set", "sim.objects=3"])
+    assert round_config(setting_from_args(args, given), 0).sim.objects == 4
+
+
+def test_bench_setting_json_has_no_overrides_key_without_set():
+    from sim_backend.bench import BenchSetting, setting_dict
+
+    assert "overrides" not in setting_dict(BenchSetting())
+    assert setting_dict(BenchSetting(overrides=("sim.physics_hz=960",)))["overrides"] == ["sim.physics_hz=960"]
+
+
+def test_set_in_datagen_reaches_the_data_sets_config(tmp_path):
+    from cell.cli_style import parse_given
+    from sim_backend.datagen import build_parser, spec_from_args
+
+    p = build_parser()
+    spec = spec_from_args(*parse_given(p, ["pga", "--out", str(tmp_path), "--set", "camera.depth_noise_std=0.002",
+                                           "--set", "sim.physics_hz=120"]))
+    cfg = spec.cell_config()
+    assert cfg.camera.depth_noise_std == 0.002 and cfg.sim.physics_hz == 120  # as --physics-hz 120
+    same = spec_from_args(*parse_given(p, ["pga", "--out", str(tmp_path), "--set", "camera.depth_noise_std=0.002",
+                                           "--physics-hz", "120"]))
+    assert same.fingerprint() == spec.fingerprint()
+
+
+@pytest.mark.parametrize("command, extra", [
+    ("cell.run", ["--show-tree"]),
+    ("cell.soak", ["--cycles", "1"]),
+    ("cell.calibrate", ["--poses", "6"]),
+    ("sim_backend.bench", ["--rounds", "1"]),
+    ("sim_backend.datagen", ["pga", "--out", "unused"]),
+])
+@pytest.mark.parametrize("setting, needle", [
+    ("sim.nope=1", "unknown field sim.nope; fields of [sim] are objects, seed"),
+    ("sim.physics_hz=fast", "sim.physics_hz: Input should be a valid integer"),
+    ("sim.physics_hz", "is not KEY=VALUE"),
+])
+def test_a_bad_set_exits_2_naming_the_field(command, extra, setting, needle, capsys, tmp_path, monkeypatch):
+    import importlib
+
+    monkeypatch.chdir(tmp_path)
+    main = importlib.import_module(command).main
+    try:
+        code = main([*extra, "--set", setting])
+    except SystemExit as ex:  # argparse's own check (no '=')
+        code = ex.code
+    err = capsys.readouterr().err
+    assert code == 2 and needle in err and "Traceback" not in err
+    assert not (tmp_path / "bench_results").exists() and not (tmp_path / "logs").exists()
+
+
+def test_the_bench_refuses_a_set_of_what_each_round_sets_itself(capsys):
+    from sim_backend.bench import main
+
+    assert main(["--set", "sim.seed=3"]) == 2
+    assert "use --seed" in capsys.readouterr().err
+    assert main(["--set", "cycle.max_cycles=3"]) == 2
+    assert "use --max-attempts" in capsys.readouterr().err
+
+
+def test_every_config_command_has_set_with_its_default_in_the_help():
+    ps = parsers()
+    for name in ("run", "soak", "calibrate", "bench", "datagen"):
+        (action,) = [a for a in ps[name]._actions if "--set" in a.option_strings]
+        assert action.metavar == "SECTION.FIELD=VALUE" and "(default: none)" in action.help
+        assert "--set SECTION.FIELD=VALUE" in ps[name].format_help()

@@ -5,48 +5,40 @@ on connect names the package to install (``pip install -e .[real]``, or ``.[l515
 
 | module            | device                                                          |
 |-------------------|-----------------------------------------------------------------|
+| ``devices``       | the registry: gripper models and camera types by config name    |
 | ``ur_arm``        | UR arm: RTDE control/receive/IO and the dashboard (``URArm``)   |
 | ``io_gripper``    | a gripper on the tool digital outputs (``DigitalIOGripper``)    |
 | ``onrobot``       | OnRobot RG2/RG6 over Modbus TCP via the Compute Box              |
 | ``robotiq``       | Robotiq 2F-85/140 through the URCap's socket (port 63352)       |
 | ``realsense``     | RealSense D400 / L515, live by serial or from a recording        |
+
+A gripper or camera driver registers its config name in :mod:`cell.real.devices` (``@register_gripper``,
+``@register_camera``); a built-in driver's module is listed in ``DRIVERS`` below, so that importing this package
+registers it (docs/real-grippers.md, "Adding a gripper").
 """
 
 from __future__ import annotations
 
+import importlib
+
 from cell.config import CellConfig
-from cell.errors import ConfigError
 from cell.interfaces import Backend
+from cell.real.devices import (CAMERAS, GRIPPERS, check_stroke, gripper_models, make_camera, make_gripper,
+                               register_camera, register_gripper)
 
+__all__ = ["CAMERAS", "GRIPPERS", "check_stroke", "gripper_models", "make_camera", "make_gripper",
+           "make_real_backend", "register_camera", "register_gripper"]
 
-def check_stroke(max_width: float, device: str, stroke: float) -> None:
-    """``gripper.max_width`` must fit the device's stroke, or the planner would plan openings it cannot make."""
-    if max_width > stroke + 1e-9:
-        raise ConfigError(f"gripper.max_width {max_width:.3f} m is wider than the {device}'s {stroke:.3f} m "
-                          f"stroke; set gripper.max_width <= {stroke:.3f}")
+#: The built-in drivers' modules, in the order their device types are listed in messages. Each registers its
+#: types on import and imports its SDK only when it connects.
+DRIVERS = ("cell.real.onrobot", "cell.real.robotiq", "cell.real.io_gripper", "cell.real.realsense")
 
-
-def make_gripper(cfg: CellConfig, arm):
-    model = cfg.gripper.model
-    if model in ("onrobot_rg2", "onrobot_rg6"):
-        from cell.real.onrobot import OnRobotGripper
-
-        return OnRobotGripper(cfg)
-    if model in ("robotiq_2f85", "robotiq_2f140"):
-        from cell.real.robotiq import RobotiqGripper
-
-        return RobotiqGripper(cfg)
-    if model == "digital_io":
-        from cell.real.io_gripper import DigitalIOGripper
-
-        return DigitalIOGripper(cfg, arm)
-    raise ConfigError(f"gripper.model {model!r} has no real driver; choose onrobot_rg2, onrobot_rg6, "
-                      "robotiq_2f85, robotiq_2f140 or digital_io for --backend real")
+for _module in DRIVERS:
+    importlib.import_module(_module)
 
 
 def make_real_backend(cfg: CellConfig) -> Backend:
-    from cell.real.realsense import RealSenseCamera
     from cell.real.ur_arm import URArm
 
     arm = URArm(cfg)
-    return Backend(camera=RealSenseCamera(cfg), arm=arm, gripper=make_gripper(cfg, arm), oracle=None, kind="real")
+    return Backend(camera=make_camera(cfg), arm=arm, gripper=make_gripper(cfg, arm), oracle=None, kind="real")

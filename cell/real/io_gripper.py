@@ -19,9 +19,11 @@ import time
 from cell.config import CellConfig
 from cell.errors import CellError
 from cell.interfaces import Gripper
+from cell.real.devices import register_gripper
 from cell.types import GripperState, MotionProgress, MotionStatus
 
 
+@register_gripper("digital_io", stroke=None, label="tool-IO gripper")
 class DigitalIOGripper(Gripper):
     name = "tool-IO gripper"
 

@@ -23,7 +23,7 @@ import numpy as np
 from cell.config import CellConfig
 from cell.errors import ConfigError, GripperError
 from cell.interfaces import Gripper
-from cell.real import check_stroke
+from cell.real.devices import register_gripper
 from cell.types import GripperState, MotionProgress, MotionStatus
 
 REG_TARGET_FORCE = 0
@@ -100,12 +100,12 @@ def parse_status(word: int, width_tenth_mm: int) -> RGStatus:
 class OnRobotGripper(Gripper):
     """An RG2 or RG6 on a Compute Box at ``gripper.host:gripper.port`` (default 192.168.1.1:502)."""
 
-    def __init__(self, cfg: CellConfig):
+    def __init__(self, cfg: CellConfig, arm=None):
+        """``arm`` is not used: the RG has its own link (``cell.real.make_gripper`` passes every driver the arm)."""
         g = cfg.gripper
         if g.model not in MODELS:
             raise ConfigError(f"gripper.model {g.model!r} is not an OnRobot RG; use onrobot_rg2 or onrobot_rg6")
         self.model = MODELS[g.model]
-        check_stroke(g.max_width, self.model.name, self.model.max_width)
         self.cfg = g
         self.name = f"OnRobot {self.model.name}"
         self.max_width = g.max_width
@@ -286,3 +286,7 @@ class OnRobotGripper(Gripper):
                 "stroke": f"{self.model.max_width * 1000:.0f} mm", "max force": f"{self.model.max_force:.0f} N",
                 "fingertip offset": f"{self._fingertip_offset * 1000:.1f} mm",
                 "sdk": f"pymodbus {self._sdk_version}" if self._sdk_version else "pymodbus (not loaded)"}
+
+
+for _key, _rg in MODELS.items():
+    register_gripper(_key, stroke=_rg.max_width, label=_rg.name)(OnRobotGripper)

@@ -27,6 +27,7 @@ import numpy as np
 from cell.config import CellConfig
 from cell.errors import CameraError, ConfigError, InputError
 from cell.interfaces import Camera
+from cell.real.devices import register_camera
 from cell.types import CameraIntrinsics, RGBDFrame, check_transform
 
 #: Depth presets by device family (names of ``rs.rs400_visual_preset`` and ``rs.l500_visual_preset``).
@@ -125,6 +126,7 @@ def _convert_color(data: np.ndarray, fmt, rs) -> np.ndarray:
     raise CameraError(f"RealSense colour format {fmt} is not supported; stream (or record) rgb8 or bgr8")
 
 
+@register_camera("realsense", label="RealSense")
 class RealSenseCamera(Camera):
     """A RealSense D400 (current pyrealsense2) or L515 (pyrealsense2 2.53.1 on Python 3.10), or a recording.
 

@@ -19,10 +19,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cell.real import check_stroke
 from cell.config import CellConfig
 from cell.errors import ConfigError, GripperError, InputError
 from cell.interfaces import Gripper
+from cell.real.devices import register_gripper
 from cell.types import GripperState, MotionProgress, MotionStatus
 
 DEFAULT_PORT = 63352
@@ -66,12 +66,13 @@ def fault_text(code: int) -> str:
 class RobotiqGripper(Gripper):
     """A 2F-85 or 2F-140 through the URCap at ``gripper.host`` (default: ``robot.host``), port 63352."""
 
-    def __init__(self, cfg: CellConfig):
+    def __init__(self, cfg: CellConfig, arm=None):
+        """``arm`` is not used: the URCap socket is the gripper's own link (``cell.real.make_gripper`` passes every
+        driver the arm)."""
         g = cfg.gripper
         if g.model not in MODELS:
             raise ConfigError(f"gripper.model {g.model!r} is not a Robotiq 2F; use robotiq_2f85 or robotiq_2f140")
         self.model = MODELS[g.model]
-        check_stroke(g.max_width, f"Robotiq {self.model.name}", self.model.stroke)
         self.cfg = g
         self.name = f"Robotiq {self.model.name}"
         self.max_width = g.max_width
@@ -280,3 +281,7 @@ class RobotiqGripper(Gripper):
         return {"name": self.name, "link": f"URCap socket {self.host}:{self.port}",
                 "stroke": f"{self.model.stroke * 1000:.0f} mm",
                 "force range": f"{self.model.min_force:.0f}-{self.model.max_force:.0f} N"}
+
+
+for _key, _2f in MODELS.items():
+    register_gripper(_key, stroke=_2f.stroke, label=f"Robotiq {_2f.name}")(RobotiqGripper)

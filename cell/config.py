@@ -31,7 +31,7 @@ class _Section(BaseModel):
 class GripperConfig(_Section):
     """Parallel two-finger gripper. Defaults: OnRobot RG2 (110 mm stroke), the paper's gripper family."""
 
-    model: str = Field("sim", description="sim, or a real gripper registered in cell/real/devices.py: "
+    model: str = Field("sim", description="sim, or a real gripper registered in cell/devices.py: "
                        "onrobot_rg2, onrobot_rg6, robotiq_2f85, robotiq_2f140, digital_io (docs/real-grippers.md)")
     max_width: float = Field(0.110, gt=0.02, le=0.20, description="maximum opening between the pads, m")
     min_width: float = Field(0.0, ge=0.0, description="width when fully closed, m")
@@ -60,7 +60,7 @@ class GripperConfig(_Section):
     def _model(cls, v: str) -> str:
         if v == "sim":
             return v
-        from cell.real.devices import gripper_models  # the registered names, without importing any SDK
+        from cell.devices import gripper_models  # the registered names, without importing any SDK
 
         models = gripper_models()
         if v not in models:

@@ -385,9 +385,18 @@ def run_bench(setting: BenchSetting, out: Path, workers: int = 1, resume: Path |
             raise ConfigError(f"{folder} was started with another setting ({saved}); resume with the same options")
     else:
         stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
-        folder = out / f"{stamp}-{setting.planner.replace(':', '_').replace('/', '_')}-{setting.objects}obj" \
-                       f"{'' if setting.with_bin else '-nobin'}"
-        folder.mkdir(parents=True, exist_ok=False)
+        name = f"{stamp}-{setting.planner.replace(':', '_').replace('/', '_')}-{setting.objects}obj" \
+               f"{'' if setting.with_bin else '-nobin'}"
+        out.mkdir(parents=True, exist_ok=True)
+        for n in range(1, 1000):   # two runs started in the same second get folders of their own
+            folder = out / (name if n == 1 else f"{name}-{n}")
+            try:
+                folder.mkdir(exist_ok=False)
+                break
+            except FileExistsError:
+                continue
+        else:
+            raise ConfigError(f"{out} holds 999 result folders named {name}*: choose another --out")
         (folder / "setting.json").write_text(json.dumps(setting_dict(setting)))
     done: dict[int, RoundRow] = {}
     for i in range(setting.rounds):

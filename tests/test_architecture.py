@@ -17,11 +17,11 @@ PACKAGES = ("cell", "behaviours", "perception", "planning", "sim_backend")
 GROUND, LIBRARIES, BACKENDS, TREE, COMMANDS = "ground floor", "perception/planning", "backends", "tree", "commands"
 FLOORS = (GROUND, LIBRARIES, BACKENDS, TREE, COMMANDS)
 
-#: Shared vocabulary: types, config schema, errors, device interfaces, the robot's kinematic model, the command
-#: line's style. The packages ``cell`` and ``planning`` themselves (their ``__init__``) run whenever one of these
+#: Shared vocabulary: types, config schema, errors, device interfaces and their registry, the robot's kinematic
+#: model, the command line's style. The packages ``cell`` and ``planning`` themselves (their ``__init__``) run whenever one of these
 #: is imported, so they are here too.
 GROUND_FLOOR = frozenset({
-    "cell", "cell.types", "cell.config", "cell.errors", "cell.interfaces", "cell.cli_style",
+    "cell", "cell.types", "cell.config", "cell.errors", "cell.interfaces", "cell.devices", "cell.cli_style",
     "planning", "planning.robot_models", "planning.kinematics",
 })
 #: Libraries of ``cell/`` that sit with perception and planning: the arm's safety wrapper (the fault injector

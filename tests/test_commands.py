@@ -159,6 +159,24 @@ def test_bench_shows_a_progress_bar_with_eta(tmp_path, monkeypatch, capsys):
     assert "2/2" not in capsys.readouterr().err
 
 
+def test_two_benches_started_in_the_same_second_get_a_folder_each(tmp_path, monkeypatch):
+    import datetime as dt
+
+    import sim_backend.bench as bench
+
+    class Frozen(dt.datetime):
+        @classmethod
+        def now(cls, tz=None):
+            return dt.datetime(2026, 1, 2, 3, 4, 5, tzinfo=tz)
+
+    monkeypatch.setattr(bench, "run_round", _fake_round)
+    monkeypatch.setattr(bench, "datetime", Frozen)
+    for _ in range(2):
+        assert bench.main(["--rounds", "1", "--objects", "2", "--out", str(tmp_path), "--quiet"]) == 0
+    folders = sorted(p.name for p in tmp_path.iterdir() if p.is_dir())
+    assert folders == ["20260102-030405-learned-2obj", "20260102-030405-learned-2obj-2"]
+
+
 def test_bench_plot_time_axis_from_zero_without_unused_stages(tmp_path):
     import sim_backend.bench as bench
 

@@ -110,7 +110,7 @@ class _FakeGripper:
 
 @pytest.fixture
 def fake_gripper_type():
-    from cell.real.devices import GRIPPERS, register_gripper
+    from cell.devices import GRIPPERS, register_gripper
 
     register_gripper("fake_2f50", stroke=0.050, label="Fake 2F-50")(_FakeGripper)
     try:
@@ -151,8 +151,8 @@ def test_the_sim_gripper_has_no_real_driver_and_the_message_lists_the_drivers():
         make_gripper(parse_config({"backend": "real"}), arm=None)
 
 
-def test_importing_the_real_package_imports_no_sdk():
-    code = ("import sys, cell.real; from cell.real import GRIPPERS, CAMERAS; "
+def test_importing_the_real_package_and_its_drivers_imports_no_sdk():
+    code = ("import sys, cell.real; from cell.devices import CAMERAS, GRIPPERS, gripper_models; gripper_models(); "
             "assert 'realsense' in CAMERAS and 'robotiq_2f85' in GRIPPERS; "
             "print([m for m in ('pyrealsense2', 'rtde_control', 'rtde_receive', 'pymodbus') if m in sys.modules])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,

@@ -5,7 +5,6 @@ on connect names the package to install (``pip install -e .[real]``, or ``.[l515
 
 | module            | device                                                          |
 |-------------------|-----------------------------------------------------------------|
-| ``devices``       | the registry: gripper models and camera types by config name    |
 | ``ur_arm``        | UR arm: RTDE control/receive/IO and the dashboard (``URArm``)   |
 | ``io_gripper``    | a gripper on the tool digital outputs (``DigitalIOGripper``)    |
 | ``onrobot``       | OnRobot RG2/RG6 over Modbus TCP via the Compute Box              |
@@ -13,29 +12,21 @@ on connect names the package to install (``pip install -e .[real]``, or ``.[l515
 | ``realsense``     | RealSense D400 / L515, live by serial or from a recording        |
 | ``recording``     | RealSense recordings written from our own frames                 |
 
-A gripper or camera driver registers its config name in :mod:`cell.real.devices` (``@register_gripper``,
-``@register_camera``); a built-in driver's module is listed in ``DRIVERS`` below, so that importing this package
-registers it (docs/real-grippers.md, "Adding a gripper").
+A gripper or camera driver registers its config name in :mod:`cell.devices` (``@register_gripper``,
+``@register_camera``); a built-in driver's module is listed in ``cell.devices.DRIVERS`` (docs/real-grippers.md,
+"Adding a gripper").
 """
 
 from __future__ import annotations
 
-import importlib
-
 from cell.config import CellConfig
 from cell.interfaces import Backend
-from cell.real.devices import (CAMERAS, GRIPPERS, check_stroke, gripper_models, make_camera, make_gripper,
+from cell.devices import (CAMERAS, GRIPPERS, check_stroke, gripper_models, make_camera, make_gripper,
                                register_camera, register_gripper)
 
 __all__ = ["CAMERAS", "GRIPPERS", "check_stroke", "gripper_models", "make_camera", "make_gripper",
            "make_real_backend", "register_camera", "register_gripper"]
 
-#: The built-in drivers' modules, in the order their device types are listed in messages. Each registers its
-#: types on import and imports its SDK only when it connects.
-DRIVERS = ("cell.real.onrobot", "cell.real.robotiq", "cell.real.io_gripper", "cell.real.realsense")
-
-for _module in DRIVERS:
-    importlib.import_module(_module)
 
 
 def make_real_backend(cfg: CellConfig) -> Backend:

@@ -19,7 +19,7 @@ import time
 from cell.config import CellConfig
 from cell.errors import CellError
 from cell.interfaces import Gripper
-from cell.real.devices import register_gripper
+from cell.devices import register_gripper
 from cell.types import GripperState, MotionProgress, MotionStatus
 
 

@@ -23,7 +23,7 @@ import numpy as np
 from cell.config import CellConfig
 from cell.errors import ConfigError, GripperError
 from cell.interfaces import Gripper
-from cell.real.devices import register_gripper
+from cell.devices import register_gripper
 from cell.types import GripperState, MotionProgress, MotionStatus
 
 REG_TARGET_FORCE = 0

@@ -27,7 +27,7 @@ import numpy as np
 from cell.config import AUTO_PRESET, D400_PRESETS, L500_PRESETS, CellConfig
 from cell.errors import CameraError, ConfigError, InputError
 from cell.interfaces import Camera
-from cell.real.devices import register_camera
+from cell.devices import register_camera
 from cell.types import CameraIntrinsics, RGBDFrame, check_transform
 
 

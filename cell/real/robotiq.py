@@ -22,7 +22,7 @@ import numpy as np
 from cell.config import CellConfig
 from cell.errors import ConfigError, GripperError, InputError
 from cell.interfaces import Gripper
-from cell.real.devices import register_gripper
+from cell.devices import register_gripper
 from cell.types import GripperState, MotionProgress, MotionStatus
 
 DEFAULT_PORT = 63352

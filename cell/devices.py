@@ -7,8 +7,8 @@ A driver registers itself where it is defined, with one decorator::
         def __init__(self, cfg: CellConfig, arm): ...
 
 ``gripper.model = "acme_pg50"`` in a config then validates, and :func:`make_gripper` checks ``gripper.max_width``
-against the stroke and builds the driver. The built-in drivers' modules are imported by :mod:`cell.real`; a
-driver outside the package registers when its module is imported. Drivers import their SDK inside ``connect``
+against the stroke and builds the driver. The built-in drivers' modules (:data:`DRIVERS`) are loaded when a name is first looked
+up; a driver outside the package registers when its module is imported. Drivers import their SDK inside ``connect``
 (or wherever they first need it), never at module level, so registering one needs no SDK.
 
 This module imports no driver and no SDK.
@@ -16,6 +16,7 @@ This module imports no driver and no SDK.
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -82,8 +83,16 @@ def register_camera(name: str, *, label: str):
     return register
 
 
+#: The built-in drivers' modules, in the order their device types are listed in messages. Each registers its
+#: types on import and imports its SDK only when it connects. They are loaded by name the first time a name is
+#: looked up (as an external planner is), so that the config schema can check ``gripper.model`` while this
+#: module, on the ground floor, imports no backend (docs/architecture.md).
+DRIVERS = ("cell.real.onrobot", "cell.real.robotiq", "cell.real.io_gripper", "cell.real.realsense")
+
+
 def _builtins() -> None:
-    import cell.real  # noqa: F401  (imports the built-in drivers, which register themselves)
+    for module in DRIVERS:
+        importlib.import_module(module)
 
 
 def gripper_models() -> tuple[str, ...]:

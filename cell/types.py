@@ -70,6 +70,26 @@ class CameraIntrinsics:
         sx, sy = width / self.width, height / self.height
         return CameraIntrinsics(width, height, self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy)
 
+    def project(self, points_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Camera-frame points (N, 3), m -> image coordinates ``u = fx x / z + cx``, ``v = fy y / z + cy``
+        (float64, pixels; ``(u, v) = (col, row)``). Only points in front of the camera (z > 0) have a pixel:
+        the caller checks z (a point at z = 0 gives inf, without a warning)."""
+        p = np.asarray(points_camera, dtype=np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = self.fx * p[:, 0] / p[:, 2] + self.cx
+            v = self.fy * p[:, 1] / p[:, 2] + self.cy
+        return u, v
+
+    def project_base(self, points_base: np.ndarray, T_base_camera: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Base-frame points (N, 3), m -> ``(u, v, z)``: :meth:`project` of ``R^T (p - t)`` and the points'
+        depth z along the optical axis (m). As for :meth:`project`, the caller checks z > 0."""
+        T = check_transform(T_base_camera, "T_base_camera")
+        R, t = T[:3, :3], T[:3, 3]
+        cam = (np.asarray(points_base, dtype=np.float64) - t) @ R  # R^T (p - t) for each row
+        u, v = self.project(cam)
+        return u, v, cam[:, 2]
+
 
 @dataclass(frozen=True, eq=False)
 class RGBDFrame:

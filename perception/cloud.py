@@ -134,18 +134,14 @@ def depth_to_grid(depth: np.ndarray, intrinsics: CameraIntrinsics, T_base_camera
     return grid
 
 
-def _project(points_base: np.ndarray, intrinsics: CameraIntrinsics, T_base_camera: np.ndarray
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Base-frame points -> (u, v, z_camera). Raises when a point is not in front of the camera."""
-    T = check_transform(T_base_camera, "T_base_camera")
-    R, t = T[:3, :3], T[:3, 3]
-    cam = (np.asarray(points_base, dtype=np.float64) - t) @ R  # R^T (p - t) for each row
-    z = cam[:, 2]
+def bin_to_image(points_base: np.ndarray, intrinsics: CameraIntrinsics, T_base_camera: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Base-frame points of the bin -> (u, v, z_camera) (:meth:`CameraIntrinsics.project_base`). Raises
+    :class:`InputError` when a point is not in front of the camera."""
+    u, v, z = intrinsics.project_base(points_base, T_base_camera)
     if np.any(z <= 1e-6):
         raise InputError("part of the bin lies behind the camera; check T_base_camera (the camera must look at "
                          "the bin, its z axis pointing down into it)")
-    u = intrinsics.fx * cam[:, 0] / z + intrinsics.cx
-    v = intrinsics.fy * cam[:, 1] / z + intrinsics.cy
     return u, v, z
 
 
@@ -170,7 +166,7 @@ def bin_pixel_box(intrinsics: CameraIntrinsics, T_base_camera: np.ndarray, bin: 
     cx, cy = bin.center[0], bin.center[1]
     corners = np.array([[cx + sx * hx, cy + sy * hy, z]
                         for sx in (-1, 1) for sy in (-1, 1) for z in (bin.floor_z, bin.top_z + above_top)])
-    u, v, _ = _project(corners, intrinsics, T_base_camera)
+    u, v, _ = bin_to_image(corners, intrinsics, T_base_camera)
     return _pixel_box(u, v, intrinsics)
 
 

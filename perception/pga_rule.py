@@ -22,7 +22,7 @@ from scipy.spatial import cKDTree
 from cell.config import PerceptionConfig
 from cell.errors import InputError
 from cell.types import BinGeometry, CameraIntrinsics, PGATile
-from perception.cloud import _project
+from perception.cloud import bin_to_image
 
 #: Contour pixels kept for pairing; above this they are subsampled with a fixed stride (deterministic).
 MAX_CONTOUR_POINTS = 3000
@@ -82,7 +82,7 @@ def make_tiles(intrinsics: CameraIntrinsics, T_base_camera: np.ndarray, bin: Bin
     ys = centres(bin.center[1], bin.size_y, cfg.tiles_y)
     gx, gy = np.meshgrid(xs, ys)  # (tiles_y, tiles_x): row-major with ix fastest
     pts = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, bin.floor_z)])
-    u, v, z = _project(pts, intrinsics, T_base_camera)
+    u, v, z = bin_to_image(pts, intrinsics, T_base_camera)
     hc = half * intrinsics.fx / z
     hr = half * intrinsics.fy / z
     h, w = intrinsics.height, intrinsics.width

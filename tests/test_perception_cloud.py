@@ -110,6 +110,55 @@ def test_bin_pixel_box_is_clipped_and_checks_the_pose():
         bin_pixel_box(K, looking_up, BIN)
 
 
+def _random_pose(rng) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+    T[:3, 3] = rng.uniform(-1.0, 1.0, 3)
+    return T
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_projection_is_bit_identical_to_the_pinhole_formulas_it_serves(seed):
+    """CameraIntrinsics.project and project_base give exactly (==, not close) the pixels of the formulas the
+    bin box, the tile grid, the recorder's chosen-grasp annotation and the post-mortem pictures are built on."""
+    rng = np.random.default_rng(seed)
+    intr = CameraIntrinsics(640, 480, float(rng.uniform(300, 900)), float(rng.uniform(300, 900)),
+                            float(rng.uniform(200, 400)), float(rng.uniform(150, 300)))
+    cam = np.column_stack([rng.uniform(-1, 1, (200, 2)), rng.uniform(0.05, 3.0, 200)])
+    u, v = intr.project(cam)
+    assert u.dtype == v.dtype == np.float64
+    # element by element in Python floats, and through the 3x3 matrix K
+    assert u.tolist() == [intr.fx * x / z + intr.cx for x, _y, z in cam.tolist()]
+    assert v.tolist() == [intr.fy * y / z + intr.cy for _x, y, z in cam.tolist()]
+    Km = intr.K
+    assert np.array_equal(np.stack([u, v], axis=1),
+                          np.stack([Km[0, 0] * cam[:, 0] / cam[:, 2] + Km[0, 2],
+                                    Km[1, 1] * cam[:, 1] / cam[:, 2] + Km[1, 2]], axis=1))
+    # project_base: R^T (p - t), then the same pinhole
+    T = _random_pose(rng)
+    base = rng.uniform(-2, 2, (200, 3))
+    ub, vb, zb = intr.project_base(base, T)
+    c = (base - T[:3, 3]) @ T[:3, :3]
+    assert np.array_equal(zb, c[:, 2])
+    assert np.array_equal(ub, intr.fx * c[:, 0] / c[:, 2] + intr.cx)
+    assert np.array_equal(vb, intr.fy * c[:, 1] / c[:, 2] + intr.cy)
+    # float32 input is projected in float64, as the points' float64 copy would be
+    u32, _ = intr.project(cam.astype(np.float32))
+    c32 = cam.astype(np.float32).astype(np.float64)
+    assert np.array_equal(u32, intr.fx * c32[:, 0] / c32[:, 2] + intr.cx)
+
+
+def test_projection_of_a_point_on_the_camera_plane_is_inf_without_a_warning():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        u, v = K.project(np.array([[0.1, 0.2, 0.0], [0.0, 0.0, 1.0]]))
+    assert np.isinf(u[0]) and np.isinf(v[0]) and (u[1], v[1]) == (K.cx, K.cy)
+
+
 def test_bin_only_depth_replaces_the_outside_and_a_box_computes_only_its_pixels():
     # A wall-like box straddles the bin's +x edge (x 0.78-0.82 m, bin inner edge at 0.8 m), one box lies inside.
     wall = Box((0.78, -0.05, 0.0), (0.82, 0.25, 0.15))

@@ -377,7 +377,7 @@ class LoggingConfig(_Section):
     directory: str = "logs"
     level: Literal["debug", "info", "warning", "error"] = "info"
     record_images: bool = True
-    # Rotation (cell/recorder.py RotatingRecorder): a new, standalone file at the first cycle end past a limit.
+    # Rotation (cell/recorder/rotating.py RotatingRecorder): a new, standalone file at the first cycle end past a limit.
     rotate_mb: float | None = Field(None, gt=0.0, description="start a new MCAP file past this size, MB")
     rotate_cycles: int | None = Field(None, ge=1, description="start a new MCAP file every this many cycles")
 

@@ -488,3 +488,50 @@ def test_structlog_processor_copies_events(tmp_path):
         logger.error("arm fault", device="arm")
     entry = read_messages(tmp_path / "s.mcap")[0].data
     assert entry.level == InstalledLog.Level.ERROR and entry.message == "arm fault device=arm"
+
+
+# -- the rotating recorder has the writer's whole interface ----------------------------------------------------
+
+
+def _public(cls) -> set[str]:
+    return {n for n in dir(cls) if not n.startswith("_")}
+
+
+def test_rotating_recorder_has_every_recorder_method():
+    import inspect
+
+    from cell.recorder import RotatingRecorder
+    from cell.recorder.rotating import FORWARDED
+
+    assert _public(Recorder) <= _public(RotatingRecorder), _public(Recorder) - _public(RotatingRecorder)
+    assert set(FORWARDED) <= _public(Recorder)
+    for name in _public(Recorder):
+        mine, theirs = getattr(RotatingRecorder, name), getattr(Recorder, name)
+        if callable(theirs) and not isinstance(inspect.getattr_static(Recorder, name), classmethod):
+            assert inspect.signature(mine) == inspect.signature(theirs), name
+        else:
+            assert type(inspect.getattr_static(RotatingRecorder, name)) is type(inspect.getattr_static(Recorder, name))
+
+
+def test_rotating_recorder_forwards_every_call_and_skips_an_unloggable_record(tmp_path):
+    from cell.recorder import RotatingRecorder
+
+    frame = make_frame()
+    plan, chosen = make_plan()
+    rec = RotatingRecorder(tmp_path, metadata={"scene": "r"})
+    rec.log_frame(frame, 1, T0)
+    rec.log_cloud(np.zeros((5, 3)), 1, T0 + 1)
+    rec.log_cloud(np.zeros((4, 2)), 1, T0 + 2)  # not (N, 3): skipped, logging goes on
+    rec.log_plan(plan, 1, chosen, frame=frame, log_time_ns=T0 + 3)
+    rec.log_robot(robot_state(), None, T0 + 4)
+    rec.log_tree([("root", "RUNNING", "")], T0 + 5)
+    rec.log_event("info", "hello", T0 + 6, cycle=1)
+    rec.flush()
+    rec.log_outcome(outcome(1, chosen), T0 + 7)
+    rec.close()
+    assert rec.failure is None and len(rec.paths) == 1
+    counts = topic_counts(read_log(rec.path).messages)
+    assert counts == {"/camera/depth": 1, "/camera/color": 1, "/camera/calibration": 1, "/tf": 2,
+                      "/perception/bin_cloud": 1, "/perception/pga_tiles": 1, "/camera/pga_annotations": 1,
+                      "/planning/grasps": 1, "/planning/plan": 1, "/robot/state": 1, "/tree/status": 1, "/log": 1,
+                      "/cycle/summary": 1}

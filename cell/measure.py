@@ -2,8 +2,8 @@
 
 Runs ``cell.run``'s cycle loop (MCAP logging included, as in a real run) for each seed and prints a table:
 objects cleared, success and collision-free rates, completion, mean cycle time (wall and sim) and the
-planner's per-stage p50/p95. ``--json`` writes the same as JSON. This is the command behind every figure the
-project quotes for the sim cell; it is a benchmark, not a test.
+planner's per-stage p50/p95, each figure as :mod:`cell.metrics` defines it. ``--json`` writes the same as JSON.
+This is the command behind every figure the project quotes for the sim cell; it is a benchmark, not a test.
 """
 
 from __future__ import annotations
@@ -14,8 +14,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-import numpy as np
-
+from cell import metrics
 from cell.config import load_config
 from cell.errors import CellError
 from planning.planner import DEFAULT_PLANNER
@@ -51,20 +50,19 @@ def measure(config: Path | None, seeds: list[int], objects: int, planner: str, l
     attempts = sum(r["attempts"] for r in runs)
     placed = sum(r["objects"] for r in runs)
     plans = [o.timings.plan for o in worked if o.timings.plan.total_s > 0]
-    stages = {st: {"p50": float(np.percentile([getattr(p, st) for p in plans], 50)),
-                   "p95": float(np.percentile([getattr(p, st) for p in plans], 95))}
+    stages = {st: metrics.percentiles([getattr(p, st) for p in plans])
               for st in ("cloud_s", "pga_s", "contacts_s", "grasps_s", "total_s")} if plans else {}
     picked_cycles = [o.timings for o in worked if o.kind.value == "picked"]
     total = {
         "seeds": seeds, "objects_per_scene": objects, "planner": planner,
         "objects": placed, "picked": picked, "attempts": attempts, "cycles": len(worked),
-        "success_rate": picked / attempts if attempts else None,
-        "completion": picked / placed if placed else None,
-        "cycle_time_mean_s": float(np.mean([o.timings.cycle_s for o in worked])) if worked else None,
-        "cycle_time_p95_s": float(np.percentile([o.timings.cycle_s for o in worked], 95)) if worked else None,
-        "picked_cycle_time_mean_s": float(np.mean([t.cycle_s for t in picked_cycles])) if picked_cycles else None,
-        "sim_cycle_time_mean_s": float(np.mean([o.timings.sim_s for o in worked])) if worked else None,
-        "capture_time_mean_s": float(np.mean([o.timings.capture_s for o in worked])) if worked else None,
+        "success_rate": metrics.success_rate(picked, attempts),
+        "completion": metrics.completion(picked, placed),
+        "cycle_time_mean_s": metrics.mean([o.timings.cycle_s for o in worked]),
+        "cycle_time_p95_s": metrics.percentile([o.timings.cycle_s for o in worked], 95),
+        "picked_cycle_time_mean_s": metrics.mean([t.cycle_s for t in picked_cycles]),
+        "sim_cycle_time_mean_s": metrics.mean([o.timings.sim_s for o in worked]),
+        "capture_time_mean_s": metrics.mean([o.timings.capture_s for o in worked]),
         "plan_stages_s": stages,
         "runs": runs,
     }
@@ -72,7 +70,7 @@ def measure(config: Path | None, seeds: list[int], objects: int, planner: str, l
 
 
 def _pct(v) -> str:
-    return "n/a" if v is None else f"{v:.1%}"
+    return metrics.percent(v)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -58,12 +58,11 @@ def measure(planner_name: str, frames, warmup: int = 2, repeats: int = 1) -> dic
             rows.append(r.timings)
             with_grasp[f_i] |= bool(r.grasps)
 
-    def pct(values) -> dict:
-        return {"p50": float(np.percentile(values, 50)), "p95": float(np.percentile(values, 95))}
+    from cell.metrics import percentiles
 
-    out = {st: pct([getattr(t, st) for t in rows]) for st in STAGES}
-    out["wall"] = pct(walls.ravel())
-    out["best_wall"] = pct(walls.min(axis=0))
+    out = {st: percentiles([getattr(t, st) for t in rows]) for st in STAGES}
+    out["wall"] = percentiles(walls.ravel())
+    out["best_wall"] = percentiles(walls.min(axis=0))
     out["frames"] = len(frames)
     out["repeats"] = repeats
     out["frames_with_grasp"] = int(with_grasp.sum())

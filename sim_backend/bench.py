@@ -7,10 +7,11 @@ round ends when the bin is empty, when the planner returns no grasp, after 2 con
 VGN/GIGA rule), or at ``--max-attempts``. A planner that raises, hangs past ``--planner-timeout`` or returns
 garbage is recorded as a failed attempt with the reason, and the benchmark goes on.
 
-Metrics (per planner and setting): success rate (held after lift and transport / attempts), collision-free
-rate (attempts whose gripper and arm touched neither the bin nor a non-target object before closing /
-attempts), completion (objects removed / objects placed), first-grasp success (success of each round's first
-attempt, Fig. 7 left), planning time per stage (p50/p95, wall) and sim picks per hour.
+Metrics (per planner and setting, each defined in :mod:`cell.metrics`): success rate (held after lift and
+transport / attempts), collision-free rate (attempts whose gripper and arm touched neither the bin nor a
+non-target object before closing / attempts whose contacts were checked), completion (objects removed / objects
+placed), first-grasp success (success of each round's first attempt, Fig. 7 left), planning time per stage
+(p50/p95, wall) and sim picks per hour.
 
 Results go to a timestamped folder under ``--out``: ``attempts.csv``, ``rounds.csv``, ``summary.json`` (stable
 keys ``success_rate, collision_free_rate, completion, first_grasp_success, plan_time_p50_s, rounds,
@@ -34,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cell import metrics
 from cell.errors import CellError, ConfigError
 from planning.planner import DEFAULT_PLANNER, PLANNER_FAILED, planner_names
 
@@ -185,8 +187,9 @@ def run_round(setting: BenchSetting, index: int, runner_factory=_cell_runner) ->
         sim_s = oracle.sim_time_s() - sim0
     finally:
         runner.close()
+    done = metrics.completion(removed, placed)
     return RoundRow(round=index, seed=seed, objects=placed, removed=removed, attempts=len(rows),
-                    successes=sum(r.success for r in rows), completion=removed / placed if placed else 0.0,
+                    successes=sum(r.success for r in rows), completion=done if done is not None else 0.0,
                     end_reason=end, wall_s=time.perf_counter() - t0, sim_s=sim_s, attempt_rows=tuple(rows))
 
 
@@ -202,33 +205,28 @@ def _attempt_diagnostics(runner, outcome) -> dict:
 
 
 def summarize(rounds: list[RoundRow]) -> dict:
-    """The benchmark's metrics from round records (pure arithmetic, tested on hand-made records)."""
+    """The benchmark's metrics from round records (:mod:`cell.metrics`; tested on hand-made records)."""
     attempts = [a for r in rounds for a in r.attempt_rows]
     n = len(attempts)
     successes = sum(a.success for a in attempts)
-    known = [a for a in attempts if a.collision is not None]
     firsts = [r.attempt_rows[0].success for r in rounds if r.attempt_rows]
     placed = sum(r.objects for r in rounds)
     planned = [a for a in attempts if a.total_s > 0]
-    stages = {}
-    for st in STAGES:
-        vals = [getattr(a, st) for a in planned]
-        stages[st] = {"p50": float(np.percentile(vals, 50)) if vals else None,
-                      "p95": float(np.percentile(vals, 95)) if vals else None}
+    stages = {st: metrics.percentiles([getattr(a, st) for a in planned]) for st in STAGES}
     sim_s = sum(r.sim_s for r in rounds)
     wall_s = sum(r.wall_s for r in rounds)
     return {
         "rounds": len(rounds),
         "attempts": n,
-        "success_rate": successes / n if n else None,
-        "collision_free_rate": (sum(not a.collision for a in known) / len(known)) if known else None,
-        "completion": sum(r.removed for r in rounds) / placed if placed else None,
-        "first_grasp_success": float(np.mean(firsts)) if firsts else None,
+        "success_rate": metrics.success_rate(successes, n),
+        "collision_free_rate": metrics.collision_free_rate(a.collision for a in attempts),
+        "completion": metrics.completion(sum(r.removed for r in rounds), placed),
+        "first_grasp_success": metrics.first_grasp_success(firsts),
         "plan_time_p50_s": stages["total_s"]["p50"],
         "plan_time_p95_s": stages["total_s"]["p95"],
         "plan_stages_s": stages,
-        "picks_per_hour_sim": successes / sim_s * 3600 if sim_s > 0 else None,
-        "picks_per_hour_wall": successes / wall_s * 3600 if wall_s > 0 else None,
+        "picks_per_hour_sim": metrics.picks_per_hour(successes, sim_s),
+        "picks_per_hour_wall": metrics.picks_per_hour(successes, wall_s),
         "objects_placed": placed,
         "objects_removed": sum(r.removed for r in rounds),
         "end_reasons": _count(r.end_reason.split(":")[0] for r in rounds),
@@ -267,7 +265,7 @@ def _load_round(path: Path) -> RoundRow | None:
 
 
 def _pct(v) -> str:
-    return "n/a" if v is None else f"{100 * v:.2f} %"
+    return metrics.percent(v, 2, " ")
 
 
 def table_md(setting: BenchSetting, s: dict) -> str:
@@ -530,12 +528,14 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-#: What the figures of the table mean (under --help and in docs/commands.md).
+#: What the figures of the table mean (under --help and in docs/commands.md; defined in cell/metrics.py).
 METRICS_HELP = """\
-the table's figures:
+the table's figures (defined in cell/metrics.py; n/a where there is nothing to measure):
   success rate     attempts whose object was held after lift and transport / attempts
   collision-free   attempts whose gripper and arm touched neither the bin nor a non-target object before the
-                   gripper closed / attempts (a collision during lift or transport does not count against it)
+                   gripper closed / attempts whose contacts were checked (an attempt stopped before they were
+                   judged, e.g. the arm did not reach its approach pose, is left out; a collision during lift or
+                   transport does not count against it)
   completion       objects removed / objects placed, over all rounds
   first-grasp      success of each round's first attempt (the paper's Fig. 7 left)
   plan p50/p95     planning wall time per attempt, by stage

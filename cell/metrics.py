@@ -1,0 +1,85 @@
+"""The figures the cell and its benchmarks report, each defined once.
+
+Every function returns ``None`` where the figure has nothing to measure (no attempt, no object, no time): a
+figure that does not exist, shown as ``n/a`` (:func:`percent`), never as a 0 % that means nothing. Rates are
+fractions in [0, 1]; times in s.
+
+Used by ``python -m cell.run`` (the run summary), ``python -m cell.measure``, ``python -m sim_backend.bench``
+and the planner latency command.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+
+#: How a figure that cannot be measured is shown.
+NA = "n/a"
+#: The percentiles of every timing figure.
+TIMING_PERCENTILES = (50, 95)
+
+
+def success_rate(successes: int, attempts: int) -> float | None:
+    """Successful attempts / attempts; None without attempts.
+
+    A success is an attempt whose object was held after the lift and still held over the place bin (the run
+    summary: a cycle that delivered its object; the benchmark: an attempt whose cycle ended picked). A failed
+    attempt retried within its cycle counts as an attempt, so it lowers the rate even when the cycle ends picked.
+    """
+    return successes / attempts if attempts else None
+
+
+def collision_free_rate(collisions: Iterable[bool | None]) -> float | None:
+    """Attempts whose gripper and arm touched neither the bin nor another object before the gripper closed /
+    attempts whose contacts were checked; None when no attempt was checked.
+
+    ``collisions`` holds one flag per attempt: True (touched something), False (touched nothing) or None (not
+    checked). None is left out of both counts: a real cell checks no contacts, and in sim an attempt that
+    stopped before its contacts were judged (the arm did not reach its approach pose, a plan that was never
+    executed) carries no flag. A collision during lift or transport does not count against the rate.
+    """
+    known = [c for c in collisions if c is not None]
+    return sum(not c for c in known) / len(known) if known else None
+
+
+def completion(removed: int, placed: int | None) -> float | None:
+    """Objects removed from the bin / objects placed in it at the start; None without objects.
+
+    The benchmark counts removed as the objects the simulator found delivered to the place bin
+    (``SimOracle.objects_placed``). The run summary counts its picked cycles (each confirmed by the simulator's
+    place bin in sim), so an object that fell out of the bin some other way is not removed for either.
+    """
+    return removed / placed if placed else None
+
+
+def first_grasp_success(firsts: Sequence[bool]) -> float | None:
+    """Success of each round's first attempt: rounds whose first attempt succeeded / rounds with an attempt
+    (the paper's Fig. 7, left); None without rounds."""
+    return float(np.mean(firsts)) if len(firsts) else None
+
+
+def picks_per_hour(picks: int, seconds: float) -> float | None:
+    """Successful picks per hour of ``seconds`` (wall or simulated time); None when no time passed."""
+    return picks / seconds * 3600 if seconds > 0 else None
+
+
+def mean(values: Sequence[float]) -> float | None:
+    """The arithmetic mean (of cycle times, s); None without values."""
+    return float(np.mean(values)) if len(values) else None
+
+
+def percentile(values: Sequence[float], q: float) -> float | None:
+    """The ``q``-th percentile of ``values`` (numpy's linear interpolation between the closest ranks: the p50 of
+    an even count is the mean of the middle two); None without values."""
+    return float(np.percentile(values, q)) if len(values) else None
+
+
+def percentiles(values: Sequence[float]) -> dict[str, float | None]:
+    """``{"p50": ..., "p95": ...}`` of a timing (:func:`percentile`); both None without values."""
+    return {f"p{q}": percentile(values, q) for q in TIMING_PERCENTILES}
+
+
+def percent(value: float | None, decimals: int = 1, sep: str = "") -> str:
+    """A rate as a percentage (``0.875`` -> ``87.5%``; ``sep`` goes before the % sign), :data:`NA` for None."""
+    return NA if value is None else f"{100 * value:.{decimals}f}{sep}%"

@@ -199,13 +199,31 @@ class SimOracle(abc.ABC):
 
 @dataclass
 class Backend:
-    """The devices of one cell, built by :func:`cell.factory.make_backend`. ``oracle`` is None on a real cell."""
+    """The devices of one cell, built by :func:`cell.factory.make_backend`. ``oracle`` is None on a real cell.
+
+    The devices of this class move in real time; a simulator whose motions advance its physics as they are
+    polled is a subclass (:class:`sim_backend.backend.SimBackend`) that says so with :attr:`realtime`.
+    """
 
     camera: Camera
     arm: Arm
     gripper: Gripper
     oracle: SimOracle | None = None
     kind: str = "sim"
+
+    #: True when the devices move in real time, so whoever waits on them sleeps between polls and ticks; False
+    #: when polling a motion is what advances it (a simulator): then nothing sleeps.
+    realtime = True
+
+    def tick_period_s(self, tick_hz: float) -> float:
+        """Seconds from one tick of the tree to the next: ``1 / tick_hz`` for devices that move in real time
+        (``cycle.tick_hz``), 0 when every poll advances the motion (ticked as fast as it goes)."""
+        return 1.0 / tick_hz if self.realtime else 0.0
+
+    def poll_pause_s(self, seconds: float) -> float:
+        """How long to sleep between two polls of a motion one waits for: ``seconds`` for devices that move in
+        real time, 0 when every poll advances the motion."""
+        return seconds if self.realtime else 0.0
 
     def connect(self) -> None:
         """Connect every device; an arm whose controller's TCP does not match the kinematic model (the wrong
@@ -230,3 +248,8 @@ class Backend:
                 dev.disconnect()
             except Exception:  # noqa: BLE001 - best effort on shutdown, the cause is logged by the caller
                 pass
+
+    def close(self) -> None:
+        """Release everything the backend holds at the end of a run: its devices (:meth:`disconnect`), and what
+        a subclass holds besides (a simulator: its world)."""
+        self.disconnect()

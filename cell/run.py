@@ -17,9 +17,11 @@ from pathlib import Path
 import numpy as np
 import structlog
 
+from cell import metrics
 from cell.config import CellConfig, load_config
 from cell.errors import CellError, ConfigError, LatchedStopError
-from cell.types import CycleTimings, OutcomeKind, PickOutcome, PlanTimings, RunEnd, StopKind
+from cell.tree_log import TreeLogger, plan_timings
+from cell.types import CycleTimings, OutcomeKind, PickOutcome, RunEnd, StopKind
 from planning.planner import DEFAULT_PLANNER, planner_names
 
 #: A cycle that has not finished after this many ticks is stopped as a hung tree.
@@ -64,20 +66,15 @@ class RunStats:
         self.collisions.extend(c for c in attempt_collisions if c is not None)
 
     def summary(self, mcap: str, stop_reason: str, stop_kind: StopKind | None = None) -> dict:
+        """The run's figures (:mod:`cell.metrics`); completion counts the picked cycles as the objects removed."""
         picked = sum(o.kind is OutcomeKind.PICKED for o in self.outcomes)
         attempts = sum(o.attempts for o in self.outcomes)
         worked = [o for o in self.outcomes if o.kind is not OutcomeKind.BIN_EMPTY]
         cyc = [o.timings.cycle_s for o in worked]
         sim = [o.timings.sim_s for o in worked]
         plans = [o.timings.plan for o in worked if o.timings.plan.total_s > 0]
-
-        def pct(vals, q):
-            return float(np.percentile(vals, q)) if vals else None
-
-        stages = {}
-        for st in ("cloud_s", "pga_s", "contacts_s", "grasps_s", "total_s"):
-            vals = [getattr(p, st) for p in plans]
-            stages[st] = {"p50": pct(vals, 50), "p95": pct(vals, 95)}
+        stages = {st: metrics.percentiles([getattr(p, st) for p in plans])
+                  for st in ("cloud_s", "pga_s", "contacts_s", "grasps_s", "total_s")}
         kinds: dict[str, int] = {}
         for o in self.outcomes:
             kinds[o.kind.value] = kinds.get(o.kind.value, 0) + 1
@@ -86,14 +83,14 @@ class RunStats:
             "picked": picked,
             "attempts": attempts,
             "cycles": len(self.outcomes),
-            "success_rate": picked / attempts if attempts else None,
-            "collision_free_rate": (1 - sum(self.collisions) / len(self.collisions)) if self.collisions else None,
-            "completion": picked / self.objects if self.objects else None,
-            "cycle_time_mean_s": float(np.mean(cyc)) if cyc else None,
+            "success_rate": metrics.success_rate(picked, attempts),
+            "collision_free_rate": metrics.collision_free_rate(self.collisions),
+            "completion": metrics.completion(picked, self.objects),
+            "cycle_time_mean_s": metrics.mean(cyc),
             "plan_time_p50_s": stages["total_s"]["p50"],
             "mcap": mcap,
-            "sim_cycle_time_mean_s": float(np.mean(sim)) if sim else None,
-            "capture_time_mean_s": float(np.mean([o.timings.capture_s for o in worked])) if worked else None,
+            "sim_cycle_time_mean_s": metrics.mean(sim),
+            "capture_time_mean_s": metrics.mean([o.timings.capture_s for o in worked]),
             "plan_stages_s": stages,
             "outcomes": kinds,
             "stop_reason": stop_reason,
@@ -140,7 +137,10 @@ def build_config(args: argparse.Namespace) -> CellConfig:
 
 
 class CellRunner:
-    """Owns the backend, planner, tree and recorder of one run; ticks the tree cycle by cycle."""
+    """One run of the cell: builds its backend, planner and tree, ticks the tree cycle by cycle, classifies each
+    cycle's outcome and applies the run's termination rules. What it logs of the tree is
+    :class:`cell.tree_log.TreeLogger`'s (a post-tick handler); recovery after a fault is
+    :class:`cell.recovery.FaultRecovery`'s."""
 
     def __init__(self, cfg: CellConfig, planner_name: str = DEFAULT_PLANNER, echo=print, recorder=None,
                  backend=None, planner_timeout_s: float = 30.0, operator=None, interactive: bool = False,
@@ -148,36 +148,19 @@ class CellRunner:
         """``on_step(text)``: told what is being set up, step by step (the console's start screen)."""
         import py_trees
 
-        from behaviours.tree import build_tree, init_blackboard
-        from cell.factory import guard_backend, make_backend
-        from planning.planner import GuardedPlanner, as_staged, make_planner
+        from behaviours.tree import CYCLE_KEYS
+        from cell.operator import OperatorCommands
+        from cell.recovery import FaultRecovery
 
         self.cfg, self.echo = cfg, echo
         step = on_step if on_step is not None else (lambda _text: None)
-        step("building the sim world (pybullet: bin, objects, UR10, gripper, camera)" if cfg.backend == "sim"
-             else "opening the real devices' drivers")
-        self.backend = (guard_backend(backend, cfg) if backend is not None
-                        else make_backend(cfg, np.random.default_rng(cfg.sim.seed)))
-        step(f"loading the planner '{planner_name}' (network weights)")
-        planner = make_planner(planner_name, cfg)
-        if not (callable(getattr(planner, "find_pgas", None)) and callable(getattr(planner, "detect_contacts", None))):
-            planner = GuardedPlanner(planner, planner_timeout_s)  # a plan-only (e.g. external) planner
-        self.planner = as_staged(planner)
-        py_trees.blackboard.Blackboard.clear()
-        init_blackboard()
-        self.root = build_tree(self.backend, self.planner, cfg)
+        self.backend, self.planner, self.root = _build_cell(cfg, planner_name, backend, planner_timeout_s, step)
         self.tree = py_trees.trees.BehaviourTree(self.root)
         self.bb = py_trees.blackboard.Client(name="runner", namespace="/cell")
-        from behaviours.tree import CYCLE_KEYS
-
         for k in CYCLE_KEYS:
             self.bb.register_key(k, access=py_trees.common.Access.READ)
-        from cell.operator import OperatorCommands
-
         #: Commands from the console/CLI; the tree reads them from the blackboard key ``/cell/operator``.
         self.operator = operator if operator is not None else OperatorCommands()
-        #: True when someone can answer a recovery question (a console); otherwise only --confirm-recovery does.
-        self.interactive = interactive
         op_bb = py_trees.blackboard.Client(name="operator", namespace="/cell")
         op_bb.register_key("operator", access=py_trees.common.Access.WRITE)
         op_bb.operator = self.operator
@@ -185,11 +168,13 @@ class CellRunner:
         self.tick_hooks: list = []
         #: How the last :meth:`run` ended.
         self.end: RunEnd | None = None
-        self.recoveries = 0
         self.recorder = recorder
-        self._last_tree: tuple | None = None
-        self._logged_frame = None
-        self._logged_plan = None
+        self.tree_log: TreeLogger | None = None
+        if recorder is not None:
+            self.tree_log = TreeLogger(recorder, self.backend, self.planner)
+            self.tree.add_post_tick_handler(self.tree_log)
+        self.recovery = FaultRecovery(self.backend, cfg, self.operator, idle=self._idle, echo=echo,
+                                      interactive=interactive)
         step("connecting to the camera, arm and gripper")
         self.backend.connect()   # refuses an arm whose kinematics do not match the model (cell.interfaces)
         check = self.backend.arm.kinematics_check()
@@ -199,62 +184,19 @@ class CellRunner:
         self.stats = RunStats(objects=oracle.objects_in_bin() if oracle is not None else None)
         self.tick_count = 0
 
-    # -- logging helpers ----------------------------------------------------------------------------------
-    def _snapshot(self) -> tuple:
-        return tuple((b.name, b.status.value, b.feedback_message) for b in self.root.iterate())
+    @property
+    def interactive(self) -> bool:
+        """True when someone can answer a recovery question (a console); otherwise only --confirm-recovery does."""
+        return self.recovery.interactive
 
-    def _after_tick(self, cycle: int) -> None:
-        rec = self.recorder
-        if rec is None:
-            return
-        snap = self._snapshot()
-        changed = snap != self._last_tree
-        if changed:
-            rec.log_tree(snap)
-            self._last_tree = snap
-        frame = self.bb.frame
-        if frame is not None and frame is not self._logged_frame:
-            rec.log_frame(frame, cycle)
-            self._logged_frame = frame
-        contacts = self.bb.contacts
-        pgas = self.bb.pgas
-        # The objects themselves, compared by identity and held so that they live: an id() of a freed object can
-        # come back for the next cycle's result, and that plan would never be logged.
-        key = (pgas, contacts, self.bb.ranked)
-        last = self._logged_plan
-        unseen = last is None or any(a is not b for a, b in zip(key, last))
-        if pgas is not None and unseen and (contacts is not None or self.bb.failure is not None
-                                            or self.bb.ranked is not None):
-            self._log_plan(cycle)
-            self._logged_plan = key
-        if changed or self.tick_count % 5 == 0:  # a tree change too: a protective stop lands on /robot/state
-            rec.log_robot(self.backend.arm.state(), self.backend.gripper.state())
+    @interactive.setter
+    def interactive(self, value: bool) -> None:
+        self.recovery.interactive = value
 
-    def _plan_result(self):
-        from cell.types import PlanResult
-
-        pgas, contacts = self.bb.pgas, self.bb.contacts
-        ranked = self.bb.ranked or ()
-        return PlanResult(
-            grasps=tuple(ranked), tiles=pgas.tiles if pgas else (),
-            selected_tiles=tuple(t.index for t in pgas.selected) if pgas else (),
-            candidates=contacts.candidates if contacts else (),
-            timings=self._plan_timings(), reason=(self.bb.failure.reason if self.bb.failure else ""),
-            bin_empty=bool(pgas.bin_empty) if pgas else False)
-
-    def _log_plan(self, cycle: int) -> None:
-        pgas = self.bb.pgas
-        if pgas is not None and len(pgas.bin_points):
-            self.recorder.log_cloud(np.asarray(pgas.bin_points, dtype=np.float32), cycle)
-        ranked = self.bb.ranked
-        self.recorder.log_plan(self._plan_result(), cycle, ranked[0] if ranked else None, self.bb.frame)
-
-    def _plan_timings(self) -> PlanTimings:
-        pgas, contacts = self.bb.pgas, self.bb.contacts
-        return PlanTimings(cloud_s=pgas.cloud_s if pgas else 0.0, pga_s=pgas.pga_s if pgas else 0.0,
-                           contacts_s=contacts.contacts_s if contacts else 0.0,
-                           grasps_s=(getattr(self.planner, "last_select_s", 0.0)
-                                     + (self.bb.timing.select_s if self.bb.timing else 0.0)) if contacts else 0.0)
+    @property
+    def recoveries(self) -> int:
+        """Recoveries from protective stops and lost connections so far."""
+        return self.recovery.count
 
     # -- cycles ------------------------------------------------------------------------------------------
     def run_cycle(self, cycle: int) -> PickOutcome:
@@ -266,11 +208,13 @@ class CellRunner:
         hung = False
         crashed = ""
         aborted = False
-        # The sim's motions advance its physics per poll; a real cell's happen in real time, so its tree is
+        # A simulator's motions advance its physics per poll; a real cell's happen in real time, so its tree is
         # ticked at a fixed rate instead of spinning.
-        period = 0.0 if self.backend.kind == "sim" else 1.0 / self.cfg.cycle.tick_hz
+        period = self.backend.tick_period_s(self.cfg.cycle.tick_hz)
         next_tick = time.perf_counter()
         paused_s = 0.0
+        if self.tree_log is not None:
+            self.tree_log.cycle = cycle
         while True:
             t_it = time.perf_counter()
             if self.operator.abort_requested:
@@ -296,7 +240,8 @@ class CellRunner:
                     time.sleep(delay)
                 else:
                     next_tick = time.perf_counter()  # late: do not try to catch up with a burst of ticks
-            self._after_tick(cycle)
+            if self.tree_log is not None:
+                self.tree_log.raise_failure()  # a log that could not be written is the caller's, not the tree's
             for hook in self.tick_hooks:
                 hook(self)
             if self.root.status != Status.RUNNING:
@@ -337,7 +282,7 @@ class CellRunner:
             cycle=cycle, kind=kind, reason=reason, attempts=len(attempts), grasp=grasp,
             collision=(any(c for c in collisions if c is not None) if any(c is not None for c in collisions)
                        else None),
-            timings=CycleTimings(capture_s=timing.capture_s if timing else 0.0, plan=self._plan_timings(),
+            timings=CycleTimings(capture_s=timing.capture_s if timing else 0.0, plan=plan_timings(bb, self.planner),
                                  motion_s=timing.motion_s if timing else 0.0, cycle_s=wall, sim_s=sim_s))
         self.stats.add(outcome, collisions)
         if self.recorder is not None:
@@ -436,12 +381,12 @@ class CellRunner:
         q_park = np.asarray(m.park, dtype=float)
         if float(np.max(np.abs(np.asarray(st.joints) - q_park))) <= 1e-3:
             return True, f"parked: the arm is at {where}"
-        ok, why = self._back_out_of_bin()
+        ok, why = self.recovery.back_out_of_bin()
         if not ok:
             return False, f"not parked: {why}"
         arm.move_joints(q_park, m.joint_speed, m.joint_accel)
         t_end = time.monotonic() + timeout_s
-        real = self.backend.kind != "sim"
+        pause = self.backend.poll_pause_s(0.005)
         while True:
             p = arm.poll()
             if p.status is MotionStatus.SUCCEEDED:
@@ -451,8 +396,8 @@ class CellRunner:
             if time.monotonic() > t_end or self.operator.abort_requested:
                 arm.stop()
                 return False, f"not parked: the move to {where} did not finish in {timeout_s:.0f} s"
-            if real:
-                time.sleep(0.005)
+            if pause:
+                time.sleep(pause)
 
     def _idle(self, seconds: float) -> None:
         """Wait for an operator command or ``seconds``, then let the tick hooks (the console) see the cell."""
@@ -462,133 +407,47 @@ class CellRunner:
 
     # -- recovery ------------------------------------------------------------------------------------------
     def recover_from_fault(self, reason: str) -> tuple[bool, str]:
-        """After a FAULT cycle: a protective stop is unlocked once the operator confirms (console key or
-        ``--confirm-recovery``), then the arm backs out of the bin and the next cycle re-homes and re-captures.
-        Anything else (emergency stop, lost connection, internal error) ends the run with its cause.
+        """After a FAULT cycle: :meth:`cell.recovery.FaultRecovery.recover` (a protective stop unlocked once the
+        operator confirms, or a lost connection the arm re-established; then the arm backs out of the bin).
         Returns (recovered, reason)."""
-        from cell.errors import CellError
-        from cell.types import RobotMode, SafetyStatus
-
-        log = structlog.get_logger("binpick")
         try:
-            st = self.backend.arm.state()
-        except CellError as err:
-            return False, f"{reason}; arm state unreadable: {err}"
-        if st.mode is RobotMode.DISCONNECTED:
-            st, why = self._wait_for_reconnect(st)
-            if st is None:
-                return False, f"{reason}; {why}"
-            if st.safety is SafetyStatus.NORMAL and not st.faulted:
-                ok, why = self._back_out_of_bin()
-                if not ok:
-                    return False, f"{reason}; reconnected, but {why}"
-                self.recoveries += 1
-                self.stats.recoveries = self.recoveries
-                log.info("reconnected", reason=reason, recoveries=self.recoveries)
-                self.echo(f"reconnected ({self.recoveries}): re-homing and capturing again")
-                return True, ""
-        if st.safety is not SafetyStatus.PROTECTIVE_STOP:
-            return False, reason
-        if self.recoveries >= self.cfg.cycle.max_recoveries:
-            return False, f"{reason}; {self.recoveries} protective-stop recoveries already (cycle.max_recoveries)"
-        if not (self.interactive or self.operator.auto_confirm):
-            return False, (f"{reason}; protective stop needs an operator: check the cell, then run again with "
-                           "--console (and confirm) or --confirm-recovery")
-        self.echo(f"protective stop: {st.message or reason}. Check the cell, then confirm recovery.")
-        log.warning("protective_stop", reason=reason, message=st.message)
-        deadline = time.monotonic() + self.cfg.cycle.recovery_timeout_s
-        while not self.operator.take_confirmation():
-            if self.operator.abort_requested or self.operator.stop_requested:
-                return False, f"{reason}; the operator ended the run instead of recovering"
-            if time.monotonic() > deadline:
-                return False, f"{reason}; no recovery confirmation within {self.cfg.cycle.recovery_timeout_s:.0f} s"
-            self._idle(0.1)
-        # The controller refuses the unlock for 5 s after the stop: retry until it accepts or time runs out.
-        last = ""
-        while True:
-            try:
-                self.backend.arm.recover()
-                break
-            except CellError as err:
-                last = str(err)
-                if time.monotonic() > deadline or self.operator.abort_requested:
-                    return False, f"{reason}; recovery failed: {last}"
-                self.operator.wait(0.5)
-        self.recoveries += 1
-        self.stats.recoveries = self.recoveries
-        ok, why = self._back_out_of_bin()
-        if not ok:
-            return False, f"{reason}; recovered from the stop, but {why}"
-        log.info("recovered", reason=reason, recoveries=self.recoveries)
-        self.echo(f"recovered ({self.recoveries}): re-homing and capturing again")
-        return True, ""
-
-    def _wait_for_reconnect(self, st):
-        """While the arm reconnects by itself (``Arm.reconnecting``), wait up to ``cycle.reconnect_wait_s``.
-        Returns (the state once connected, "") or (None, why not)."""
-        from cell.errors import CellError
-        from cell.types import RobotMode
-
-        if not self.backend.arm.reconnecting():
-            return None, "the arm is not reconnecting by itself: check the network and the controller, then " \
-                         "restart the run"
-        self.echo(f"connection to the arm lost: {st.message or 'reconnecting'}")
-        deadline = time.monotonic() + self.cfg.cycle.reconnect_wait_s
-        while True:
-            try:
-                st = self.backend.arm.state()
-            except CellError as err:
-                return None, f"reconnecting failed: {err}"
-            if st.mode is not RobotMode.DISCONNECTED:
-                return st, ""
-            if not self.backend.arm.reconnecting():
-                return None, f"the arm gave up reconnecting: {st.message}"
-            if time.monotonic() > deadline or self.operator.abort_requested or self.operator.stop_requested:
-                return None, f"not reconnected within {self.cfg.cycle.reconnect_wait_s:.0f} s"
-            self._idle(0.2)
-
-    def _back_out_of_bin(self, timeout_s: float = 30.0) -> tuple[bool, str]:
-        """If the TCP is over the bin and below the lift height, move straight up first (the next cycle's
-        joint move home then starts clear of the clutter)."""
-        from cell.types import MotionStatus
-
-        arm, m = self.backend.arm, self.cfg.motion
-        geom = self.cfg.bin.geometry()
-        T = np.asarray(arm.state().T_base_tcp, dtype=float)
-        c = np.asarray(geom.center, dtype=float)
-        top = c[2] + geom.wall_height
-        inside = abs(T[0, 3] - c[0]) <= geom.size_x / 2 + 0.05 and abs(T[1, 3] - c[1]) <= geom.size_y / 2 + 0.05
-        if not inside or T[2, 3] >= top + m.lift_height - 1e-3:
-            return True, ""
-        goal = T.copy()
-        goal[2, 3] = top + m.lift_height
-        arm.move_linear(goal, m.approach_speed, m.linear_accel)
-        t_end = time.monotonic() + timeout_s
-        while time.monotonic() < t_end:
-            p = arm.poll()
-            if p.status is MotionStatus.SUCCEEDED:
-                return True, ""
-            if p.status is MotionStatus.FAILED:
-                return False, f"backing out of the bin failed: {p.message}"
-            if self.operator.abort_requested:
-                arm.stop()
-                return False, "aborted by the operator while backing out"
-            time.sleep(0.002)
-        arm.stop()
-        return False, f"backing out of the bin did not finish in {timeout_s:.0f} s"
+            return self.recovery.recover(reason)
+        finally:
+            self.stats.recoveries = self.recovery.count
 
     def close(self) -> None:
-        self.backend.disconnect()
-        world = getattr(self.backend, "world", None)
-        if world is not None:
-            world.close()
+        """Release the backend: its devices, and a simulator's world."""
+        self.backend.close()
+
+
+def _build_cell(cfg: CellConfig, planner_name: str, backend, planner_timeout_s: float, step):
+    """The run's backend (``backend``, put behind the safety checks, or the configured one), planner (a plan-only
+    planner behind a timeout guard) and behaviour tree on a fresh blackboard: (backend, planner, root)."""
+    import py_trees
+
+    from behaviours.tree import build_tree, init_blackboard
+    from cell.factory import guard_backend, make_backend
+    from planning.planner import GuardedPlanner, as_staged, make_planner
+
+    step("building the sim world (pybullet: bin, objects, UR10, gripper, camera)" if cfg.backend == "sim"
+         else "opening the real devices' drivers")
+    backend = (guard_backend(backend, cfg) if backend is not None
+               else make_backend(cfg, np.random.default_rng(cfg.sim.seed)))
+    step(f"loading the planner '{planner_name}' (network weights)")
+    planner = make_planner(planner_name, cfg)
+    if not (callable(getattr(planner, "find_pgas", None)) and callable(getattr(planner, "detect_contacts", None))):
+        planner = GuardedPlanner(planner, planner_timeout_s)  # a plan-only (e.g. external) planner
+    planner = as_staged(planner)
+    py_trees.blackboard.Blackboard.clear()
+    init_blackboard()
+    return backend, planner, build_tree(backend, planner, cfg)
 
 
 def format_summary(s: dict) -> str:
     def f(v, pct=False):
         if v is None:
-            return "n/a"
-        return f"{v:.1%}" if pct else (f"{v:.3f}" if isinstance(v, float) else str(v))
+            return metrics.NA
+        return metrics.percent(v) if pct else (f"{v:.3f}" if isinstance(v, float) else str(v))
 
     return "\n".join([
         "summary",
@@ -616,14 +475,14 @@ def format_summary(s: dict) -> str:
 
 #: What each figure of the summary means (shown under --help and in docs/commands.md).
 SUMMARY_HELP = """\
-the summary's figures:
+the summary's figures (defined in cell/metrics.py; n/a where there is nothing to measure):
   picked          cycles that delivered an object to the place bin
   attempts        grasps tried (a cycle may try several candidates: a failed one is backed off and the next tried)
   success rate    picked / attempts; a failed attempt retried within its cycle lowers it even when every cycle
                   ended picked (the post-mortem lists those attempts)
   collision-free  attempts whose gripper and arm touched neither the bin nor another object before the gripper
                   closed / attempts whose contacts were checked (sim only; n/a on a real cell)
-  completion      picked / objects in the bin at start (sim only)
+  completion      picked / objects in the bin at start: objects removed / objects placed (sim only)
   mean cycle      wall time of a cycle, capture to release (sim: also the simulated time)
 """
 

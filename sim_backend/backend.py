@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
@@ -473,12 +473,26 @@ class SimOracleImpl(SimOracle):
         return len(gone)
 
 
-def make_sim_backend(cfg: CellConfig, rng: np.random.Generator | None = None) -> Backend:
+@dataclass
+class SimBackend(Backend):
+    """The sim cell's devices and the :class:`SimWorld` they move in (``world``: for tests, faults and the GUI).
+    A motion advances the physics each time it is polled, so nothing waits between polls or ticks."""
+
+    world: SimWorld | None = None
+
+    realtime = False
+
+    def close(self) -> None:
+        """Disconnect the devices, then close the world (its pybullet client)."""
+        self.disconnect()
+        if self.world is not None:
+            self.world.close()
+
+
+def make_sim_backend(cfg: CellConfig, rng: np.random.Generator | None = None) -> SimBackend:
     rng = rng if rng is not None else np.random.default_rng(cfg.sim.seed)
     world = SimWorld(cfg, rng)
     world.spawn_objects(cfg.sim.objects)
-    backend = Backend(camera=SimCamera(world, cfg, np.random.default_rng(rng.integers(2**32))),
+    return SimBackend(camera=SimCamera(world, cfg, np.random.default_rng(rng.integers(2**32))),
                       arm=SimArm(world, cfg), gripper=SimGripper(world, cfg),
-                      oracle=SimOracleImpl(world), kind="sim")
-    backend.world = world  # type: ignore[attr-defined]  # for tests and the GUI
-    return backend
+                      oracle=SimOracleImpl(world), kind="sim", world=world)

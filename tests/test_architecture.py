@@ -21,7 +21,7 @@ FLOORS = (GROUND, LIBRARIES, BACKENDS, TREE, COMMANDS)
 #: model, the command line's style. The packages ``cell`` and ``planning`` themselves (their ``__init__``) run whenever one of these
 #: is imported, so they are here too.
 GROUND_FLOOR = frozenset({
-    "cell", "cell.types", "cell.config", "cell.errors", "cell.interfaces", "cell.devices", "cell.cli_style",
+    "cell", "cell.types", "cell.config", "cell.errors", "cell.interfaces", "cell.devices", "cell.metrics", "cell.cli_style",
     "planning", "planning.robot_models", "planning.kinematics",
 })
 #: Libraries of ``cell/`` that sit with perception and planning: the arm's safety wrapper (the fault injector
@@ -31,7 +31,7 @@ CELL_LIBRARIES = frozenset({"cell.safety", "cell.handeye"})
 COMMAND_MODULES = frozenset({
     "cell.calibrate", "cell.cli", "cell.config_doc", "cell.console", "cell.dryrun", "cell.factory", "cell.live",
     "cell.live_bench", "cell.live_client", "cell.logs", "cell.mcap_read", "cell.measure", "cell.operator",
-    "cell.postmortem", "cell.recorder", "cell.run", "cell.soak",
+    "cell.postmortem", "cell.recorder", "cell.recovery", "cell.run", "cell.soak", "cell.tree_log",
     "sim_backend.bench", "sim_backend.datagen_bench", "sim_backend.latency", "sim_backend.recording",
 })
 #: Which floors each floor may import (its own included).
@@ -45,11 +45,9 @@ MAY_IMPORT = {
 #: The two backends; neither imports the other.
 BACKEND_FAMILIES = ("sim_backend", "cell.real")
 
-#: Temporary exceptions, to be removed once the modules they name are reworked: (importing file, what it imports,
-#: the rule it breaks).
-PENDING = {
-    ("perception/pga_rule.py", "perception.cloud._project", "no private names"),
-}
+#: Exceptions to the rules: (importing file, what it imports, the rule it breaks). None today; an entry must say
+#: why it cannot be fixed.
+PENDING: set[tuple[str, str, str]] = set()
 
 
 @dataclass(frozen=True)
@@ -80,8 +78,8 @@ def project_files(root: Path) -> dict[str, Path]:
 def floor_of(module: str) -> str:
     if module in GROUND_FLOOR:
         return GROUND
-    if module in COMMAND_MODULES:
-        return COMMANDS
+    if module in COMMAND_MODULES or any(module.startswith(m + ".") for m in COMMAND_MODULES):
+        return COMMANDS   # a command's package (cell.recorder, cell.postmortem) with all its modules
     if module in CELL_LIBRARIES or module.split(".")[0] in ("perception", "planning"):
         return LIBRARIES
     if any(module == fam or module.startswith(fam + ".") for fam in BACKEND_FAMILIES):

@@ -98,7 +98,18 @@ def _builtins() -> None:
 def gripper_models() -> tuple[str, ...]:
     """Every registered real gripper model, in registration order."""
     _builtins()
-    return tuple(GRIPPERS)
+    return _in_driver_order(GRIPPERS)
+
+
+def _in_driver_order(table: dict) -> tuple[str, ...]:
+    """The names of ``table`` in :data:`DRIVERS` order (whichever module happened to be imported first), then
+    those of drivers outside the package, in registration order."""
+    def rank(item):
+        i, (_, kind) = item
+        module = getattr(kind.factory, "__module__", "")
+        return (DRIVERS.index(module) if module in DRIVERS else len(DRIVERS), i)
+
+    return tuple(name for _, (name, _) in sorted(enumerate(table.items()), key=rank))
 
 
 def _names(names) -> str:
@@ -120,7 +131,7 @@ def make_gripper(cfg, arm):
     model = cfg.gripper.model
     kind = GRIPPERS.get(model)
     if kind is None:
-        raise ConfigError(f"gripper.model {model!r} has no real driver; choose {_names(GRIPPERS)} "
+        raise ConfigError(f"gripper.model {model!r} has no real driver; choose {_names(_in_driver_order(GRIPPERS))} "
                           "for --backend real")
     if kind.stroke is not None:
         check_stroke(cfg.gripper.max_width, kind.label, kind.stroke)
@@ -132,5 +143,5 @@ def make_camera(cfg, name: str = DEFAULT_CAMERA, **options):
     _builtins()
     kind = CAMERAS.get(name)
     if kind is None:
-        raise ConfigError(f"camera type {name!r} has no driver; choose {_names(CAMERAS)}")
+        raise ConfigError(f"camera type {name!r} has no driver; choose {_names(_in_driver_order(CAMERAS))}")
     return kind.factory(cfg, **options)

@@ -43,6 +43,7 @@ from rich.table import Table
 from rich.text import Text
 from rich.tree import Tree
 
+from cell import metrics
 from cell.errors import CellError
 from cell.operator import OperatorView
 from cell.types import OutcomeKind, SafetyStatus
@@ -166,8 +167,8 @@ def snapshot(runner, note: str = "") -> ConsoleSnapshot:
         nodes=nodes, running=deepest.name if deepest else "", running_feedback=deepest.feedback if deepest else "",
         cycle=len(outcomes) + (1 if runner.root.status.name == "RUNNING" or not outcomes else 0),
         cycles_done=len(outcomes), picks=picks, attempts=attempts,
-        success_rate=picks / attempts if attempts else None,
-        mean_cycle_s=sum(times) / len(times) if times else None, last_cycle_s=times[-1] if times else None,
+        success_rate=metrics.success_rate(picks, attempts),
+        mean_cycle_s=metrics.mean(times), last_cycle_s=times[-1] if times else None,
         last_grasp=grasp, last_failure=failure, robot_mode=mode, safety=safety, safety_message=message,
         operator=runner.operator.view(), held_at=held, interactive=bool(runner.interactive), note=note)
 

@@ -4,8 +4,8 @@ Every function returns ``None`` where the figure has nothing to measure (no atte
 figure that does not exist, shown as ``n/a`` (:func:`percent`), never as a 0 % that means nothing. Rates are
 fractions in [0, 1]; times in s.
 
-Used by ``python -m cell.run`` (the run summary), ``python -m cell.measure``, ``python -m sim_backend.bench``
-and the planner latency command.
+Used by ``python -m cell.run`` (the run summary and the console), ``python -m cell.measure``,
+``python -m sim_backend.bench`` and its failure diagnosis, the post-mortem and the planner latency command.
 """
 
 from __future__ import annotations

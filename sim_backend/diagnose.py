@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cell import metrics
+
 CAUSES = ("planner failed", "unreachable", "arm blocked", "collision before closing", "dropped in transport",
           "no object at the contact", "closed beside the object", "held, reported empty", "lost in the lift", "other")
 
@@ -119,7 +121,7 @@ def diagnose(rows: list[dict]) -> dict:
             sel = [a for a in rows if a[col] is not None and lo <= a[col] < hi]
             if sel:
                 bins.append({"lo": lo, "hi": hi, "attempts": len(sel),
-                             "success_rate": sum(bool(a["success"]) for a in sel) / len(sel)})
+                             "success_rate": metrics.success_rate(sum(bool(a["success"]) for a in sel), len(sel))})
         factors[col] = {"label": label, "bins": bins}
     held = [a["close_force_n"] for a in rows if a["held_at_close"] and a["close_force_n"] is not None]
     return {"attempts": len(rows), "failures": sum(counts.values()), "causes": ranked, "factors": factors,

@@ -8,8 +8,8 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 
+from cell import metrics
 from cell.postmortem.read import RunLog
 
 __all__ = ["LOG_LEVEL_NAMES", "fmt", "format_summary", "normalize_reason", "stage_values", "summarize"]
@@ -17,10 +17,6 @@ __all__ = ["LOG_LEVEL_NAMES", "fmt", "format_summary", "normalize_reason", "stag
 _STAGES = ("capture_s", "cloud_s", "pga_s", "contacts_s", "grasps_s", "plan_total_s", "motion_s", "cycle_s",
            "sim_s")
 LOG_LEVEL_NAMES = {0: "unknown", 1: "debug", 2: "info", 3: "warning", 4: "error", 5: "fatal"}
-
-
-def _pct(vals: list[float], q: float) -> float | None:
-    return float(np.percentile(vals, q)) if vals else None
 
 
 def normalize_reason(reason: str) -> str:
@@ -82,7 +78,7 @@ def summarize(run: RunLog, window: int | None = None) -> dict[str, Any]:
         if st in ("cloud_s", "pga_s", "contacts_s", "grasps_s", "plan_total_s"):
             vals = [v for r in pool for v in [stage_values(r)[st]]
                     if v is not None and (stage_values(r)["plan_total_s"] or 0) > 0]
-        timings[st] = {"p50": _pct(vals, 50), "p95": _pct(vals, 95), "n": len(vals)}
+        timings[st] = {**metrics.percentiles(vals), "n": len(vals)}
     n = len(recs)
     w = window or max(1, min(10, -(-n // 8)))  # at most ~8 rows
     over_time = []
@@ -93,8 +89,8 @@ def summarize(run: RunLog, window: int | None = None) -> dict[str, Any]:
         a = sum(int(r.get("attempts") or 0) for r in block)
         cum_p, cum_a = cum_p + p, cum_a + a
         over_time.append({"first": int(block[0]["cycle"]), "last": int(block[-1]["cycle"]), "picked": p,
-                          "attempts": a, "success_rate": p / a if a else None,
-                          "cumulative_success_rate": cum_p / cum_a if cum_a else None})
+                          "attempts": a, "success_rate": metrics.success_rate(p, a),
+                          "cumulative_success_rate": metrics.success_rate(cum_p, cum_a)})
     all_msgs = [m for c in run.cycles for m in c.messages] + list(run.run_messages)
     all_msgs.sort(key=lambda m: m.log_time_ns)
     t0 = all_msgs[0].log_time_ns if all_msgs else 0
@@ -110,9 +106,9 @@ def summarize(run: RunLog, window: int | None = None) -> dict[str, Any]:
         "cycles": n,
         "picked": picked,
         "attempts": attempts,
-        "success_rate": picked / attempts if attempts else None,
+        "success_rate": metrics.success_rate(picked, attempts),
         "objects": objects,
-        "completion": picked / objects if objects else None,
+        "completion": metrics.completion(picked, objects),   # picked cycles as the objects removed
         "stop_reason": rs.get("stop_reason") or ("unknown: the run did not finish its log (killed?)"
                                                  if run.truncated else "unknown"),
         "duration_s": (all_msgs[-1].log_time_ns - t0) / 1e9 if all_msgs else 0.0,

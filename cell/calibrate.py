@@ -129,7 +129,7 @@ def _move_joints(backend: Backend, cfg: CellConfig, q: np.ndarray, what: str) ->
     arm.move_joints(q, cal.speed, cfg.motion.joint_accel)
     if refusals is not None and len(refusals) > before:
         return refusals[-1]
-    _wait(arm, np.asarray(q, dtype=float), what, cal.move_timeout_s, 0.0 if backend.kind == "sim" else 0.01)
+    _wait(arm, np.asarray(q, dtype=float), what, cal.move_timeout_s, backend.poll_pause_s(0.01))
     return None
 
 
@@ -178,7 +178,7 @@ def collect(backend: Backend, cfg: CellConfig, targets: list[np.ndarray],
                 out.append(PoseCapture(i, T, skipped=refused))
                 echo(f"pose {i:2d}  skipped: {refused}")
                 continue
-            if backend.kind != "sim" and cal.settle_s > 0:
+            if backend.realtime and cal.settle_s > 0:
                 time.sleep(cal.settle_s)
             before = backend.arm.state().T_base_tcp
             frame = _capture(backend.camera, cfg.camera.timeout_s)
@@ -231,7 +231,7 @@ def calibrate(backend: Backend, cfg: CellConfig, n_poses: int | None = None, tar
         raise HandEyeError("too_few_poses", f"{len(targets)} poses asked for, calibration.min_poses = "
                            f"{cal.min_poses} needed; pass --poses {max(cal.min_poses, cal.poses)} or more")
     world = getattr(backend, "world", None)
-    truth = np.array(world.T_base_camera) if backend.kind == "sim" and world is not None else None
+    truth = np.array(world.T_base_camera) if world is not None else None   # a simulator's camera pose
     captures = collect(backend, cfg, targets, echo)
     seen = [c.intrinsics for c in captures if c.observation is not None]
     intr = seen[0] if seen else None
@@ -415,10 +415,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     finally:
         if backend is not None:
-            backend.disconnect()
-            world = getattr(backend, "world", None)
-            if world is not None:
-                world.close()
+            backend.close()
 
 
 if __name__ == "__main__":

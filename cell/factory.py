@@ -33,10 +33,7 @@ def _make_unchecked(cfg: CellConfig, rng: np.random.Generator | None) -> Backend
 
         return make_sim_backend(cfg, rng)
     if kind == "real":
-        try:
-            from cell.real import make_real_backend  # noqa: F401  (arrives with the real-cell issue)
-        except ImportError:
-            raise ConfigError("backend 'real' (UR10 via ur-rtde, RealSense, gripper drivers) is not part of this "
-                              "release yet; use --backend sim") from None
+        from cell.real import make_real_backend  # the SDKs are imported when the devices connect
+
         return make_real_backend(cfg)
     raise ConfigError(f"unknown backend {kind!r}; choose one of {', '.join(BACKENDS)}")

@@ -135,7 +135,6 @@ def decode(ch: Channel, payload: bytes):
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m cell.live_client ws://HOST:PORT``: connect, subscribe to everything, print messages per topic."""
-    import argparse
     import signal
     import sys
     import threading

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from cell.errors import CellError
-from perception.metrics import binary_metrics, pr_curve
+from perception.metrics import pr_curve
 from perception.train import ARCH, evaluate, load_contacts, load_pga, train
 
 

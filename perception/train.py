@@ -175,12 +175,10 @@ def train(kind: str, data: str, val: str | None, out: str | Path, epochs: int | 
     t_load = time.perf_counter()
     if kind == "pga":
         x, y, info = load_pga(data, max_samples)
-        train_data = (x, y, None)
         val_data = load_pga(val)[:2] if val else None
         tile_pixels = x.shape[-1]
     else:
         x, y, w, info = load_contacts(data, n_points, max_samples)
-        train_data = (x, y, w)
         val_data = load_contacts(val, n_points)[:3] if val else None
         tile_pixels = 32
     val_info = None

@@ -451,12 +451,14 @@ class SceneGenerator:
         scfg = self.scene_cfg
         n = int(rng.integers(scfg.objects_min, scfg.objects_max + 1))
         phys = self.drop(pool, n, rng)
+        prev_seg: np.ndarray | None = None   # the last capture's segmentation: what the removal sees
         for k in range(n_captures):
             if k > 0:
                 if len(self.world.object_names) <= scfg.objects_min:
                     return
                 r = int(rng.integers(scfg.remove_per_capture[0], scfg.remove_per_capture[1] + 1))
                 r = min(r, len(self.world.object_names) - scfg.objects_min)
+                assert prev_seg is not None
                 phys = self.remove_visible(prev_seg, r, rng)
             cap = self.capture(first_scene_id + k, drop_id, k, with_meshes)
             cap.timings.update({"physics_s": phys.get("load_s", 0.0) + phys["settle_s"],

@@ -19,7 +19,6 @@ from cell.postmortem import (
     load_run,
     main,
     path_markers,
-    summarize,
     tile_labels,
 )
 from cell.recorder import Recorder

@@ -16,7 +16,7 @@ COMMANDS: dict[str, tuple[str, tuple[str, ...], str]] = {
     "run": ("cell.run", (), "the cell, sim or real (--backend real --config cell.toml)"),
     "bench": ("sim_backend.bench", (), "the clutter-removal benchmark in sim, for any planner"),
     "postmortem": ("cell.postmortem", (), "what happened in a run, from its MCAP file"),
-    "datagen": ("sim_backend.datagen", (), "make a synthetic data set (PGA tiles or contact clouds)"),
+    "datagen": ("sim_backend.datagen", (), "make a synthetic data set (PGA tiles, contact clouds or executed-grasp outcomes)"),
     "train": ("perception.train", (), "train PGAs-Net or O-PointNet on a data set"),
     "evaluate": ("perception.evaluate", (), "evaluate trained weights on data sets"),
     "calibrate": ("cell.calibrate", (), "hand-eye calibration of the camera (T_base_camera)"),

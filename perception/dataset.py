@@ -14,8 +14,9 @@ manifest and the file's SHA-256 matches it; anything else is made again (see :fu
 
 **Reading.** :func:`open_dataset` validates the manifest; :meth:`Dataset.load` checks a shard's size and
 SHA-256 (and zip CRCs) before returning its arrays, and raises :class:`DatasetError` for a corrupted, missing or
-half-written shard, never returning partial data. The arrays of each kind are listed in ``PGA_ARRAYS`` and
-``CONTACT_ARRAYS`` (``sim_backend.datagen`` documents their meaning).
+half-written shard, never returning partial data. The arrays of each kind are listed in ``PGA_ARRAYS``,
+``CONTACT_ARRAYS`` (``sim_backend.datagen`` documents their meaning) and ``OUTCOME_ARRAYS``
+(``sim_backend.datagen_outcomes``). :func:`fixed_count` gives a cloud the fixed point count of a sample.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from typing import Iterator
 
 import numpy as np
 
-from cell.errors import CellError
+from cell.errors import CellError, InputError
 
 FORMAT = "binpick-datagen/1"
 MANIFEST = "manifest.json"
@@ -40,6 +41,15 @@ PGA_ARRAYS = ("tiles", "label", "n_couples", "tile_index", "tile_box", "scene_id
 CONTACT_ARRAYS = ("points", "points_local", "centroid", "normals", "labels", "widths", "width_class", "mask",
                   "n_real", "n_view", "point_object", "pixel", "scene_id", "tile_index", "tile_box",
                   "tile_score", "n_couples")
+#: The executed-grasp data set's arrays (``sim_backend/datagen_outcomes.py`` documents each).
+OUTCOME_ARRAYS = ("held", "held_after_lift", "executed", "outcome", "reason", "collision", "held_at_close",
+                  "oracle_held_after_lift", "close_force_n", "width_at_close_m", "target", "target_mass_kg",
+                  "target_friction", "extent_m", "top_above_pads_m", "cycle_sim_s", "contact", "baseline",
+                  "approach", "center", "T_base_grasp", "width", "score", "tile_index", "rank", "perturb_index",
+                  "perturb_offsets", "local_points", "local_mask", "n_local", "depth_patch", "pixel", "scene_id",
+                  "objects_in_bin", "same_frame")
+#: The arrays every shard of a kind holds.
+KIND_ARRAYS = {"pga": PGA_ARRAYS, "contacts": CONTACT_ARRAYS, "outcomes": OUTCOME_ARRAYS}
 #: Scale (m) of ``points_local = (points - centroid) / CLOUD_NORM_SCALE``: half the paper-sized tile side, so
 #: a tile's cloud lies within about [-1, 1] in x and y while metric sizes (widths) stay proportional.
 CLOUD_NORM_SCALE = 0.07
@@ -139,6 +149,22 @@ def read_shard_file(path: Path) -> tuple[dict[str, np.ndarray], dict]:
     except (KeyError, ValueError) as err:
         raise DatasetError(f"shard {path} has no valid meta.json ({err}); run datagen again to remake it") from None
     return arrays, meta
+
+
+def fixed_count(points: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(indices (n,), mask (n,))``: farthest-point sampling (fpsample, start at point 0) when there are more
+    than ``n`` points, else every point once and then repeats (index ``i % len``); ``mask`` marks first uses."""
+    m = int(points.shape[0])
+    if m == 0:
+        raise InputError("cannot sample a fixed point count from an empty cloud")
+    if m > n:
+        import fpsample
+
+        idx = np.asarray(fpsample.bucket_fps_kdline_sampling(np.ascontiguousarray(points, dtype=np.float32),
+                                                             n, h=5, start_idx=0), dtype=np.int64)
+        return idx, np.ones(n, dtype=bool)
+    idx = np.arange(n, dtype=np.int64) % m
+    return idx, np.arange(n) < m
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -247,7 +273,7 @@ class Dataset:
         arrays, meta = read_shard_file(path)
         if meta.get("fingerprint") != self.manifest["fingerprint"]:
             raise DatasetError(f"shard {path} belongs to another configuration than {self.directory / MANIFEST}")
-        names = PGA_ARRAYS if self.kind == "pga" else CONTACT_ARRAYS
+        names = KIND_ARRAYS.get(self.kind, CONTACT_ARRAYS)
         missing = [n for n in names if n not in arrays]
         if missing:
             raise DatasetError(f"shard {path} lacks arrays {missing}; remake it with this version of datagen")

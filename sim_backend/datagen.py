@@ -1,9 +1,11 @@
-"""Make the synthetic training data of both networks (paper IV-B and IV-C) from the cell's sim world.
+"""Make the synthetic training data of both networks (paper IV-B and IV-C), and executed-grasp outcomes, from the
+cell's sim world.
 
     python -m sim_backend.datagen pga      --out data/pga      --scenes 5000  --seed 0
     python -m sim_backend.datagen contacts --out data/contacts --scenes 15000 --seed 0 [--workers W] [--ray ADDR]
+    python -m sim_backend.datagen outcomes --out data/outcomes --scenes 100   --seed 0 [--planner learned]
 
-Both kinds start from the same seeded scenes (:mod:`sim_backend.scenes`: 1-30 objects of the chosen object
+pga and contacts start from the same seeded scenes (:mod:`sim_backend.scenes`: 1-30 objects of the chosen object
 split dropped into the bin and settled) and the same depth noise (:mod:`sim_backend.noise`, on by default).
 
 **pga** (PGAs-Net, step 1). Per scene, every tile of ``perception.pga_rule.make_tiles`` (10 x 6 = 60),
@@ -29,6 +31,10 @@ the camera), ``labels`` (C,N) uint8, ``widths`` (C,N) float32 (m, 0 where negati
 ``n_view`` (C,) int32 (points before sampling), ``point_object`` (C,N) int32 (body id seen at the pixel, -1 none),
 ``pixel`` (C,N) int32 (flat pixel index), ``scene_id``, ``tile_index``, ``tile_box``, ``tile_score``,
 ``n_couples``.
+
+**outcomes** (executed grasps, :mod:`sim_backend.datagen_outcomes`): per scene made as the benchmark makes a
+round's (the cell's physics), the ``--planner``'s first ``--grasps-per-scene`` ranked grasps and ``--perturb``
+seeded perturbations of each, executed by the sim cell's own tree and labelled ``held``.
 
 **Shards, resume, extend.** Scenes are grouped in drops (``--captures-per-drop`` scenes from one settled
 drop, 1 by default) and drops in shards (``--scenes-per-shard``). Drop ``d`` is seeded by ``(seed, d)`` only,
@@ -65,12 +71,19 @@ from cell.config import (CellConfig, ConfigFlag, apply_overrides, flags_from_ove
 from cell.errors import CellError, ConfigError, InputError
 from cell.types import RGBDFrame
 from perception import dataset as ds
+from perception.dataset import fixed_count
+from sim_backend import datagen_outcomes as outcomes
 from sim_backend.noise import DepthNoise
 from sim_backend.splits import SPLITS, object_split
 
-KINDS = ("pga", "contacts")
-#: The paper's data-set sizes: 5000 depth images for PGAs-Net, ~30 000 PGA clouds (2 per scene) for O-PointNet.
-PAPER_SCENES = {"pga": 5000, "contacts": 15000}
+KINDS = ("pga", "contacts", "outcomes")
+#: The paper's data-set sizes: 5000 depth images for PGAs-Net, ~30 000 PGA clouds (2 per scene) for O-PointNet;
+#: the executed-grasp data set (no paper size) defaults to 100 scenes.
+PAPER_SCENES = {"pga": 5000, "contacts": 15000, "outcomes": 100}
+#: The object splits an outcomes data set may draw from (``all``: every random_urdfs object, as the benchmark).
+OUTCOME_SPLITS = (*SPLITS, "all")
+#: Fields of :class:`DatagenSpec` that only the outcomes kind has (left out of the other kinds' identity).
+OUTCOME_FIELDS = ("planner", "grasps_per_scene", "perturb", "local_radius")
 #: Extra reach (m) beyond ``free_radius`` within which other objects are added to the full cloud as obstacles.
 OBSTACLE_MARGIN = 0.01
 
@@ -109,13 +122,34 @@ class DatagenSpec:
     full_spacing: float = 0.003
     label_radius: float = 0.005
     width_classes: int = 10
-    cell: dict = field(default_factory=lambda: label_cell_config().model_dump(mode="json"))
+    #: The cell configuration; None: the label drops' physics (pga, contacts) or the default cell (outcomes).
+    cell: dict | None = None
+    #: outcomes: the planner that chooses the grasps, the grasps kept per scene, perturbations per grasp and the
+    #: radius (m) of the local cloud around the grasp centre.
+    planner: str = "learned"
+    grasps_per_scene: int = 3
+    perturb: int = 1
+    local_radius: float = 0.05
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise ConfigError(f"data set kind must be one of {KINDS}, got {self.kind!r}")
-        if self.split not in SPLITS:
-            raise ConfigError(f"--split must be one of {SPLITS}, got {self.split!r}")
+        if self.cell is None:
+            cfg = CellConfig() if self.kind == "outcomes" else label_cell_config()
+            object.__setattr__(self, "cell", cfg.model_dump(mode="json"))
+        splits = OUTCOME_SPLITS if self.kind == "outcomes" else SPLITS
+        if self.split not in splits:
+            raise ConfigError(f"--split must be one of {splits}, got {self.split!r}")
+        if self.kind == "outcomes":
+            if self.captures_per_drop != 1:
+                raise ConfigError("outcomes: --captures-per-drop must be 1 (every grasp starts from its scene as "
+                                  "made from its seed)")
+            if self.grasps_per_scene < 1:
+                raise ConfigError(f"--grasps-per-scene must be >= 1, got {self.grasps_per_scene}")
+            if self.perturb < 0:
+                raise ConfigError(f"--perturb must be >= 0, got {self.perturb}")
+            if not self.local_radius > 0:
+                raise ConfigError(f"--local-radius must be above 0 m, got {self.local_radius}")
         if self.scenes < 1:
             raise ConfigError(f"--scenes must be >= 1, got {self.scenes}")
         if self.captures_per_drop < 1 or self.scenes_per_shard < self.captures_per_drop \
@@ -149,6 +183,9 @@ class DatagenSpec:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["noise"] = self.noise.to_dict()
+        if self.kind != "outcomes":
+            for k in OUTCOME_FIELDS:
+                d.pop(k)
         return d
 
     def content_dict(self) -> dict:
@@ -199,22 +236,6 @@ def _tick(timings: dict, name: str, t0: float) -> float:
 
 # --------------------------------------------------------------------------------------------------------------
 # Labelling of one scene
-
-
-def fixed_count(points: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(indices (n,), mask (n,))``: farthest-point sampling (fpsample, start at point 0) when there are more
-    than ``n`` points, else every point once and then repeats (index ``i % len``); ``mask`` marks first uses."""
-    m = int(points.shape[0])
-    if m == 0:
-        raise InputError("cannot sample a fixed point count from an empty cloud")
-    if m > n:
-        import fpsample
-
-        idx = np.asarray(fpsample.bucket_fps_kdline_sampling(np.ascontiguousarray(points, dtype=np.float32),
-                                                             n, h=5, start_idx=0), dtype=np.int64)
-        return idx, np.ones(n, dtype=bool)
-    idx = np.arange(n, dtype=np.int64) % m
-    return idx, np.arange(n) < m
 
 
 def pga_scene(cap, noisy: np.ndarray, cfg: CellConfig, spec: DatagenSpec, timings: dict) -> dict[str, np.ndarray]:
@@ -331,6 +352,8 @@ def contact_scene(cap, noisy: np.ndarray, cfg: CellConfig, spec: DatagenSpec, rn
 
 
 def _empty_arrays(spec: DatagenSpec, cfg: CellConfig) -> dict[str, np.ndarray]:
+    if spec.kind == "outcomes":
+        return outcomes.empty_arrays(spec.n_points)
     if spec.kind == "pga":
         p = cfg.perception.tile_pixels
         return {"tiles": np.zeros((0, p, p), np.float32), "label": np.zeros(0, np.uint8),
@@ -348,6 +371,8 @@ def _empty_arrays(spec: DatagenSpec, cfg: CellConfig) -> dict[str, np.ndarray]:
 
 def summarise(spec: DatagenSpec, arrays: dict[str, np.ndarray]) -> dict:
     """Counts and class balance of a shard's arrays."""
+    if spec.kind == "outcomes":
+        return outcomes.outcome_summary(arrays)
     if spec.kind == "pga":
         lab = arrays["label"]
         return {"samples": int(lab.size), "positives": int(lab.sum()),
@@ -363,6 +388,8 @@ def make_shard(spec: DatagenSpec, index: int) -> tuple[dict[str, np.ndarray], di
     """The arrays and meta of shard ``index`` (pure function of ``spec`` and ``index``)."""
     from sim_backend.scenes import drop_rng
 
+    if spec.kind == "outcomes":
+        return outcomes.make_outcome_shard(spec, index)
     t_start = time.perf_counter()
     cfg, gen, pool = _state(spec)
     a, b = spec.shard_drops(index)
@@ -458,6 +485,17 @@ def _totals(spec: DatagenSpec, manifest: dict) -> None:
         manifest["positive_fraction"] = pos / samples if samples else 0.0
         manifest["class_balance"] = {"negative": samples - pos, "positive": pos,
                                      "positive_fraction": manifest["positive_fraction"]}
+    elif spec.kind == "outcomes":
+        manifest["positive_fraction"] = pos / samples if samples else 0.0
+        kinds: dict[str, int] = {}
+        for e in entries:
+            for k, v in e.get("outcome_counts", {}).items():
+                kinds[k] = kinds.get(k, 0) + v
+        manifest["class_balance"] = {"grasps": samples, "held": pos, "not_held": samples - pos,
+                                     "held_fraction": manifest["positive_fraction"],
+                                     "executed": sum(e.get("executed", 0) for e in entries),
+                                     "outcome_counts": dict(sorted(kinds.items())),
+                                     "grasps_per_scene": samples / scenes if scenes else 0.0}
     else:
         pts = sum(e["points"] for e in entries)
         wc = np.zeros(spec.width_classes, dtype=np.int64)
@@ -476,6 +514,24 @@ OBJECT_SPLIT_FILE = "object_split.json"
 
 
 def _new_manifest(spec: DatagenSpec, split) -> dict:
+    if spec.kind == "outcomes":
+        cfg = spec.cell_config()
+        return {
+            "format": ds.FORMAT, "kind": spec.kind, "created": _now(), "code_version": ds.git_describe(),
+            "fingerprint": spec.fingerprint(), "config": spec.content_dict(), "seed": spec.seed,
+            "split": spec.split, "object_split": split.to_manifest_summary(OBJECT_SPLIT_FILE),
+            "planner": spec.planner,
+            "physics": {"physics_hz": cfg.sim.physics_hz, "solver_iterations": cfg.sim.solver_iterations},
+            "execution": ("the cell's own tree, one cycle per grasp (one attempt): pre-grasp, approach, close, lift, "
+                          "held check, transport to the place bin, release"),
+            "scene_reset": "the scene is made again from its seed for every grasp (a fresh pybullet world)",
+            "perturbation": {"position_m": outcomes.PERTURB_POSITION_M, "rotation_rad": outcomes.PERTURB_ROTATION_RAD,
+                             "width_m": outcomes.PERTURB_WIDTH_M, "distribution": "uniform in +-each"},
+            "seeding": (
+                "scene s: sim.seed = seed * 100003 + s (the benchmark's round seed); object count from numpy "
+                "SeedSequence(seed, spawn_key=(s, 0)); perturbations from SeedSequence(seed, spawn_key=(s, 3))"),
+            "shards": {}, "runs": [], "seconds": 0.0,
+        }
     return {
         "format": ds.FORMAT, "kind": spec.kind, "created": _now(), "code_version": ds.git_describe(),
         "fingerprint": spec.fingerprint(), "config": spec.content_dict(), "seed": spec.seed,
@@ -497,18 +553,32 @@ RUNTIME_FIELDS = {
 }
 
 
+#: Fields of the real devices' drivers, which no sim data set depends on.
+DEVICE_FIELDS = {k: v for k, v in RUNTIME_FIELDS.items() if k != "perception"}
+
+
 def data_differences(old: dict, new: dict) -> list[str]:
     """The fields in which two data sets' configurations (:meth:`DatagenSpec.content_dict`) differ in a way that
     can change the data: the spec's own fields and the cell sections of :data:`DATA_SECTIONS`, less the
-    run-time fields of :data:`RUNTIME_FIELDS`. A field that one side lacks (configuration added after the data
-    set was made) counts only when the other side sets it to something other than its default."""
+    run-time fields of :data:`RUNTIME_FIELDS` (outcomes: every section but ``logging``, less the real devices'
+    fields of :data:`DEVICE_FIELDS`, since the planner and the motions make the data). A field that one side
+    lacks (configuration added after the data set was made) counts only when the other side sets it to
+    something other than its default."""
     defaults = CellConfig().model_dump(mode="json")
     diff = sorted(k for k in set(old) | set(new) if k != "cell" and old.get(k) != new.get(k))
     cell_old, cell_new = old.get("cell", {}), new.get("cell", {})
-    for section in DATA_SECTIONS:
+    outcomes = "outcomes" in (old.get("kind"), new.get("kind"))
+    sections = sorted(k for k in set(defaults) | set(cell_old) | set(cell_new) if k != "logging") if outcomes \
+        else DATA_SECTIONS
+    skip = DEVICE_FIELDS if outcomes else RUNTIME_FIELDS
+    for section in sections:
         o, n, dflt = cell_old.get(section, {}), cell_new.get(section, {}), defaults.get(section, {})
+        if not isinstance(o, dict) or not isinstance(n, dict):
+            if o != n:
+                diff.append(f"cell.{section}")
+            continue
         for f in sorted(set(o) | set(n)):
-            if f in RUNTIME_FIELDS.get(section, ()):
+            if f in skip.get(section, ()):
                 continue
             if f in o and f in n:
                 if o[f] != n[f]:
@@ -613,7 +683,7 @@ def run_datagen(spec: DatagenSpec, out: Path | str, workers: int | None = None, 
     t_run = time.perf_counter()
     cfg = spec.cell_config()
     split = object_split(scale_range=cfg.sim.object_scale)
-    if not split.objects(spec.split):
+    if spec.split != "all" and not split.objects(spec.split):
         raise ConfigError(f"object split {spec.split!r} is empty in this pybullet_data")
     manifest = ds.read_manifest(out)
     if manifest is None:
@@ -695,16 +765,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = parser("python -m sim_backend.datagen", (
         "Make the synthetic training data of PGAs-Net (pga: labelled depth tiles) or O-PointNet (contacts: "
-        "labelled PGA point clouds) from seeded sim scenes. Resumable: rerun the same command to finish it."))
-    p.add_argument("kind", choices=KINDS, help="pga: labelled depth tiles; contacts: labelled PGA point clouds")
+        "labelled PGA point clouds), or executed grasps labelled by whether they held (outcomes), from seeded sim "
+        "scenes. Resumable: rerun the same command to finish it."))
+    p.add_argument("kind", choices=KINDS, help="pga: labelled depth tiles; contacts: labelled PGA point clouds; "
+                                               "outcomes: the planner's grasps executed by the sim cell")
     p.add_argument("--out", required=True, type=Path, help="data set directory (manifest.json + shards)")
     p.add_argument("--scenes", type=int, default=None,
-                   help="scenes (depth images) in the data set; default the paper's: pga 5000, contacts 15000")
+                   help="scenes (depth images) in the data set; default the paper's: pga 5000, contacts 15000 "
+                        "(outcomes: 100)")
     p.add_argument("--seed", type=int, default=0, help="seed of the data set (shard i's scenes follow from it)")
     p.add_argument("--workers", type=int, default=None, help="local worker processes (default: all cores)")
     p.add_argument("--ray", metavar="ADDRESS", default=None,
                    help="run the shards on a Ray cluster (ray.init(address=...)); 'local' starts a local instance")
-    p.add_argument("--split", choices=SPLITS, default="train", help="object split the scenes draw from")
+    p.add_argument("--split", "--objects-split", dest="split", choices=OUTCOME_SPLITS, default="train",
+                   help="object split the scenes draw from (all: every random_urdfs object, outcomes only)")
     p.add_argument("--objects-min", type=int, default=1, help="fewest objects dropped per scene")
     p.add_argument("--objects-max", type=int, default=30, help="most objects dropped per scene")
     p.add_argument("--no-collision-checks", action="store_true",
@@ -714,7 +788,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-noise", action="store_true", help="no depth noise (clean renders)")
     p.add_argument("--labels-from", choices=("clean", "noisy"), default="clean",
                    help="depth the step-1 rule labels (and ranks PGAs) on; inputs are always noisy")
-    p.add_argument("--points", type=int, default=2048, help="contacts: points per cloud")
+    p.add_argument("--points", type=int, default=None,
+                   help="contacts: points per cloud (default 2048); outcomes: points of each grasp's local cloud "
+                        "(default 512)")
+    p.add_argument("--planner", default="learned",
+                   help="outcomes: the planner that chooses the grasps (a registered name or package.module:callable)")
+    p.add_argument("--grasps-per-scene", type=int, default=3,
+                   help="outcomes: the first M ranked grasps of each scene that are executed")
+    p.add_argument("--perturb", type=int, default=1,
+                   help="outcomes: seeded perturbations executed per grasp, besides the grasp itself (0: none)")
+    p.add_argument("--local-radius", type=float, default=0.05, metavar="M",
+                   help="outcomes: radius (m) of the bin-cloud points kept around each grasp centre")
     p.add_argument("--scenes-per-shard", type=int, default=20, help="scenes per shard file (the unit of work "
                                                                     "and of resuming)")
     p.add_argument("--captures-per-drop", type=int, default=1,
@@ -724,7 +808,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--physics-hz", type=int, default=None,
                    help="physics rate of the drops (default: 240 Hz with 20 solver iterations, the rate the shipped "
                         "networks' data was made at, whatever the cell's sim.physics_hz; the drops only settle "
-                        "objects, no grasp is simulated; 120 settles ~2.5x faster)")
+                        "objects, no grasp is simulated; 120 settles ~2.5x faster). outcomes: the cell's "
+                        "sim.physics_hz, at which its grasps are simulated (default: the cell's)")
     p.add_argument("--pga-model", type=Path, default=None,
                    help="contacts: choose PGAs with a trained PGAs-Net (not implemented yet)")
     p.add_argument("--max-shards", type=int, default=None, help="stop after making this many new shards "
@@ -749,6 +834,21 @@ def spec_from_args(a: argparse.Namespace, given: set[str] = frozenset()) -> Data
             "implemented yet; leave --pga-model out to use the paper's labelling rule (top-k tiles by antipodal "
             "couples), which is what the network is trained to reproduce")
     overrides = parse_overrides(getattr(a, "set", None))
+    if a.kind == "outcomes":
+        # The grasps are simulated as the cell simulates them: its own physics, camera noise unless --no-noise.
+        flags_from_overrides(a, given, DATAGEN_FLAGS, overrides)
+        cfg = apply_overrides(load_config(a.config), overrides)
+        sim = {"physics_hz": a.physics_hz} if a.physics_hz is not None else {}
+        cfg = cfg.with_overrides(sim=sim, camera={"depth_noise": False} if a.no_noise else {})
+        return DatagenSpec(
+            kind=a.kind, seed=a.seed, scenes=a.scenes if a.scenes is not None else PAPER_SCENES[a.kind],
+            split=a.split, scenes_per_shard=a.scenes_per_shard, captures_per_drop=a.captures_per_drop,
+            objects_min=a.objects_min, objects_max=a.objects_max,
+            noise=DepthNoise.off() if a.no_noise else DepthNoise(),
+            n_points=a.points if a.points is not None else 512, cell=cfg.model_dump(mode="json"),
+            planner=a.planner, grasps_per_scene=a.grasps_per_scene, perturb=a.perturb, local_radius=a.local_radius)
+    if a.split == "all":
+        raise ConfigError(f"--split all is for the outcomes data set only; {a.kind} draws from one of {SPLITS}")
     refuse_overrides(overrides, DROP_RULES)
     flags_from_overrides(a, given, DATAGEN_FLAGS, overrides)
     cfg = label_cell_config(apply_overrides(load_config(a.config), overrides), a.physics_hz)
@@ -757,7 +857,8 @@ def spec_from_args(a: argparse.Namespace, given: set[str] = frozenset()) -> Data
         split=a.split, scenes_per_shard=a.scenes_per_shard, captures_per_drop=a.captures_per_drop,
         objects_min=a.objects_min, objects_max=a.objects_max, collision_checks=not a.no_collision_checks,
         free_radius_floor=a.free_radius_floor, noise=DepthNoise.off() if a.no_noise else DepthNoise(),
-        labels_from=a.labels_from, n_points=a.points, cell=cfg.model_dump(mode="json"))
+        labels_from=a.labels_from, n_points=a.points if a.points is not None else 2048,
+        cell=cfg.model_dump(mode="json"))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -766,7 +867,8 @@ def main(argv: list[str] | None = None) -> int:
     p = build_parser()
     a, given = parse_given(p, argv)
     check_at_least(p, a, 1, "--scenes", "--workers", "--objects-min", "--points", "--scenes-per-shard",
-                   "--captures-per-drop", "--physics-hz", "--max-shards")
+                   "--captures-per-drop", "--physics-hz", "--max-shards", "--grasps-per-scene")
+    check_at_least(p, a, 0, "--perturb")
     try:
         spec = spec_from_args(a, given)
         m = run_datagen(spec, a.out, workers=a.workers, ray_address=a.ray, progress=not a.quiet,
@@ -774,8 +876,9 @@ def main(argv: list[str] | None = None) -> int:
     except CellError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    what = "tiles" if spec.kind == "pga" else "clouds"
-    print(f"{spec.kind}: {m['scenes']} scenes, {m['samples']} {what}, positive fraction "
+    what = {"pga": "tiles", "contacts": "clouds", "outcomes": "grasps"}[spec.kind]
+    frac = "held fraction" if spec.kind == "outcomes" else "positive fraction"
+    print(f"{spec.kind}: {m['scenes']} scenes, {m['samples']} {what}, {frac} "
           f"{m['positive_fraction']:.4f}, {m['shards_done']}/{m['shards_total']} shards, "
           f"{m['seconds']:.1f} s in all -> {a.out / ds.MANIFEST}")
     return 0

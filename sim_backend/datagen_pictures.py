@@ -179,6 +179,9 @@ def main(argv: list[str] | None = None) -> int:
         dset = open_dataset(a.dataset)
         if not len(dset):
             raise CellError(f"{a.dataset} has no finished shard yet")
+        if dset.kind not in ("pga", "contacts"):
+            raise CellError(f"{a.dataset} holds a {dset.kind!r} data set; pictures are drawn of pga and contacts "
+                            "data sets only (an outcomes data set's arrays are read with perception.dataset)")
         a.out.mkdir(parents=True, exist_ok=True)
         rng = np.random.default_rng(a.seed)
         fn = pga_pictures if dset.kind == "pga" else contact_pictures

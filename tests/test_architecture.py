@@ -32,7 +32,8 @@ COMMAND_MODULES = frozenset({
     "cell.calibrate", "cell.cli", "cell.config_doc", "cell.console", "cell.dryrun", "cell.factory", "cell.live",
     "cell.live_bench", "cell.live_client", "cell.logs", "cell.mcap_read", "cell.measure", "cell.operator",
     "cell.postmortem", "cell.recorder", "cell.recovery", "cell.run", "cell.soak", "cell.tree_log",
-    "sim_backend.bench", "sim_backend.datagen_bench", "sim_backend.latency", "sim_backend.recording",
+    "sim_backend.bench", "sim_backend.datagen", "sim_backend.datagen_bench", "sim_backend.datagen_outcomes",
+    "sim_backend.datagen_pictures", "sim_backend.latency", "sim_backend.recording",
 })
 #: Which floors each floor may import (its own included).
 MAY_IMPORT = {

@@ -74,6 +74,9 @@ def _pct(v) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from perception.cpu import passive_openmp_waits
+
+    passive_openmp_waits()  # as the cell runs (perception/cpu.py)
     p = argparse.ArgumentParser(prog="python -m cell.measure", description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
     p.add_argument("--objects", type=int, default=10)

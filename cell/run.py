@@ -433,6 +433,10 @@ def _build_cell(cfg: CellConfig, planner_name: str, backend, planner_timeout_s: 
                else make_backend(cfg, np.random.default_rng(cfg.sim.seed)))
     step(f"loading the planner '{planner_name}' (network weights)")
     planner = make_planner(planner_name, cfg)
+    warm_up = getattr(planner, "warm_up", None)
+    if callable(warm_up):   # the first cycle's plan then costs what every other cycle's does
+        step(f"warming up the planner '{planner_name}' (imports, first network passes)")
+        warm_up()
     if not (callable(getattr(planner, "find_pgas", None)) and callable(getattr(planner, "detect_contacts", None))):
         planner = GuardedPlanner(planner, planner_timeout_s)  # a plan-only (e.g. external) planner
     planner = as_staged(planner)
@@ -482,6 +486,8 @@ the summary's figures (defined in cell/metrics.py; n/a where there is nothing to
                   closed / attempts whose contacts were checked (sim only; n/a on a real cell)
   completion      picked / objects in the bin at start: objects removed / objects placed (sim only)
   mean cycle      wall time of a cycle, capture to release (sim: also the simulated time)
+  plan p50        median over the cycles that planned of the planner's wall time from the captured frame to
+                  the checked grasps (the stages of each cycle's plan=...; docs/benchmarks.md, Planning time)
 """
 
 
@@ -607,6 +613,9 @@ def _faulty_backend(cfg: CellConfig, injector):
 
 
 def main(argv: list[str] | None = None) -> int:
+    from perception.cpu import passive_openmp_waits
+
+    passive_openmp_waits()  # before torch loads: its waiting threads sleep instead of spinning (perception/cpu.py)
     args = parse_args(argv)
     import signal
     import threading

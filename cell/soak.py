@@ -286,6 +286,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from perception.cpu import passive_openmp_waits
+
+    passive_openmp_waits()  # as the cell runs (perception/cpu.py)
     args = parse_args(argv)
     try:
         s = run_soak(args)

@@ -98,6 +98,31 @@ class LearnedPlanner:
         self.pga_net = self.pga_net.to(memory_format=torch.channels_last)
         self.w_max = float(self.contact_meta.get("w_max", cfg.gripper.max_width))
 
+    def warm_up(self) -> None:
+        """Pay before the first cycle for what its plan would otherwise pay: importing the perception modules
+        (open3d, the rim search) and the networks' first passes (torch prepares its kernels per input shape on
+        first use): PGAs-Net on a batch of the bin's tiles, O-PointNet on batches of 1 to ``top_k`` clouds of
+        ``cloud_points`` points. The inputs are made up, not a frame's; the networks keep no state between
+        passes, so every later plan gives the same result as without the warm-up."""
+        from perception import cloud, contact_labels, contacts_rule, edge_contacts, pga_rule  # noqa: F401
+        from perception.o_pointnet import check_cloud, point_features
+        from perception.pgas_net import check_tiles
+
+        pc = self.cfg.perception
+        tiles = np.zeros((pc.tiles_x * pc.tiles_y, 1, pc.tile_pixels, pc.tile_pixels), dtype=np.float32)
+        # A small grid, tilted so that no two points are equally far from the first (farthest-point sampling).
+        n = pc.cloud_points
+        u = np.arange(n, dtype=np.float64)
+        pts = np.column_stack([0.001 * (u % 32), 0.001 * (u // 32), 0.0001 * u])
+        nrm = np.tile([0.0, 0.0, 1.0], (n, 1))
+        idx = resample(n, pts)
+        feats = point_features(pts[idx], nrm[idx], 0.0)
+        with torch.inference_mode():
+            x = check_tiles(tiles, pc.tile_pixels).to(self.device).contiguous(memory_format=torch.channels_last)
+            self.pga_net(x)
+            for b in range(1, max(1, pc.top_k) + 1):
+                self.contact_net(check_cloud(np.stack([feats] * b), self.contact_net.in_features).to(self.device))
+
     # -- step 1 ---------------------------------------------------------------------------------------------
     def find_pgas(self, frame: RGBDFrame, bin: BinGeometry) -> PGAStage:
         from perception import cloud, pga_rule

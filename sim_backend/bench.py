@@ -611,6 +611,9 @@ def setting_from_args(args: argparse.Namespace, given: set[str] = frozenset()) -
 
 def main(argv: list[str] | None = None) -> int:
     from cell.cli_style import check_at_least, parse_given
+    from perception.cpu import passive_openmp_waits
+
+    passive_openmp_waits()  # as the cell runs; the spawned workers inherit it (perception/cpu.py)
 
     p = build_parser()
     args, given = parse_given(p, argv)

@@ -86,6 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from cell.cli_style import check_at_least
+    from perception.cpu import passive_openmp_waits
+
+    passive_openmp_waits()  # as the cell runs (perception/cpu.py)
 
     p = build_parser()
     a = p.parse_args(argv)

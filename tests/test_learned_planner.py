@@ -131,3 +131,30 @@ def test_ablation_without_step_one_plans_on_the_whole_bin():
     assert tile.index == -1 and (tile.row1 - tile.row0) > 150 and (tile.col1 - tile.col0) > 200  # the whole bin
     result = planner.plan(frame, cfg.bin.geometry())
     assert result.candidates, result.reason
+
+
+def test_warm_up_changes_no_plan():
+    """The start-up warm-up runs the networks on made-up inputs only: a planner warmed up plans every frame
+    exactly (bit for bit) as a cold one."""
+    from planning.learned import LearnedPlanner
+    from sim_backend.backend import make_sim_backend
+
+    cfg = CellConfig().with_overrides(sim={"objects": 4, "seed": 5})
+    be = make_sim_backend(cfg)
+    try:
+        frame = be.camera.capture()
+    finally:
+        be.world.close()
+    bin_geom = cfg.bin.geometry()
+    cold = LearnedPlanner(cfg).plan(frame, bin_geom)
+    warm_planner = LearnedPlanner(cfg)
+    warm_planner.warm_up()
+    warm = warm_planner.plan(frame, bin_geom)
+
+    def exact(result):
+        return ([(g.contact.tobytes(), g.baseline.tobytes(), g.approach.tobytes(), g.width, g.score, g.tile_index)
+                 for g in (*result.grasps, *result.candidates)],
+                [(t.index, t.score) for t in result.tiles], result.selected_tiles, result.reason)
+
+    assert cold.candidates, cold.reason
+    assert exact(warm) == exact(cold)

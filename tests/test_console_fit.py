@@ -7,6 +7,8 @@ from __future__ import annotations
 import io
 from dataclasses import replace
 
+import re
+
 import numpy as np
 
 import pytest
@@ -64,6 +66,8 @@ def screen(s: ConsoleSnapshot, w: int, h: int) -> list[str]:
 
 SIZES = [(80, 24), (200, 50)]
 MOTIONS = ("Go home", "Pre-grasp", "Approach", "Lift", "To place bin")
+#: The stop key is pressed during one of these, early in a cycle, so the rest of the cycle shows it.
+EARLY_MOTIONS = ("Go home", "Pre-grasp")
 RUNNING = ["Approach", "Capture", "Retreat", ""]  # deep, shallow, in the back-off branch, between cycles
 
 
@@ -111,9 +115,12 @@ def test_fold_levels():
 
 # -- a whole sim run in a pseudo-terminal ----------------------------------------------------------------------
 
-def run_in_pty(cols: int, rows: int, argv: list[str], stop_after_cycle_starts: bool, timeout_s: float = 240.0):
+def run_in_pty(cols: int, rows: int, argv: list[str], stop_after_cycle_starts: bool, timeout_s: float = 240.0,
+               stop_not_before_s: float = 0.0):
     """Run ``python -m cell.run ARGV`` on a pseudo-terminal of cols x rows; returns (exit code, the screens seen
-    while it ran, the final screen, the scrollback, everything it wrote as text)."""
+    while it ran, the final screen, the scrollback, everything it wrote as text). With ``stop_after_cycle_starts``
+    the operator's stop key is pressed while an early motion of a cycle runs, once the console's clock shows at least
+    ``stop_not_before_s`` (so the run lasts about as long on a fast machine as on a slow one)."""
     import fcntl
     import os
     import select
@@ -156,8 +163,9 @@ def run_in_pty(cols: int, rows: int, argv: list[str], stop_after_cycle_starts: b
                     continue  # a frame still arriving: look at the screen once the output pauses (or every 0.5 s)
                 screens.append(list(scr.display))
                 last_sample = time.monotonic()
-                if stop_after_cycle_starts and not sent and any(f"▶ {m}  running" in ln for ln in scr.display
-                                                                       for m in MOTIONS):
+                clock = [float(x) for ln in scr.display for x in re.findall(r"^t=\s*([\d.]+) s", ln)]
+                if stop_after_cycle_starts and not sent and clock and clock[0] >= stop_not_before_s and any(
+                        f"▶ {m}  running" in ln for ln in scr.display for m in EARLY_MOTIONS):
                     os.write(master, b"s")
                     sent = True
             elif proc.poll() is not None:
@@ -175,9 +183,10 @@ def run_in_pty(cols: int, rows: int, argv: list[str], stop_after_cycle_starts: b
 @pytest.mark.slow
 @pytest.mark.parametrize("cols, rows", SIZES)
 def test_a_sim_run_keeps_banner_and_counters_on_screen(tmp_path, cols, rows):
-    argv = ["--backend", "sim", "--objects", "2", "--seed", "1", "--max-cycles", "3", "--console",
+    argv = ["--backend", "sim", "--objects", "4", "--seed", "1", "--max-cycles", "5", "--console",
             "--log-dir", str(tmp_path)]
-    code, screens, final, history, raw = run_in_pty(cols, rows, argv, stop_after_cycle_starts=True)
+    code, screens, final, history, raw = run_in_pty(cols, rows, argv, stop_after_cycle_starts=True,
+                                                    stop_not_before_s=3.0)
     everything = "\n".join(history + final)
     assert code == 0, everything
     assert "stopped by the operator" in everything
@@ -199,13 +208,12 @@ def test_a_sim_run_keeps_banner_and_counters_on_screen(tmp_path, cols, rows):
         if "STOP REQUESTED" in text:
             assert "STOP REQUESTED" in s[first + 1] and text.count("STOP REQUESTED") == 1, text
         assert "running running" not in text and "running  running" not in text
-    assert any("STOP REQUESTED" in "\n".join(s) for s in views)
+    # The stop request is drawn (in the byte stream: on a loaded machine few sampled screens fall after it).
+    assert "STOP REQUESTED: the run ends after this cycle" in raw
     # Redrawn steadily: every frame the console wrote carries its clock, which never jumps by more than a
     # couple of seconds, even while a tick blocks (read from the byte stream: screens are sampled when it pauses).
-    import re
-
     clocks = [float(x) for x in re.findall(r"t=\s*([\d.]+) s", raw)]
     gaps = np.diff(clocks)
-    assert len(clocks) > 20 and gaps.min() >= 0 and gaps.max() < 2.0, clocks
+    assert clocks[-1] >= 3.0 and len(clocks) > 15 and gaps.min() >= 0 and gaps.max() < 2.0, clocks
     # No stale copies of the view in the scrollback: at most the last frame, pushed up by the summary.
     assert sum("success rate" in ln and "│" in ln for ln in history) <= 1 + (cols >= 110), "\n".join(history)

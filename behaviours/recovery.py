@@ -9,21 +9,21 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 import py_trees
 from py_trees.common import Status
 
 from cell.config import CellConfig
 from cell.interfaces import Arm
 from cell.types import MotionStatus
+from planning import motion
 
 #: Seconds between two ticks of a behaviour run on its own (:func:`run_until_done`).
 POLL_S = 0.002
 
 
 class BackOutOfBin(py_trees.behaviour.Behaviour):
-    """If the TCP is over the bin (its walls plus 5 cm) and below the lift height above its walls, move straight
-    up to that height (at ``motion.approach_speed``, ``motion.linear_accel``), so that a joint move home then
+    """If the TCP is over the bin and below the lift height above its walls (:func:`planning.motion.back_out_pose`),
+    move straight up to that height (at ``motion.approach_speed``, ``motion.linear_accel``), so that a joint move home then
     starts clear of the clutter. SUCCESS at once when the TCP is elsewhere already.
 
     FAILURE when the move fails, when ``operator`` (a :class:`cell.operator.OperatorCommands`, or None) asks
@@ -41,16 +41,10 @@ class BackOutOfBin(py_trees.behaviour.Behaviour):
     def initialise(self) -> None:
         self.feedback_message = ""
         m = self.cfg.motion
-        geom = self.cfg.bin.geometry()
-        T = np.asarray(self.arm.state().T_base_tcp, dtype=float)
-        c = np.asarray(geom.center, dtype=float)
-        top = c[2] + geom.wall_height
-        inside = abs(T[0, 3] - c[0]) <= geom.size_x / 2 + 0.05 and abs(T[1, 3] - c[1]) <= geom.size_y / 2 + 0.05
-        self._moving = not (not inside or T[2, 3] >= top + m.lift_height - 1e-3)
+        goal = motion.back_out_pose(self.arm.state().T_base_tcp, self.cfg.bin.geometry(), m.lift_height)
+        self._moving = goal is not None
         if not self._moving:
             return
-        goal = T.copy()
-        goal[2, 3] = top + m.lift_height
         self.arm.move_linear(goal, m.approach_speed, m.linear_accel)
         self._t_end = time.monotonic() + self.timeout_s
 

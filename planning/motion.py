@@ -240,3 +240,23 @@ def plan_pick(
         assert first_error is not None
         raise UnreachableError(f"{first_error} (tried both finger orderings, b and -b)")
     return best[1]
+
+
+#: How far beyond the bin's walls (m) a TCP still counts as over the bin when backing out of it.
+OVER_BIN_MARGIN = 0.05
+
+
+def back_out_pose(T_base_tcp: np.ndarray, bin: BinGeometry, lift_height: float) -> np.ndarray | None:
+    """The pose straight above ``T_base_tcp`` at ``lift_height`` above the bin's walls, when the TCP is over the
+    bin (its walls plus :data:`OVER_BIN_MARGIN`) and below that height; None when it is clear already (a joint
+    move home can start from where it is)."""
+    T = np.asarray(T_base_tcp, dtype=float)
+    c = np.asarray(bin.center, dtype=float)
+    top = c[2] + bin.wall_height
+    over = (abs(T[0, 3] - c[0]) <= bin.size_x / 2 + OVER_BIN_MARGIN
+            and abs(T[1, 3] - c[1]) <= bin.size_y / 2 + OVER_BIN_MARGIN)
+    if not over or T[2, 3] >= top + lift_height - 1e-3:
+        return None
+    goal = T.copy()
+    goal[2, 3] = top + lift_height
+    return goal

@@ -247,10 +247,8 @@ def depth_patch(frame: RGBDFrame, g: Grasp) -> tuple[np.ndarray, np.ndarray]:
     """The ``PATCH_PIXELS`` square of ``frame.depth`` centred on the grasp centre's pixel (0 outside the image)
     and that pixel (row, col)."""
     K = frame.intrinsics
-    T_camera_base = np.linalg.inv(np.asarray(frame.T_base_camera, dtype=float))
-    p = T_camera_base[:3, :3] @ np.asarray(g.center, dtype=float) + T_camera_base[:3, 3]
-    col = int(round(K.fx * p[0] / p[2] + K.cx))
-    row = int(round(K.fy * p[1] / p[2] + K.cy))
+    u, v, _ = K.project_base(np.asarray(g.center, dtype=float)[None], frame.T_base_camera)
+    col, row = int(round(float(u[0]))), int(round(float(v[0])))
     half = PATCH_PIXELS // 2
     out = np.zeros((PATCH_PIXELS, PATCH_PIXELS), np.float32)
     r0, c0 = row - half, col - half

@@ -9,21 +9,11 @@ from scipy.spatial.transform import Rotation
 from cell.config import CellConfig
 from cell.types import Grasp
 from planning import collision
+from tests.support.geometry import box_surface
 
 CFG = CellConfig()
 BIN = CFG.bin.geometry()
 GRIP = CFG.gripper
-
-
-def _box_surface(lo, hi, step=0.004) -> np.ndarray:
-    """Points on the faces of an axis-aligned box (what a camera-and-sides cloud of it would hold)."""
-    axes = [np.arange(a, b + 1e-9, step) for a, b in zip(lo, hi)]
-    X, Y, Z = np.meshgrid(*axes, indexing="ij")
-    P = np.column_stack([X.ravel(), Y.ravel(), Z.ravel()])
-    on_face = np.zeros(len(P), dtype=bool)
-    for d in range(3):
-        on_face |= np.isclose(P[:, d], lo[d]) | np.isclose(P[:, d], axes[d][-1])
-    return P[on_face].astype(np.float32)
 
 
 def _top_down(x: float, width: float, z: float = 0.03) -> Grasp:
@@ -34,11 +24,11 @@ def _top_down(x: float, width: float, z: float = 0.03) -> Grasp:
 
 
 def test_a_lone_box_is_clear_and_a_neighbour_in_a_finger_path_blocks_it():
-    box = _box_surface((0.68, -0.02, 0.0), (0.72, 0.02, 0.05))   # 4 cm across x, 5 cm tall
+    box = box_surface((0.68, -0.02, 0.0), (0.72, 0.02, 0.05))   # 4 cm across x, 5 cm tall
     g = _top_down(0.70, 0.04)
     assert not collision.sweep_collisions([g], box, BIN, GRIP)[0]
     # A neighbour 3 cm away stands where the +x finger comes down (its inner face is 8 mm beyond the contact).
-    neighbour = _box_surface((0.73, -0.02, 0.0), (0.76, 0.02, 0.06))
+    neighbour = box_surface((0.73, -0.02, 0.0), (0.76, 0.02, 0.06))
     assert collision.sweep_collisions([g], np.concatenate([box, neighbour]), BIN, GRIP)[0]
     # The same box at 10 cm leaves the finger's path free.
     far = neighbour + np.array([0.07, 0.0, 0.0], dtype=np.float32)
@@ -69,8 +59,8 @@ def test_the_box_search_agrees_with_testing_every_point():
 
 
 def test_first_clear_keeps_the_order_and_asks_once_per_grasp_of_one_cloud(monkeypatch):
-    box = _box_surface((0.68, -0.02, 0.0), (0.72, 0.02, 0.05))
-    scene = np.concatenate([box, _box_surface((0.73, -0.02, 0.0), (0.76, 0.02, 0.06))])
+    box = box_surface((0.68, -0.02, 0.0), (0.72, 0.02, 0.05))
+    scene = np.concatenate([box, box_surface((0.73, -0.02, 0.0), (0.76, 0.02, 0.06))])
     scene.setflags(write=False)
     blocked, free1, free2 = _top_down(0.70, 0.04), _top_down(0.62, 0.02, 0.01), _top_down(0.58, 0.02, 0.01)
     asked: list[int] = []

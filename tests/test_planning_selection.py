@@ -13,6 +13,7 @@ from planning.collision import first_clear
 from planning.selection import (BLOCKED, approach_line_point, approach_region_step,
                                 clearance_step, filter_approach_region, in_approach_region, rank_by_height,
                                 ranking_step, select, select_grasps)
+from tests.support.geometry import box_surface
 
 # bin floor centre (0.7, 0, 0), walls 0.15 m: top plane h = 0.15
 BIN = BinGeometry(center=(0.7, 0.0, 0.0), size_x=0.6, size_y=0.4, wall_height=0.15, x_limit=0.3, y_limit=0.2)
@@ -129,17 +130,6 @@ def test_selection_never_returns_a_grasp_outside_the_region():
 GRIP = GripperConfig()
 
 
-def _box_surface(lo, hi, step=0.004) -> np.ndarray:
-    """Points on the faces of an axis-aligned box."""
-    axes = [np.arange(a, b + 1e-9, step) for a, b in zip(lo, hi)]
-    X, Y, Z = np.meshgrid(*axes, indexing="ij")
-    P = np.column_stack([X.ravel(), Y.ravel(), Z.ravel()])
-    on_face = np.zeros(len(P), dtype=bool)
-    for d in range(3):
-        on_face |= np.isclose(P[:, d], lo[d]) | np.isclose(P[:, d], axes[d][-1])
-    return P[on_face].astype(np.float32)
-
-
 def test_region_and_ranking_steps_keep_the_grasps_in_order_and_say_why_none_is_left():
     low = _grasp([0.70, 0.00, 0.02], [0, 0, -1])
     high = _grasp([0.70, 0.05, 0.08], [0, 0, -1])
@@ -153,7 +143,7 @@ def test_region_and_ranking_steps_keep_the_grasps_in_order_and_say_why_none_is_l
 
 
 def test_clearance_step_keeps_the_clear_grasps_and_names_step_2s_searches():
-    box = _box_surface((0.68, -0.02, 0.0), (0.72, 0.02, 0.05))   # 4 cm across x, 5 cm tall
+    box = box_surface((0.68, -0.02, 0.0), (0.72, 0.02, 0.05))   # 4 cm across x, 5 cm tall
     b = np.array([1.0, 0.0, 0.0])
     clear = Grasp(contact=np.array([0.68, 0.0, 0.03]), width=0.04, approach=np.array([0.0, 0.0, -1.0]), baseline=b)
     narrow = Grasp(contact=np.array([0.69, 0.0, 0.03]), width=0.02, approach=np.array([0.0, 0.0, -1.0]),

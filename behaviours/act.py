@@ -143,13 +143,13 @@ class NextCandidate(py_trees.behaviour.Behaviour):
         last_err = ""
         tried = [a.grasp for a in self.bb.attempts]
         failed_before = self.bb.failed_grasps or ()
-        radius = self.cfg.cycle.failed_grasp_radius
+        radius, angle = self.cfg.cycle.failed_grasp_radius, self.cfg.cycle.failed_grasp_angle
         while i < len(ranked):
             g = ranked[i]
             i += 1
             if not selection.distinct_from(g, tried):
                 continue  # (almost) the grasp that just failed
-            if not selection.distinct_from(g, failed_before, radius):
+            if not selection.distinct_from(g, failed_before, radius, angle):
                 repeats += 1
                 continue  # near a grasp that failed on an earlier capture
             try:
@@ -173,7 +173,7 @@ class NextCandidate(py_trees.behaviour.Behaviour):
         if repeats and not skipped:
             return fail(self, self.bb, OutcomeKind.NO_GRASP,
                         f"all {len(ranked)} candidates are within {radius * 1000:.0f} mm of a grasp that failed "
-                        "on an earlier capture")
+                        f"on an earlier capture, closing within {angle:g} deg of it")
         return fail(self, self.bb, OutcomeKind.UNREACHABLE,
                     f"none of {len(ranked)} candidates is reachable ({last_err})"
                     + (f"; {repeats} near an earlier failed grasp skipped" if repeats else ""))

@@ -186,6 +186,9 @@ class PerceptionConfig(_Section):
                             "collisions, search the next k PGAs (PGAs-Net score >= 0.5), and so on")
     fallback_rims: bool = Field(True, description="learned planner: when no PGA gives a clear grasp, search the "
                                 "geometric rule's rim couples (without O-PointNet) in every tile before giving up")
+    fallback_relaxed: bool = Field(True, description="learned planner: when the rim couples give no clear grasp "
+                                   "either, search them with the swept-gripper check alone deciding the fingers' "
+                                   "room, then tilted 10 and 20 deg about their baseline, before giving up")
     cloud_points: int = Field(1024, ge=64, le=8192, description="points per PGA cloud fed to O-PointNet")
     pga_model: str = Field("perception/models/pgas_net.pt", description="PGAs-Net weights; in a config file a "
                            "relative path is relative to that file (the default: the shipped weights)")
@@ -249,7 +252,12 @@ class CycleConfig(_Section):
                                                  "frame); later candidates near one are not tried. 0: off")
     failed_grasp_radius: float = Field(0.025, ge=0.0, le=0.2,
                                        description="m; a candidate whose centre is closer than this to a "
-                                                   "remembered failed grasp is skipped")
+                                                   "remembered failed grasp is skipped, unless it closes "
+                                                   "along another line (failed_grasp_angle)")
+    failed_grasp_angle: float = Field(30.0, ge=0.0, le=90.0,
+                                      description="deg; a candidate near a remembered failed grasp whose closing "
+                                                  "line differs from that grasp's by more than this is a "
+                                                  "different grasp of the object and is tried. 90: never")
     max_cycles: int = Field(50, ge=1)
     recovery_timeout_s: float = Field(3600.0, gt=0.0,
                                       description="wait this long for the operator's confirmation after a "

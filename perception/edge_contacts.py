@@ -16,7 +16,10 @@ parallel gripper close on exactly those sides. This rule infers them from the 2.
 3. **Solid between**: at 25, 50 and 75 % of the way from p to q the scene's surface (nearest bin-cloud point in
    xy) stands at least as high as the lower contact: the fingers close on one object, not across a gap.
 4. **Room for the fingers**: the same vertical-column test as the cloud rule (no scene point above a finger pad
-   less 1 cm), pads inside the bin walls.
+   less 1 cm), pads inside the bin walls. The column is a cautious stand-in for the gripper's shape (a disc a
+   finger wide, 4 mm deeper than the finger tip); ``pad_columns=False`` leaves the room for the fingers to the
+   swept-gripper check alone (:mod:`planning.collision`, the gripper's own boxes), which the learned planner's
+   last search does.
 
 Score: with ``c`` the cosine of the worse cone angle, ``(c - cos(atan mu)) / (1 - cos(atan mu))``.
 """
@@ -114,12 +117,14 @@ def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry, k: int | None 
 
 def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray, bin: BinGeometry,
                        cfg: PerceptionConfig, gripper: GripperConfig, near: np.ndarray | None = None,
-                       near_radius: float = 0.004, rim_px: int | None = None) -> ContactSet:
+                       near_radius: float = 0.004, rim_px: int | None = None, pad_columns: bool = True
+                       ) -> ContactSet:
     """Antipodal contacts on the sides below the rims in ``tile`` (module doc), best first, at most
     ``cfg.max_candidates``. ``scene_points``: the bin's cloud (floor cropped), what the fingers must avoid.
     With ``near`` ((M, 3) points), only rims within ``near_radius`` of one of them in the plane make contacts
     (the learned planner passes O-PointNet's positive points). ``rim_px``: :func:`rim_radius_px` of the frame,
-    when the caller has it."""
+    when the caller has it. ``pad_columns=False``: no column test above the pads (step 4; the pads stay inside
+    the bin's walls)."""
     pts, out, drop = rim_points(frame, tile, bin, rim_px)
     if near is not None:
         near = np.asarray(near, dtype=np.float64).reshape(-1, 3)
@@ -191,7 +196,8 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
     for side in (-1.0, 1.0):  # the first contact's pad, then the partner's
         pad = (c[I] if side < 0 else c[J]) + side * d * off
         free = bin.contains_xy(pad[:, :2], gripper.finger_thickness)
-        free[free] = ~blocked_pads(pad[free], scene, radius)
+        if pad_columns:
+            free[free] = ~blocked_pads(pad[free], scene, radius)
         I, J, d, dist, cp, cq, fw, bw = (a[free] for a in (I, J, d, dist, cp, cq, fw, bw))
         if I.size == 0:
             return ContactSet.empty()

@@ -23,7 +23,8 @@ import numpy as np
 from cell.errors import InputError
 from cell.types import Grasp
 
-__all__ = ["VERTICAL_TOL", "approach_from_baseline", "baseline_angle_deg", "grasp_key", "reconstruct"]
+__all__ = ["VERTICAL_TOL", "approach_from_baseline", "baseline_angle_deg", "grasp_key", "reconstruct",
+           "tilted_about_baseline"]
 
 #: A baseline whose horizontal component (after normalising) is shorter than this is "vertical": no approach.
 #: sin(angle to z) < 1e-3, i.e. within about 0.057 degrees of +z or -z.
@@ -138,6 +139,28 @@ def flattest_baseline(inward: np.ndarray, friction: float) -> np.ndarray:
     out[ok, :2] = d[ok] * np.cos(new[ok])[:, None]
     out[ok, 2] = np.sin(new[ok])
     return out
+
+
+def tilted_about_baseline(grasps, angle_deg: float) -> tuple[Grasp, ...]:
+    """Each grasp turned about its own baseline by ``+angle_deg`` and by ``-angle_deg`` (in that order, grasp by
+    grasp): the same two contacts and width, the approach leaning sideways out of eq. (3)'s vertical plane, so
+    the palm and the fingers' sides keep away from a wall or a neighbour the vertical approach would touch.
+    Both pads stay at the same height (the baseline does not move). Returns 2 grasps per input grasp."""
+    from scipy.spatial.transform import Rotation
+
+    grasps = tuple(grasps)
+    if not grasps:
+        return ()
+    B = np.array([g.baseline for g in grasps])
+    A = np.array([g.approach for g in grasps])
+    out: list[Grasp] = []
+    turned = [Rotation.from_rotvec(B * np.radians(s * float(angle_deg))).apply(A) for s in (1.0, -1.0)]
+    for k, g in enumerate(grasps):
+        for a in (turned[0][k], turned[1][k]):
+            a = a - float(a @ g.baseline) * g.baseline  # exactly perpendicular after rounding
+            out.append(Grasp(contact=g.contact, width=g.width, approach=a / np.linalg.norm(a), baseline=g.baseline,
+                             score=g.score, tile_index=g.tile_index))
+    return tuple(out)
 
 
 def grasp_key(g: Grasp) -> tuple[int, ...]:

@@ -24,6 +24,11 @@ Points with score > ``perception.score_threshold`` (the positives) become grasps
 With ``perception.next_pgas`` (the default), when none of the grasps from the top-k PGAs lies in the approach
 region and passes the swept-gripper check, the next k tiles of PGAs-Net's ranking (score >= 0.5) are searched,
 and so on: the best two areas of a bin can hold nothing the gripper can take while other objects can be taken.
+Then two last searches before "no grasp", each named in the cycle's reason: the geometric rule's rim couples in
+every tile (``perception.fallback_rims``), and the relaxed limits (``perception.fallback_relaxed``): those rim
+couples with the swept-gripper check alone deciding the fingers' room, then tilted about their baseline. What is
+left in a bin at the end of a round is mostly a small or thin object beside a wall or in a corner, which the
+rule's cautious pad columns refuse although the gripper's own boxes fit (``docs/benchmarks.md``).
 """
 
 from __future__ import annotations
@@ -39,11 +44,13 @@ from scipy.spatial import cKDTree
 from cell.config import CellConfig
 from cell.errors import InputError
 from cell.types import BinGeometry, ContactStage, Grasp, PGAStage, PGATile, PlanResult, RGBDFrame
-from planning.grasps import flattest_baseline, grasp_key, reconstruct
+from planning.grasps import flattest_baseline, grasp_key, reconstruct, tilted_about_baseline
 from planning.selection import select
 from planning.stages import bin_cloud_stage, plan_in_two_steps
 
 ROOT = Path(__file__).resolve().parents[1]
+#: Approach tilts (degrees, each way about the baseline) of the relaxed search, smallest first.
+RELAXED_TILTS_DEG = (10.0, 20.0)
 
 
 class _Scored(NamedTuple):
@@ -299,6 +306,10 @@ class LearnedPlanner:
             steps.append(f"rim couples without O-PointNet in {len(more[1])} tiles"
                          + ("" if more[0] else " (none clear)"))
             grasps += more[0]
+            if not more[0] and pc.fallback_relaxed:
+                relaxed, relaxed_steps = self._relaxed_everywhere(frame, bin, pgas)
+                steps += relaxed_steps
+                grasps += relaxed
         grasps_s = time.perf_counter() - t0 - net_s
         reason = ""
         if not grasps:
@@ -339,6 +350,40 @@ class LearnedPlanner:
             if self._any_clear(found, pgas, bin):
                 return found, searched
         return [], searched
+
+    def _relaxed_everywhere(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage
+                            ) -> tuple[list[Grasp], list[str]]:
+        """The relaxed limits, after every other search (``perception.fallback_relaxed``): the rim couples of
+        every tile once more, with the room for the fingers left to the swept-gripper check alone (no pad-column
+        pre-check, :func:`perception.edge_contacts.find_edge_contacts`), then the same couples with the approach
+        tilted about their baseline (:data:`RELAXED_TILTS_DEG`, :func:`planning.grasps.tilted_about_baseline`).
+        Stops at the first of these that gives a clear grasp. Returns (the grasps, the searches made)."""
+        from perception.edge_contacts import find_edge_contacts, rim_radius_px
+        from planning.selection import filter_approach_region
+
+        pc = self.cfg.perception
+        rim_px = rim_radius_px(frame)
+        seen: set[tuple[int, ...]] = set()
+        found: list[Grasp] = []
+        for tile in sorted(pgas.tiles, key=lambda t: (-t.score, t.index)):
+            cs = find_edge_contacts(frame, tile, pgas.bin_points, bin, pc, self.cfg.gripper, rim_px=rim_px,
+                                    pad_columns=False)
+            for g in reconstruct(cs.points, cs.baselines, cs.widths, cs.scores, tile_index=tile.index):
+                key = grasp_key(g)
+                if key not in seen:
+                    seen.add(key)
+                    found.append(g)
+        steps = [f"rim couples checked by the swept gripper alone in {len(pgas.tiles)} tiles"]
+        if self._any_clear(found, pgas, bin):
+            return found, steps
+        inside = filter_approach_region(found, bin)
+        for deg in RELAXED_TILTS_DEG:
+            tilted = list(tilted_about_baseline(inside, deg))
+            steps.append(f"those tilted {deg:g} deg about their baseline")
+            if self._any_clear(tilted, pgas, bin):
+                return tilted, steps
+        steps[-1] += " (none clear)"
+        return [], steps
 
     def plan(self, frame: RGBDFrame, bin: BinGeometry) -> PlanResult:
         return plan_in_two_steps(self, self.cfg, frame, bin)

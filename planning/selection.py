@@ -99,10 +99,20 @@ def select_grasps(grasps: Iterable[Grasp], bin: BinGeometry) -> tuple[Grasp, ...
     return rank_by_height(filter_approach_region(grasps, bin))
 
 
-def distinct_from(grasp: Grasp, tried: Iterable[Grasp], min_distance: float = 0.015) -> bool:
-    """True when ``grasp``'s centre is at least ``min_distance`` (m) from every grasp in ``tried``: a retry
-    after a failed attempt should not repeat (almost) the same grasp."""
-    return all(float(np.linalg.norm(grasp.center - t.center)) >= min_distance for t in tried)
+def distinct_from(grasp: Grasp, tried: Iterable[Grasp], min_distance: float = 0.015,
+                  min_angle_deg: float | None = None) -> bool:
+    """True when ``grasp`` is not (almost) one of ``tried``: a retry after a failed attempt should not repeat
+    the grasp that failed. A grasp of ``tried`` is the same when its centre is closer than ``min_distance`` (m)
+    and, with ``min_angle_deg``, its closing line (the baseline, either way) is within that angle of
+    ``grasp``'s: the same spot closed across another line is a different grasp of the object."""
+    cos_max = None if min_angle_deg is None or min_angle_deg >= 90.0 else np.cos(np.radians(min_angle_deg))
+    for t in tried:
+        if float(np.linalg.norm(grasp.center - t.center)) >= min_distance:
+            continue
+        if cos_max is not None and abs(float(grasp.baseline @ t.baseline)) < cos_max:
+            continue
+        return False
+    return True
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -80,3 +80,33 @@ def test_a_noisy_floor_does_not_put_the_finger_tips_on_it():
     lowest = np.minimum(cs.points[:, 2], cs.partners[:, 2]) - BIN.floor_z
     assert lowest.min() >= FINGER_TIP_CLEARANCE - 1e-6
     assert np.all(cs.points[:, 2] >= low / 2 - 1e-3)
+
+
+def test_pad_columns_off_leaves_the_fingers_room_to_the_swept_gripper():
+    """A low block 10-25 mm beside the box's -x side, 13 mm tall: under the finger tips (pads 20 mm up, tips
+    6 mm below them), inside the pad column's reach (anything above the pad less 1 cm). The column refuses every
+    couple across x; without it the couples come back, and the gripper's own swept boxes find them clear."""
+    from planning.collision import sweep_collisions
+    from planning.grasps import reconstruct
+
+    intr = default_intrinsics(CameraConfig())
+    T = top_down_pose(0.7, 0.0, 1.0)
+    boxes = (Box((X0, -0.065, 0.0), (X1, 0.065, TOP)), Box((X0 - 0.025, -0.065, 0.0), (X0 - 0.010, 0.065, 0.013)))
+    depth = render_depth(intr, T, 0.0, boxes=boxes)
+    frame = RGBDFrame(np.zeros((intr.height, intr.width, 3), np.uint8), depth, intr, T, 0.0)
+    pts, _ = depth_to_points(depth, intr, T)
+    scene = pts[crop_to_bin(pts, BIN)]
+    tile = PGATile(index=0, row0=180, col0=240, row1=300, col1=380, score=1.0, n_couples=10)
+
+    def across_box(cs):
+        both = np.column_stack([cs.points[:, 0], cs.partners[:, 0]])
+        return ((np.abs(cs.baselines[:, 0]) > 0.95) & (both.min(axis=1) > X0 - 0.002) & (both.min(axis=1) < X0 + 0.009)
+                & (both.max(axis=1) > X1 - 0.009))
+
+    strict = find_edge_contacts(frame, tile, scene, BIN, CFG, GRIP)
+    assert not across_box(strict).any()
+    relaxed = find_edge_contacts(frame, tile, scene, BIN, CFG, GRIP, pad_columns=False)
+    keep = across_box(relaxed)
+    assert keep.sum() > 5
+    grasps = reconstruct(relaxed.points[keep], relaxed.baselines[keep], relaxed.widths[keep], relaxed.scores[keep])
+    assert (~sweep_collisions(grasps, scene, BIN, GRIP)).sum() > 5

@@ -102,6 +102,34 @@ def test_next_pgas_are_searched_when_the_top_ones_give_no_grasp(monkeypatch):
     from planning.selection import select_grasps
 
     assert first_clear(select_grasps(cs.candidates, bin), stage.bin_points, bin, cfg.gripper, 1)
+    # When the rim couples are all refused too (here: every pad column blocked), the relaxed limits are searched:
+    # the couples with the swept gripper alone deciding the fingers' room, named as the last search.
+    import perception.edge_contacts as edge_contacts
+
+    monkeypatch.setattr(edge_contacts, "blocked_pads", lambda pads, scene, radius: np.ones(len(pads), bool))
+    cs = fallback.detect_contacts(frame, bin, stage)
+    assert cs.steps[-2] == "rim couples without O-PointNet in 60 tiles (none clear)"
+    assert cs.steps[-1] == "rim couples checked by the swept gripper alone in 60 tiles"
+    assert first_clear(select_grasps(cs.candidates, bin), stage.bin_points, bin, cfg.gripper, 1)
+    # Nothing clear upright (eq. 3's approach lies in the baseline's vertical plane: only grasps leaning out of it
+    # count as clear here): the same couples tilted about their baseline, 10 deg first, each search named.
+    def leaning(g):
+        side = np.cross(g.baseline, [0.0, 0.0, 1.0])
+        return abs(g.approach @ side) / np.linalg.norm(side) > 0.1
+
+    really_clear = fallback._any_clear
+    monkeypatch.setattr(fallback, "_any_clear", lambda grasps, pgas, b: really_clear(
+        [g for g in grasps if leaning(g)], pgas, b))
+    cs = fallback.detect_contacts(frame, bin, stage)
+    assert cs.steps[-1] == "those tilted 10 deg about their baseline" and cs.candidates
+    leaned = [np.degrees(np.arccos(np.clip(-c.approach[2], -1, 1))) for c in cs.candidates]
+    assert all(leaning(c) and abs(c.approach @ c.baseline) < 1e-9 for c in cs.candidates)
+    assert all(9.0 < t < 11.0 + 35.0 for t in leaned)
+    # Without fallback_relaxed the cycle gives up after the rim couples.
+    strict = LearnedPlanner(cfg.with_overrides(perception={"fallback_relaxed": False}))
+    monkeypatch.setattr(strict, "_grasps", lambda *a: [])
+    cs = strict.detect_contacts(frame, bin, stage)
+    assert not cs.candidates and cs.steps[-1].endswith("(none clear)")
 
 
 def test_missing_weights_name_the_file_and_the_fix(tmp_path):

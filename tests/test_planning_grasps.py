@@ -141,3 +141,20 @@ def test_flattest_baseline_stays_in_the_cone_and_its_vertical_plane():
     for k in range(3):  # never farther from the normal than the cone allows, same vertical plane
         assert np.degrees(np.arccos(np.clip(b[k] @ n[k], -1, 1))) <= alpha + 1e-9
         assert abs(np.cross(n[k], b[k]) @ np.array([0, 0, 1.0])) < 1e-9
+
+
+def test_tilting_about_the_baseline_keeps_the_contacts_and_leans_the_approach():
+    from planning.grasps import tilted_about_baseline
+
+    (g,) = reconstruct(np.array([[0.7, 0.0, 0.02]]), np.array([[1.0, 0.0, 0.0]]), np.array([0.03]), np.array([0.9]),
+                       tile_index=4)
+    plus, minus = tilted_about_baseline([g], 20.0)
+    for t in (plus, minus):
+        assert np.allclose(t.contact, g.contact) and t.width == g.width and np.allclose(t.baseline, g.baseline)
+        assert np.allclose(t.center, g.center) and t.score == g.score and t.tile_index == 4
+        assert abs(t.approach @ t.baseline) < 1e-9 and abs(np.linalg.norm(t.approach) - 1) < 1e-12
+        assert math.degrees(math.acos(np.clip(t.approach @ g.approach, -1, 1))) == pytest.approx(20.0)
+    # Baseline along x: the approach leans along y, one way and the other, still pointing down.
+    assert plus.approach[1] * minus.approach[1] < 0 and abs(plus.approach[0]) < 1e-12
+    assert plus.approach[2] == pytest.approx(-math.cos(math.radians(20.0)))
+    assert tilted_about_baseline([], 10.0) == ()

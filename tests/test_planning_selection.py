@@ -173,3 +173,26 @@ def test_select_runs_the_three_steps_and_stops_at_the_first_that_keeps_nothing()
     stopped = select([outside], scene, BIN, GRIP, 4)
     assert len(stopped.steps) == 1 and stopped.grasps == ()
     assert stopped.reason == "all 1 candidates approach from outside the safe region"
+
+
+def _closing(center, yaw_deg, width=0.04):
+    """A vertical-approach grasp centred at ``center`` closing along the horizontal line at ``yaw_deg``."""
+    b = np.array([math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg)), 0.0])
+    return Grasp(contact=np.asarray(center, float) - 0.5 * width * b, width=width, approach=[0, 0, -1], baseline=b)
+
+
+def test_a_grasp_is_a_repeat_only_near_a_tried_one_and_along_its_closing_line():
+    from planning.selection import distinct_from
+
+    failed = _closing([0.7, 0.0, 0.03], 0.0)
+    near = [0.71, 0.0, 0.03]                                  # 10 mm away
+    assert not distinct_from(_closing(near, 0.0), [failed], 0.025)
+    assert distinct_from(_closing([0.74, 0.0, 0.03], 0.0), [failed], 0.025)  # 40 mm away
+    # Without an angle, the spot alone decides; with one, the same spot closed across another line is another
+    # grasp of the object, and the line's direction (either way) does not matter.
+    assert not distinct_from(_closing(near, 90.0), [failed], 0.025)
+    assert distinct_from(_closing(near, 90.0), [failed], 0.025, 30.0)
+    assert distinct_from(_closing(near, 45.0), [failed], 0.025, 30.0)
+    assert not distinct_from(_closing(near, 20.0), [failed], 0.025, 30.0)
+    assert not distinct_from(_closing(near, 180.0 + 20.0), [failed], 0.025, 30.0)
+    assert not distinct_from(_closing(near, 90.0), [failed], 0.025, 90.0)  # 90: the spot alone, as without

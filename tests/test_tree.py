@@ -193,6 +193,28 @@ def test_a_grasp_that_failed_is_not_tried_again_on_the_next_capture(cfg):
     assert np.allclose(second.center, first.center)
 
 
+def test_the_same_spot_closed_across_another_line_is_tried_after_a_failure(cfg):
+    from cell.types import Grasp
+
+    cfg1 = cfg.with_overrides(cycle={"retries_per_capture": 0})
+    first_grasp = reachable_grasp(z=0.05)  # closes along x
+    # 5 mm away, lower: closing along y (90 deg) is another grasp; along x rotated 20 deg is a repeat.
+    b90, b20 = np.array([0.0, 1.0, 0.0]), np.array([np.cos(np.radians(20)), np.sin(np.radians(20)), 0.0])
+    across = Grasp(contact=np.array([0.705, 0.0, 0.048]) - 0.02 * b90, width=0.04, approach=np.array([0, 0, -1.0]),
+                   baseline=b90)
+    along = Grasp(contact=np.array([0.705, 0.0, 0.049]) - 0.02 * b20, width=0.04, approach=np.array([0, 0, -1.0]),
+                  baseline=b20)
+    first, second, status = _second_cycle_grasp(cfg1, (first_grasp, along, across))
+    assert first is first_grasp and second is across and status == Status.SUCCESS
+    # With the angle at 90 deg the spot alone decides, and nothing is left to try.
+    spot = cfg1.with_overrides(cycle={"failed_grasp_angle": 90.0})
+    tree, root, backend, bb = make(spot, ScriptedPlanner((first_grasp, along, across)), holds=())
+    run_to_end(tree, root)
+    tree.tick()
+    run_to_end(tree, root)
+    assert bb.failure.kind is OutcomeKind.NO_GRASP and "closing within 90 deg" in bb.failure.reason
+
+
 def test_only_repeats_of_failed_grasps_left_is_a_named_no_grasp(cfg):
     cfg1 = cfg.with_overrides(cycle={"retries_per_capture": 0})
     tree, root, backend, bb = make(cfg1, ScriptedPlanner((reachable_grasp(z=0.05),)), holds=())

@@ -132,7 +132,7 @@ class NextCandidate(py_trees.behaviour.Behaviour):
                  name: str = "Next candidate"):
         super().__init__(name)
         self.arm, self.cfg, self.bin, self.oracle = arm, cfg, bin, oracle
-        self.bb = client(self, reads=("ranked", "candidate_index", "attempts", "failure", "failed_grasps"),
+        self.bb = client(self, reads=("ranked", "candidate_index", "attempts", "failure"),
                          writes=("candidate_index", "pick_plan", "attempts", "failure"))
 
     def update(self) -> Status:
@@ -142,16 +142,12 @@ class NextCandidate(py_trees.behaviour.Behaviour):
         repeats = 0
         last_err = ""
         tried = [a.grasp for a in self.bb.attempts]
-        failed_before = self.bb.failed_grasps or ()
-        radius, angle = self.cfg.cycle.failed_grasp_radius, self.cfg.cycle.failed_grasp_angle
         while i < len(ranked):
             g = ranked[i]
             i += 1
             if not selection.distinct_from(g, tried):
-                continue  # (almost) the grasp that just failed
-            if not selection.distinct_from(g, failed_before, radius, angle):
                 repeats += 1
-                continue  # near a grasp that failed on an earlier capture
+                continue  # (almost) the grasp that just failed in this cycle
             try:
                 plan = plan_pick(g, q_seed, self.cfg.motion, self.cfg.gripper, self.bin,
                                  kinematics=self.arm.kinematics)
@@ -164,24 +160,19 @@ class NextCandidate(py_trees.behaviour.Behaviour):
             self.bb.attempts = self.bb.attempts + (AttemptRecord(grasp=g),)
             if self.oracle is not None:
                 self.oracle.begin_attempt(g.contact, grasp=g)
-            self.feedback_message = (f"candidate {i}/{len(ranked)} ({skipped} unreachable, {repeats} near an "
-                                     "earlier failed grasp skipped)")
+            self.feedback_message = (f"candidate {i}/{len(ranked)} ({skipped} unreachable, {repeats} repeats of "
+                                     "this cycle's failed grasps skipped)")
             return Status.SUCCESS
         self.bb.candidate_index = i
         if self.bb.attempts:
             return fail(self, self.bb, OutcomeKind.MISSED, "no further candidate to try")
-        if repeats and not skipped:
-            return fail(self, self.bb, OutcomeKind.NO_GRASP,
-                        f"all {len(ranked)} candidates are within {radius * 1000:.0f} mm of a grasp that failed "
-                        f"on an earlier capture, closing within {angle:g} deg of it")
-        return fail(self, self.bb, OutcomeKind.UNREACHABLE,
-                    f"none of {len(ranked)} candidates is reachable ({last_err})"
-                    + (f"; {repeats} near an earlier failed grasp skipped" if repeats else ""))
+        return fail(self, self.bb, OutcomeKind.UNREACHABLE, f"none of {len(ranked)} candidates is reachable ({last_err})")
 
 
 class RememberFailedGrasp(py_trees.behaviour.Behaviour):
     """After a failed attempt: keep its grasp (base frame) among the last ``memory`` failed grasps, which later
-    captures do not try again (:class:`NextCandidate`). Always SUCCESS; memory 0 keeps nothing."""
+    captures do not try again (:class:`behaviours.perceive.CheckClearance`, and the learned planner's search).
+    Always SUCCESS; memory 0 keeps nothing."""
 
     def __init__(self, memory: int, name: str = "Remember failed grasp"):
         super().__init__(name)

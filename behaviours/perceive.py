@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import inspect
 import time
 
 import py_trees
 from py_trees.common import Status
 
 from behaviours.common import client, fail
-from cell.config import GripperConfig
+from cell.config import CycleConfig, GripperConfig
 from cell.errors import CellError
 from cell.interfaces import Camera
 from cell.types import BinGeometry, OutcomeKind
@@ -58,17 +59,27 @@ class FindPGAs(py_trees.behaviour.Behaviour):
         return Status.SUCCESS
 
 
-class DetectContacts(py_trees.behaviour.Behaviour):
-    """Step 2: contact points and widths in the selected tiles, reconstructed into grasp candidates."""
+def repeats_of(bb, cycle: CycleConfig) -> selection.Repeats:
+    """The failed-grasp memory (``failed_grasps``, kept across cycles) as the selection's :class:`Repeats`."""
+    return selection.Repeats(tuple(bb.failed_grasps or ()), cycle.failed_grasp_radius, cycle.failed_grasp_angle)
 
-    def __init__(self, planner: StagedPlanner, bin: BinGeometry, name: str = "Detect contacts"):
+
+class DetectContacts(py_trees.behaviour.Behaviour):
+    """Step 2: contact points and widths in the selected tiles, reconstructed into grasp candidates. A planner
+    whose ``detect_contacts`` takes ``repeats`` (the learned one) is given the failed-grasp memory, so that its
+    search for a clear grasp goes on past the grasps that already failed."""
+
+    def __init__(self, planner: StagedPlanner, bin: BinGeometry, cycle: CycleConfig | None = None,
+                 name: str = "Detect contacts"):
         super().__init__(name)
-        self.planner, self.bin = planner, bin
-        self.bb = client(self, reads=("frame", "pgas", "failure"), writes=("contacts", "failure"))
+        self.planner, self.bin, self.cycle = planner, bin, cycle if cycle is not None else CycleConfig()
+        self.takes_repeats = "repeats" in inspect.signature(planner.detect_contacts).parameters
+        self.bb = client(self, reads=("frame", "pgas", "failure", "failed_grasps"), writes=("contacts", "failure"))
 
     def update(self) -> Status:
         try:
-            stage = self.planner.detect_contacts(self.bb.frame, self.bin, self.bb.pgas)
+            extra = {"repeats": repeats_of(self.bb, self.cycle)} if self.takes_repeats else {}
+            stage = self.planner.detect_contacts(self.bb.frame, self.bin, self.bb.pgas, **extra)
         except CellError as err:
             return fail(self, self.bb, OutcomeKind.NO_GRASP, f"step 2 failed: {err}")
         self.bb.contacts = stage
@@ -118,18 +129,25 @@ class SelectHighest(py_trees.behaviour.Behaviour):
 
 
 class CheckClearance(py_trees.behaviour.Behaviour):
-    """Keep, in rank order, the grasps the open gripper can reach without sweeping through anything
-    (:func:`planning.selection.clearance_step`)."""
+    """Keep, in rank order, the grasps that are not repeats of a grasp that failed on an earlier capture
+    (:func:`planning.selection.repeats_step`) and that the open gripper can reach without sweeping through
+    anything (:func:`planning.selection.clearance_step`)."""
 
-    def __init__(self, bin: BinGeometry, gripper: GripperConfig, keep: int, name: str = "Check clearance"):
+    def __init__(self, bin: BinGeometry, gripper: GripperConfig, keep: int, cycle: CycleConfig | None = None,
+                 name: str = "Check clearance"):
         super().__init__(name)
         self.bin, self.gripper, self.keep = bin, gripper, keep
-        self.bb = client(self, reads=("ranked", "pgas", "contacts", "failure", "timing"),
+        self.cycle = cycle if cycle is not None else CycleConfig()
+        self.bb = client(self, reads=("ranked", "pgas", "contacts", "failure", "timing", "failed_grasps"),
                          writes=("ranked", "failure"))
 
     def update(self) -> Status:
         searches = self.bb.contacts.steps if self.bb.contacts is not None else ()
-        step = selection.clearance_step(self.bb.ranked, self.bb.pgas.bin_points, self.bin, self.gripper, self.keep,
+        fresh = selection.repeats_step(self.bb.ranked, repeats_of(self.bb, self.cycle))
+        self.bb.timing.select_s += fresh.wall_s
+        if not fresh.grasps:
+            return fail(self, self.bb, OutcomeKind.NO_GRASP, fresh.reason)
+        step = selection.clearance_step(fresh.grasps, self.bb.pgas.bin_points, self.bin, self.gripper, self.keep,
                                         searches=searches)
         self.bb.timing.select_s += step.wall_s
         self.bb.ranked = step.grasps

@@ -45,7 +45,7 @@ from cell.config import CellConfig
 from cell.errors import InputError
 from cell.types import BinGeometry, ContactStage, Grasp, PGAStage, PGATile, PlanResult, RGBDFrame
 from planning.grasps import flattest_baseline, grasp_key, reconstruct, tilted_about_baseline
-from planning.selection import select
+from planning.selection import Repeats, select
 from planning.stages import bin_cloud_stage, plan_in_two_steps
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -260,10 +260,13 @@ class LearnedPlanner:
             groups += [tuple(rest[i:i + k]) for i in range(0, len(rest), k)]
         return groups
 
-    def detect_contacts(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage) -> ContactStage:
+    def detect_contacts(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage,
+                        repeats: Repeats | None = None) -> ContactStage:
         """O-PointNet on the selected PGAs and the grasps its positive points make. When none of them is inside
         the approach region and clear of the swept-gripper check, the next PGAs are searched (``next_pgas``):
-        a bin whose best two areas hold nothing the gripper can take still has other objects. ``contacts_s`` is
+        a bin whose best two areas hold nothing the gripper can take still has other objects. A grasp that is one
+        of ``repeats`` (the tree's failed-grasp memory) does not count as clear: the search goes on past it.
+        ``contacts_s`` is
         O-PointNet's time; ``grasps_s`` the rest of step 2 (grasps from the positive points, the search for a
         clear one)."""
         pc = self.cfg.perception
@@ -295,19 +298,19 @@ class LearnedPlanner:
             sparse += thin
             found = self._grasps(frame, bin, pgas, scored)
             grasps += found
-            if self._any_clear(found, pgas, bin):
+            if self._any_clear(found, pgas, bin, repeats):
                 clear = True
                 break
         steps = [f"top {len(pgas.selected)} PGAs"]
         if len(searched) > len(pgas.selected):
             steps.append(f"{len(searched) - len(pgas.selected)} further PGAs")
         if not clear and pc.fallback_rims and self.use_pga:
-            more = self._rims_everywhere(frame, bin, pgas)
+            more = self._rims_everywhere(frame, bin, pgas, repeats)
             steps.append(f"rim couples without O-PointNet in {len(more[1])} tiles"
                          + ("" if more[0] else " (none clear)"))
             grasps += more[0]
             if not more[0] and pc.fallback_relaxed:
-                relaxed, relaxed_steps = self._relaxed_everywhere(frame, bin, pgas)
+                relaxed, relaxed_steps = self._relaxed_everywhere(frame, bin, pgas, repeats)
                 steps += relaxed_steps
                 grasps += relaxed
         grasps_s = time.perf_counter() - t0 - net_s
@@ -321,11 +324,11 @@ class LearnedPlanner:
         return ContactStage(tuple(grasps), contacts_s=net_s, reason=reason, searched=tuple(searched),
                             steps=tuple(steps), grasps_s=grasps_s)
 
-    def _any_clear(self, grasps, pgas: PGAStage, bin: BinGeometry) -> bool:
+    def _any_clear(self, grasps, pgas: PGAStage, bin: BinGeometry, repeats: Repeats | None = None) -> bool:
         """Whether the selection pipeline (:func:`planning.selection.select`) leaves a grasp of ``grasps``."""
-        return bool(select(grasps, pgas.bin_points, bin, self.cfg.gripper, 1).grasps)
+        return bool(select(grasps, pgas.bin_points, bin, self.cfg.gripper, 1, repeats=repeats).grasps)
 
-    def _rims_everywhere(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage
+    def _rims_everywhere(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage, repeats: Repeats | None = None
                          ) -> tuple[list[Grasp], list[int]]:
         """The last search before "no grasp" (``perception.fallback_rims``): the geometric rule's rim couples,
         without O-PointNet's restriction, in every tile, best PGAs-Net score first, ``top_k`` tiles at a time,
@@ -347,12 +350,12 @@ class LearnedPlanner:
                     if key not in seen:
                         seen.add(key)
                         found.append(g)
-            if self._any_clear(found, pgas, bin):
+            if self._any_clear(found, pgas, bin, repeats):
                 return found, searched
         return [], searched
 
-    def _relaxed_everywhere(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage
-                            ) -> tuple[list[Grasp], list[str]]:
+    def _relaxed_everywhere(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage,
+                            repeats: Repeats | None = None) -> tuple[list[Grasp], list[str]]:
         """The relaxed limits, after every other search (``perception.fallback_relaxed``): the rim couples of
         every tile once more, with the room for the fingers left to the swept-gripper check alone (no pad-column
         pre-check, :func:`perception.edge_contacts.find_edge_contacts`), then the same couples with the approach
@@ -374,13 +377,13 @@ class LearnedPlanner:
                     seen.add(key)
                     found.append(g)
         steps = [f"rim couples checked by the swept gripper alone in {len(pgas.tiles)} tiles"]
-        if self._any_clear(found, pgas, bin):
+        if self._any_clear(found, pgas, bin, repeats):
             return found, steps
         inside = filter_approach_region(found, bin)
         for deg in RELAXED_TILTS_DEG:
             tilted = list(tilted_about_baseline(inside, deg))
             steps.append(f"those tilted {deg:g} deg about their baseline")
-            if self._any_clear(tilted, pgas, bin):
+            if self._any_clear(tilted, pgas, bin, repeats):
                 return tilted, steps
         steps[-1] += " (none clear)"
         return [], steps

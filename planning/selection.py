@@ -10,10 +10,12 @@ The cell's whole selection pipeline is defined here once, one function per step,
 
 1. :func:`approach_region_step` - eqs. (6)-(8);
 2. :func:`ranking_step` - highest first, or the planner's own order (``ContactStage.keep_order``);
-3. :func:`clearance_step` - the first grasps whose swept gripper is free (:func:`planning.collision.first_clear`).
+3. :func:`repeats_step` - without the grasps that failed on earlier captures (:class:`Repeats`; the tree's
+   failed-grasp memory), so that they neither end the search nor take the places of the grasps to try;
+4. :func:`clearance_step` - the first grasps whose swept gripper is free (:func:`planning.collision.first_clear`).
 
-The behaviour tree runs them as three nodes (``behaviours/perceive.py``); :func:`select` runs all three in one
-call (``Planner.plan``, the learned planner's search for a clear grasp).
+The behaviour tree runs them as nodes (``behaviours/perceive.py``; the repeats are dropped in its clearance node);
+:func:`select` runs them all in one call (``Planner.plan``, the learned planner's search for a clear grasp).
 """
 
 from __future__ import annotations
@@ -31,8 +33,8 @@ from planning.collision import first_clear
 
 __all__ = [
     "approach_line_point", "in_approach_region", "filter_approach_region", "rank_by_height", "select_grasps",
-    "SelectionStep", "Selection", "OUTSIDE_REGION", "BLOCKED", "approach_region_step",
-    "ranking_step", "clearance_step", "select"]
+    "SelectionStep", "Selection", "OUTSIDE_REGION", "BLOCKED", "REPEATS", "Repeats", "approach_region_step",
+    "ranking_step", "repeats_step", "clearance_step", "select", "distinct_from"]
 
 #: |a_z| below this counts as a horizontal approach (no intersection with a horizontal plane).
 _HORIZONTAL_EPS = 1e-9
@@ -123,6 +125,26 @@ def distinct_from(grasp: Grasp, tried: Iterable[Grasp], min_distance: float = 0.
 OUTSIDE_REGION = "all {n} candidates approach from outside the safe region"
 #: Why no grasp is left after the clearance step; step 2's searches (``ContactStage.steps``) are appended.
 BLOCKED = "all {n} candidates are blocked for the gripper's approach"
+#: Why no grasp is left after the repeats step.
+REPEATS = ("all {n} candidates are within {radius_mm:.0f} mm of a grasp that failed on an earlier capture, closing "
+           "within {angle:g} deg of it")
+
+
+@dataclass(frozen=True, eq=False)
+class Repeats:
+    """The grasps not to try again: those that failed on earlier captures (base frame), and what makes a
+    candidate one of them (:func:`distinct_from`: centre within ``radius`` m and closing line within
+    ``angle_deg``). Empty: nothing is avoided."""
+
+    failed: tuple[Grasp, ...] = ()
+    radius: float = 0.025
+    angle_deg: float = 30.0
+
+    def allows(self, grasp: Grasp) -> bool:
+        return distinct_from(grasp, self.failed, self.radius, self.angle_deg)
+
+    def __bool__(self) -> bool:
+        return bool(self.failed) and self.radius > 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -144,7 +166,7 @@ class Selection:
     @property
     def grasps(self) -> tuple[Grasp, ...]:
         """The selected grasps, best first (empty when a step kept nothing)."""
-        return self.steps[-1].grasps if len(self.steps) == 3 else ()
+        return self.steps[-1].grasps
 
     @property
     def reason(self) -> str:
@@ -173,9 +195,20 @@ def ranking_step(grasps: Iterable[Grasp], keep_order: bool = False) -> Selection
     return SelectionStep(ranked, "", time.perf_counter() - t0)
 
 
+def repeats_step(ranked: Iterable[Grasp], repeats: Repeats | None) -> SelectionStep:
+    """Step 3: the grasps of ``ranked`` (in order) that are not repeats of a failed grasp (:class:`Repeats`)."""
+    t0 = time.perf_counter()
+    ranked = tuple(ranked)
+    if not repeats:
+        return SelectionStep(ranked, "", time.perf_counter() - t0)
+    kept = tuple(g for g in ranked if repeats.allows(g))
+    reason = "" if kept else REPEATS.format(n=len(ranked), radius_mm=repeats.radius * 1000, angle=repeats.angle_deg)
+    return SelectionStep(kept, reason, time.perf_counter() - t0)
+
+
 def clearance_step(ranked: Iterable[Grasp], scene_points: np.ndarray, bin: BinGeometry, gripper: GripperConfig,
                    keep: int, searches: tuple[str, ...] = ()) -> SelectionStep:
-    """Step 3: the first ``keep`` grasps of ``ranked`` (in order) whose swept gripper is free of
+    """Step 4: the first ``keep`` grasps of ``ranked`` (in order) whose swept gripper is free of
     ``scene_points`` and the bin (:func:`planning.collision.first_clear`). ``searches``: step 2's searches
     (``ContactStage.steps``), named in the reason."""
     t0 = time.perf_counter()
@@ -190,11 +223,18 @@ def clearance_step(ranked: Iterable[Grasp], scene_points: np.ndarray, bin: BinGe
 
 
 def select(candidates: Iterable[Grasp], scene_points: np.ndarray, bin: BinGeometry, gripper: GripperConfig,
-           keep: int, keep_order: bool = False, searches: tuple[str, ...] = ()) -> Selection:
+           keep: int, keep_order: bool = False, searches: tuple[str, ...] = (),
+           repeats: Repeats | None = None) -> Selection:
     """The whole pipeline on step 2's candidates: :func:`approach_region_step`, :func:`ranking_step`,
-    :func:`clearance_step`, stopping at the first step that keeps nothing."""
+    :func:`repeats_step` (when ``repeats`` is given), :func:`clearance_step`, stopping at the first step that keeps
+    nothing."""
     region = approach_region_step(candidates, bin)
     if not region.grasps:
         return Selection((region,))
-    ranked = ranking_step(region.grasps, keep_order)
-    return Selection((region, ranked, clearance_step(ranked.grasps, scene_points, bin, gripper, keep, searches)))
+    steps = [region, ranking_step(region.grasps, keep_order)]
+    if repeats:
+        steps.append(repeats_step(steps[-1].grasps, repeats))
+        if not steps[-1].grasps:
+            return Selection(tuple(steps))
+    steps.append(clearance_step(steps[-1].grasps, scene_points, bin, gripper, keep, searches))
+    return Selection(tuple(steps))

@@ -106,6 +106,7 @@ def test_next_pgas_are_searched_when_the_top_ones_give_no_grasp(monkeypatch):
     # the couples with the swept gripper alone deciding the fingers' room, named as the last search.
     import perception.edge_contacts as edge_contacts
 
+    real_blocked_pads = edge_contacts.blocked_pads
     monkeypatch.setattr(edge_contacts, "blocked_pads", lambda pads, scene, radius: np.ones(len(pads), bool))
     cs = fallback.detect_contacts(frame, bin, stage)
     assert cs.steps[-2] == "rim couples without O-PointNet in 60 tiles (none clear)"
@@ -118,8 +119,8 @@ def test_next_pgas_are_searched_when_the_top_ones_give_no_grasp(monkeypatch):
         return abs(g.approach @ side) / np.linalg.norm(side) > 0.1
 
     really_clear = fallback._any_clear
-    monkeypatch.setattr(fallback, "_any_clear", lambda grasps, pgas, b: really_clear(
-        [g for g in grasps if leaning(g)], pgas, b))
+    monkeypatch.setattr(fallback, "_any_clear", lambda grasps, pgas, b, repeats=None: really_clear(
+        [g for g in grasps if leaning(g)], pgas, b, repeats))
     cs = fallback.detect_contacts(frame, bin, stage)
     assert cs.steps[-1] == "those tilted 10 deg about their baseline" and cs.candidates
     leaned = [np.degrees(np.arccos(np.clip(-c.approach[2], -1, 1))) for c in cs.candidates]
@@ -130,6 +131,22 @@ def test_next_pgas_are_searched_when_the_top_ones_give_no_grasp(monkeypatch):
     monkeypatch.setattr(strict, "_grasps", lambda *a: [])
     cs = strict.detect_contacts(frame, bin, stage)
     assert not cs.candidates and cs.steps[-1].endswith("(none clear)")
+    monkeypatch.setattr(fallback, "_any_clear", really_clear)
+    monkeypatch.setattr(edge_contacts, "blocked_pads", real_blocked_pads)
+    # The failed-grasp memory: the clear grasps of the top PGAs are repeats of failed ones, so the search goes on
+    # to the further PGAs instead of stopping at them.
+    from planning.selection import Repeats
+
+    fresh = LearnedPlanner(cfg)
+    top = fresh.detect_contacts(frame, bin, stage)
+    assert top.steps == ("top 2 PGAs",)
+    memory = Repeats(tuple(select_grasps(top.candidates, bin)), radius=0.03, angle_deg=90.0)
+    cs = fresh.detect_contacts(frame, bin, stage, repeats=memory)
+    assert len(cs.steps) > 1 and len(cs.searched) > 2
+    from planning.selection import select
+
+    chosen = select(cs.candidates, stage.bin_points, bin, cfg.gripper, 1, repeats=memory).grasps
+    assert chosen and memory.allows(chosen[0])
 
 
 def test_missing_weights_name_the_file_and_the_fix(tmp_path):

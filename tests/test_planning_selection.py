@@ -196,3 +196,21 @@ def test_a_grasp_is_a_repeat_only_near_a_tried_one_and_along_its_closing_line():
     assert not distinct_from(_closing(near, 20.0), [failed], 0.025, 30.0)
     assert not distinct_from(_closing(near, 180.0 + 20.0), [failed], 0.025, 30.0)
     assert not distinct_from(_closing(near, 90.0), [failed], 0.025, 90.0)  # 90: the spot alone, as without
+
+
+def test_the_repeats_step_drops_failed_grasps_before_the_clearance_step_keeps_any():
+    from planning.selection import REPEATS, Repeats, repeats_step
+
+    failed = _closing([0.7, 0.0, 0.05], 0.0)
+    ranked = (_closing([0.705, 0.0, 0.05], 10.0), _closing([0.705, 0.0, 0.049], 90.0), _closing([0.6, 0.1, 0.03], 0.0))
+    memory = Repeats((failed,), radius=0.025, angle_deg=30.0)
+    step = repeats_step(ranked, memory)
+    assert step.grasps == ranked[1:] and step.reason == ""
+    assert repeats_step(ranked, Repeats()).grasps == ranked and not Repeats()
+    gone = repeats_step(ranked[:1], memory)
+    assert gone.grasps == () and gone.reason == REPEATS.format(n=1, radius_mm=25, angle=30)
+    # select() with the memory: the repeat neither comes first nor takes one of the `keep` places.
+    sel = select(ranked, np.zeros((0, 3)), BIN, GripperConfig(), 1, repeats=memory)
+    assert sel.grasps == (ranked[1],) and len(sel.steps) == 4
+    only = select(ranked[:1], np.zeros((0, 3)), BIN, GripperConfig(), 1, repeats=memory)
+    assert only.grasps == () and "failed on an earlier capture" in only.reason

@@ -215,6 +215,31 @@ def test_the_same_spot_closed_across_another_line_is_tried_after_a_failure(cfg):
     assert bb.failure.kind is OutcomeKind.NO_GRASP and "closing within 90 deg" in bb.failure.reason
 
 
+class _TakesRepeats(ScriptedPlanner):
+    def __init__(self, candidates):
+        super().__init__(candidates)
+        self.given = []
+
+    def detect_contacts(self, frame, bin, pgas, repeats=None):
+        self.given.append(repeats)
+        return super().detect_contacts(frame, bin, pgas)
+
+
+def test_a_planner_that_takes_repeats_is_given_the_failed_grasp_memory(cfg):
+    cfg1 = cfg.with_overrides(cycle={"retries_per_capture": 0, "failed_grasp_radius": 0.02,
+                                     "failed_grasp_angle": 40.0})
+    planner = _TakesRepeats((reachable_grasp(z=0.05), reachable_grasp(y=0.06, z=0.04)))
+    tree, root, backend, bb = make(cfg1, planner, holds=(2,))
+    run_to_end(tree, root)
+    first = bb.attempts[0].grasp
+    tree.tick()
+    run_to_end(tree, root)
+    assert [len(r.failed) for r in planner.given] == [0, 1]
+    memory = planner.given[1]
+    assert memory.failed[0] is first and memory.radius == 0.02 and memory.angle_deg == 40.0
+    assert not memory.allows(first) and bb.attempts[0].grasp is not first
+
+
 def test_only_repeats_of_failed_grasps_left_is_a_named_no_grasp(cfg):
     cfg1 = cfg.with_overrides(cycle={"retries_per_capture": 0})
     tree, root, backend, bb = make(cfg1, ScriptedPlanner((reachable_grasp(z=0.05),)), holds=())

@@ -186,9 +186,13 @@ class PerceptionConfig(_Section):
                             "collisions, search the next k PGAs (PGAs-Net score >= 0.5), and so on")
     fallback_rims: bool = Field(True, description="learned planner: when no PGA gives a clear grasp, search the "
                                 "geometric rule's rim couples (without O-PointNet) in every tile before giving up")
+    max_grasp_width: float = Field(0.08, gt=0.0, le=0.3,
+                                   description="learned planner: the widest rim couple of its searches, m; wider "
+                                               "ones (up to the gripper's stroke) only in the relaxed last search")
     fallback_relaxed: bool = Field(True, description="learned planner: when the rim couples give no clear grasp "
                                    "either, search them with the swept-gripper check alone deciding the fingers' "
-                                   "room, then tilted 10 and 20 deg about their baseline, before giving up")
+                                   "room and the whole stroke, then tilted 10 and 20 deg about their baseline, "
+                                   "before giving up")
     cloud_points: int = Field(1024, ge=64, le=8192, description="points per PGA cloud fed to O-PointNet")
     pga_model: str = Field("perception/models/pgas_net.pt", description="PGAs-Net weights; in a config file a "
                            "relative path is relative to that file (the default: the shipped weights)")

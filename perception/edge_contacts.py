@@ -117,14 +117,14 @@ def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry, k: int | None 
 
 def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray, bin: BinGeometry,
                        cfg: PerceptionConfig, gripper: GripperConfig, near: np.ndarray | None = None,
-                       near_radius: float = 0.004, rim_px: int | None = None, pad_columns: bool = True
-                       ) -> ContactSet:
+                       near_radius: float = 0.004, rim_px: int | None = None, pad_columns: bool = True,
+                       max_width: float | None = None) -> ContactSet:
     """Antipodal contacts on the sides below the rims in ``tile`` (module doc), best first, at most
     ``cfg.max_candidates``. ``scene_points``: the bin's cloud (floor cropped), what the fingers must avoid.
     With ``near`` ((M, 3) points), only rims within ``near_radius`` of one of them in the plane make contacts
     (the learned planner passes O-PointNet's positive points). ``rim_px``: :func:`rim_radius_px` of the frame,
     when the caller has it. ``pad_columns=False``: no column test above the pads (step 4; the pads stay inside
-    the bin's walls)."""
+    the bin's walls). ``max_width``: the widest couple (m), when narrower than the gripper's stroke allows."""
     pts, out, drop = rim_points(frame, tile, bin, rim_px)
     if near is not None:
         near = np.asarray(near, dtype=np.float64).reshape(-1, 3)
@@ -141,6 +141,8 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
         pts, out, depth = pts[sel], out[sel], depth[sel]
     n = len(pts)
     wmin, wmax = gripper.min_width + WIDTH_MARGIN, gripper.max_width - WIDTH_MARGIN
+    if max_width is not None:
+        wmax = min(wmax, float(max_width))
     if n < 2:
         return ContactSet.empty()
     c = pts.copy()

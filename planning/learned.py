@@ -217,7 +217,7 @@ class LearnedPlanner:
             rim_px = rim_radius_px(frame)
             for tile in tiles:
                 cs = find_edge_contacts(frame, tile, pgas.bin_points, bin, pc, self.cfg.gripper, near=P,
-                                        near_radius=LABEL_RADIUS, rim_px=rim_px)
+                                        near_radius=LABEL_RADIUS, rim_px=rim_px, max_width=pc.max_grasp_width)
                 if len(cs.points) == 0:
                     continue
                 _, i = tree.query(cs.points[:, :2])
@@ -344,7 +344,8 @@ class LearnedPlanner:
             found = []
             for tile in order[i:i + pc.top_k]:
                 searched.append(tile.index)
-                cs = find_edge_contacts(frame, tile, pgas.bin_points, bin, pc, self.cfg.gripper, rim_px=rim_px)
+                cs = find_edge_contacts(frame, tile, pgas.bin_points, bin, pc, self.cfg.gripper, rim_px=rim_px,
+                                        max_width=pc.max_grasp_width)
                 for g in reconstruct(cs.points, cs.baselines, cs.widths, cs.scores, tile_index=tile.index):
                     key = grasp_key(g)
                     if key not in seen:
@@ -358,7 +359,8 @@ class LearnedPlanner:
                             repeats: Repeats | None = None) -> tuple[list[Grasp], list[str]]:
         """The relaxed limits, after every other search (``perception.fallback_relaxed``): the rim couples of
         every tile once more, with the room for the fingers left to the swept-gripper check alone (no pad-column
-        pre-check, :func:`perception.edge_contacts.find_edge_contacts`), then the same couples with the approach
+        pre-check, :func:`perception.edge_contacts.find_edge_contacts`) and up to the gripper's whole stroke
+        (not only ``perception.max_grasp_width``), then the same couples with the approach
         tilted about their baseline (:data:`RELAXED_TILTS_DEG`, :func:`planning.grasps.tilted_about_baseline`).
         Stops at the first of these that gives a clear grasp. Returns (the grasps, the searches made)."""
         from perception.edge_contacts import find_edge_contacts, rim_radius_px
@@ -376,7 +378,7 @@ class LearnedPlanner:
                 if key not in seen:
                     seen.add(key)
                     found.append(g)
-        steps = [f"rim couples checked by the swept gripper alone in {len(pgas.tiles)} tiles"]
+        steps = [f"rim couples of the whole stroke checked by the swept gripper alone in {len(pgas.tiles)} tiles"]
         if self._any_clear(found, pgas, bin, repeats):
             return found, steps
         inside = filter_approach_region(found, bin)

@@ -110,3 +110,14 @@ def test_pad_columns_off_leaves_the_fingers_room_to_the_swept_gripper():
     assert keep.sum() > 5
     grasps = reconstruct(relaxed.points[keep], relaxed.baselines[keep], relaxed.widths[keep], relaxed.scores[keep])
     assert (~sweep_collisions(grasps, scene, BIN, GRIP)).sum() > 5
+
+
+def test_max_width_drops_the_wider_couples_only():
+    frame, tile, scene = _scene()
+    full = find_edge_contacts(frame, tile, scene, BIN, CFG, GRIP)
+    capped = find_edge_contacts(frame, tile, scene, BIN, CFG, GRIP, max_width=0.032)
+    assert full.widths.max() > 0.032 and len(capped) > 0
+    assert np.all(capped.widths <= 0.032)
+    # The couples it keeps are couples of the full search.
+    keys = {tuple(np.round(p, 6)) for p in full.points}
+    assert all(tuple(np.round(p, 6)) in keys for p in capped.points) or len(full) >= CFG.max_candidates

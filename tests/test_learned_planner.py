@@ -110,7 +110,7 @@ def test_next_pgas_are_searched_when_the_top_ones_give_no_grasp(monkeypatch):
     monkeypatch.setattr(edge_contacts, "blocked_pads", lambda pads, scene, radius: np.ones(len(pads), bool))
     cs = fallback.detect_contacts(frame, bin, stage)
     assert cs.steps[-2] == "rim couples without O-PointNet in 60 tiles (none clear)"
-    assert cs.steps[-1] == "rim couples checked by the swept gripper alone in 60 tiles"
+    assert cs.steps[-1] == "rim couples of the whole stroke checked by the swept gripper alone in 60 tiles"
     assert first_clear(select_grasps(cs.candidates, bin), stage.bin_points, bin, cfg.gripper, 1)
     # Nothing clear upright (eq. 3's approach lies in the baseline's vertical plane: only grasps leaning out of it
     # count as clear here): the same couples tilted about their baseline, 10 deg first, each search named.

@@ -118,6 +118,7 @@ def test_max_width_drops_the_wider_couples_only():
     capped = find_edge_contacts(frame, tile, scene, BIN, CFG, GRIP, max_width=0.032)
     assert full.widths.max() > 0.032 and len(capped) > 0
     assert np.all(capped.widths <= 0.032)
-    # The couples it keeps are couples of the full search.
+    # The couples it keeps are couples of the full search (which is not cut at max_candidates here).
+    assert len(full) < CFG.max_candidates
     keys = {tuple(np.round(p, 6)) for p in full.points}
-    assert all(tuple(np.round(p, 6)) in keys for p in capped.points) or len(full) >= CFG.max_candidates
+    assert all(tuple(np.round(p, 6)) in keys for p in capped.points)

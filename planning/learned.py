@@ -266,9 +266,8 @@ class LearnedPlanner:
         the approach region and clear of the swept-gripper check, the next PGAs are searched (``next_pgas``):
         a bin whose best two areas hold nothing the gripper can take still has other objects. A grasp that is one
         of ``repeats`` (the tree's failed-grasp memory) does not count as clear: the search goes on past it.
-        ``contacts_s`` is
-        O-PointNet's time; ``grasps_s`` the rest of step 2 (grasps from the positive points, the search for a
-        clear one)."""
+        ``contacts_s`` is O-PointNet's time; ``grasps_s`` the rest of step 2 (grasps from the positive points,
+        the search for a clear one)."""
         pc = self.cfg.perception
         if not pgas.selected:
             return ContactStage((), reason=pgas.reason or "no potential grasp area selected")

@@ -64,6 +64,14 @@ def repeats_of(bb, cycle: CycleConfig) -> selection.Repeats:
     return selection.Repeats(tuple(bb.failed_grasps or ()), cycle.failed_grasp_radius, cycle.failed_grasp_angle)
 
 
+def _takes_repeats(planner) -> bool:
+    """Whether ``planner.detect_contacts`` has a ``repeats`` parameter (False for no planner: a drawn tree)."""
+    try:
+        return "repeats" in inspect.signature(planner.detect_contacts).parameters
+    except (AttributeError, TypeError, ValueError):
+        return False
+
+
 class DetectContacts(py_trees.behaviour.Behaviour):
     """Step 2: contact points and widths in the selected tiles, reconstructed into grasp candidates. A planner
     whose ``detect_contacts`` takes ``repeats`` (the learned one) is given the failed-grasp memory, so that its
@@ -73,7 +81,7 @@ class DetectContacts(py_trees.behaviour.Behaviour):
                  name: str = "Detect contacts"):
         super().__init__(name)
         self.planner, self.bin, self.cycle = planner, bin, cycle if cycle is not None else CycleConfig()
-        self.takes_repeats = "repeats" in inspect.signature(planner.detect_contacts).parameters
+        self.takes_repeats = _takes_repeats(planner)
         self.bb = client(self, reads=("frame", "pgas", "failure", "failed_grasps"), writes=("contacts", "failure"))
 
     def update(self) -> Status:

@@ -150,6 +150,9 @@ class AttemptDiagnostics:
     - ``close_force_n``: summed normal force of the pads' contacts on that object when the close ended.
     - ``width_at_close_m``: the fingers' opening when the close ended.
     - ``held_after_lift``: an object between both pads after the lift (whatever the gripper reported).
+    - ``touched_before_close``: what the arm and gripper touched from the start of the attempt until the close
+      (``body:link``, ``; ``-joined, the target included; ``""``: nothing): where an approach stopped short, what
+      stopped it.
     """
 
     target: str | None = None
@@ -161,6 +164,7 @@ class AttemptDiagnostics:
     close_force_n: float | None = None
     width_at_close_m: float | None = None
     held_after_lift: bool | None = None
+    touched_before_close: str | None = None
 
 
 class SimOracle(abc.ABC):

@@ -336,6 +336,7 @@ class SimOracleImpl(SimOracle):
         self._recording = False
         self._target: int | None = None
         self._hits: set[str] = set()
+        self._touched: set[str] | None = None   # None until an attempt begins
         self._diag = AttemptDiagnostics()
         self.placed_total = 0
         world.step_hooks.hooks.append(self._on_step)
@@ -349,6 +350,7 @@ class SimOracleImpl(SimOracle):
 
     def begin_attempt(self, target_point: np.ndarray | None = None, grasp=None) -> None:
         self._hits = set()
+        self._touched = set()
         self._target = None
         self._diag = AttemptDiagnostics()
         if target_point is not None:
@@ -433,7 +435,9 @@ class SimOracleImpl(SimOracle):
                              width_at_close_m=width)
 
     def diagnostics(self) -> AttemptDiagnostics:
-        return self._diag
+        if self._touched is None:
+            return self._diag
+        return replace(self._diag, touched_before_close="; ".join(sorted(self._touched)))
 
     def _names(self) -> dict[int, str]:
         names = {b: "bin" for b in self.world.bin_bodies}
@@ -452,9 +456,12 @@ class SimOracleImpl(SimOracle):
         links = self.world.link_names
         for c in pts:
             other = c[2]
-            if other == self.world.robot or other == self._target:
+            if other == self.world.robot:
                 continue
-            self._hits.add(f"{names.get(other, f'body{other}')}:{links.get(c[3], c[3])}")
+            touched = f"{names.get(other, f'body{other}')}:{links.get(c[3], c[3])}"
+            self._touched.add(touched if other != self._target else f"target {touched}")
+            if other != self._target:
+                self._hits.add(touched)
 
     def attempt_truth(self) -> AttemptTruth:
         held, _ = self._between_pads()

@@ -99,6 +99,7 @@ class AttemptRow:
     close_force_n: float | None = None
     width_at_close_m: float | None = None
     held_after_lift: bool | None = None
+    touched_before_close: str | None = None
 
 
 @dataclass(frozen=True)

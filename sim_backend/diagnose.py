@@ -19,7 +19,8 @@ in this order:
 
 The report counts the causes (most frequent first) and gives the success rate by the target's mass, the
 approach's tilt from vertical, the pads' depth below the object's top and the object's true extent against the
-grasp's width, with a picture of each (``diagnose.png``).
+grasp's width, with a picture of each (``diagnose.png``); and, for the approaches that stopped short ("arm
+blocked"), what they touched (:func:`touched_kinds`).
 """
 
 from __future__ import annotations
@@ -74,6 +75,7 @@ def load_attempts(folder: Path) -> list[dict]:
             for k in ("success", "collision", "held_at_close", "held_after_lift"):
                 a[k] = _bool(r.get(k, ""))
             a["target"] = r.get("target") or None
+            a["touched_before_close"] = r.get("touched_before_close") if "touched_before_close" in r else None
             ext, w = a["extent_m"], a["grasp_width_m"]
             a["extent_ratio"] = ext / w if ext is not None and w else None
             rows.append(a)
@@ -124,8 +126,28 @@ def diagnose(rows: list[dict]) -> dict:
                              "success_rate": metrics.success_rate(sum(bool(a["success"]) for a in sel), len(sel))})
         factors[col] = {"label": label, "bins": bins}
     held = [a["close_force_n"] for a in rows if a["held_at_close"] and a["close_force_n"] is not None]
+    blocked: dict[str, int] = {}
+    for a in rows:
+        if cause(a) == "arm blocked" and a.get("touched_before_close") is not None:
+            for what in touched_kinds(a["touched_before_close"]):
+                blocked[what] = blocked.get(what, 0) + 1
     return {"attempts": len(rows), "failures": sum(counts.values()), "causes": ranked, "factors": factors,
-            "close_force_n_p5_p50_p95": [float(np.percentile(held, q)) for q in (5, 50, 95)] if held else None}
+            "close_force_n_p5_p50_p95": [float(np.percentile(held, q)) for q in (5, 50, 95)] if held else None,
+            "arm_blocked_touched": dict(sorted(blocked.items(), key=lambda kv: (-kv[1], kv[0])))}
+
+
+def touched_kinds(touched: str) -> tuple[str, ...]:
+    """What an attempt touched before the close (``AttemptDiagnostics.touched_before_close``), as kinds of
+    contact: ``"<the target|another object|bin|ground|place_bin> with the <finger|palm/arm>"``, each kind once;
+    ``("nothing",)`` when it touched nothing."""
+    kinds = set()
+    for item in filter(None, (t.strip() for t in touched.split(";"))):
+        target = item.startswith("target ")
+        body, _, link = item.removeprefix("target ").partition(":")
+        what = "the target" if target else (body if body in ("bin", "ground", "place_bin") else "another object")
+        part = "finger" if "finger" in link else "palm/arm"
+        kinds.add(f"{what} with the {part}")
+    return tuple(sorted(kinds)) or ("nothing",)
 
 
 def _edge(v: float) -> str:
@@ -143,6 +165,9 @@ def report_md(d: dict) -> str:
     if d["close_force_n_p5_p50_p95"]:
         p5, p50, p95 = d["close_force_n_p5_p50_p95"]
         lines += ["", f"pad force on the held object at the close: p5 {p5:.1f} N, p50 {p50:.1f} N, p95 {p95:.1f} N"]
+    if d.get("arm_blocked_touched"):
+        lines += ["", "| an approach stopped short (arm blocked) touched | attempts |", "|---|---|"]
+        lines += [f"| {what} | {k} |" for what, k in d["arm_blocked_touched"].items()]
     return "\n".join(lines)
 
 

@@ -51,6 +51,24 @@ def test_causes_are_counted_most_frequent_first_and_factors_binned():
     assert set(d["causes"]) <= set(CAUSES)
 
 
+def test_what_a_blocked_approach_touched_is_counted_by_kind():
+    from sim_backend.diagnose import touched_kinds
+
+    assert touched_kinds("target ru1:finger_left; target ru1:finger_right") == ("the target with the finger",)
+    assert touched_kinds("bin:link6; ru2:finger_left; ground:palm") == (
+        "another object with the finger", "bin with the palm/arm", "ground with the palm/arm")
+    assert touched_kinds("") == ("nothing",)
+    blocked = dict(outcome="collision", reason="Approach: joint 2 still 0.02 rad ... arm blocked", held_at_close=None)
+    rows = [_row(touched_before_close="bin:link6", **blocked), _row(touched_before_close="target a:finger_left",
+                                                                    **blocked),
+            _row(touched_before_close="target b:finger_right; bin:link5", **blocked),
+            _row(touched_before_close="ground:link6"),            # not blocked: not counted
+            _row(touched_before_close=None, **blocked)]           # an old folder: not measured
+    d = diagnose(rows)
+    assert d["arm_blocked_touched"] == {"bin with the palm/arm": 2, "the target with the finger": 2}
+    assert "| bin with the palm/arm | 2 |" in report_md(d)
+
+
 @pytest.mark.sim
 @pytest.mark.slow
 def test_a_sim_round_records_what_the_simulator_knew_about_each_attempt(tmp_path):
@@ -64,6 +82,7 @@ def test_a_sim_round_records_what_the_simulator_knew_about_each_attempt(tmp_path
     assert executed, "no attempt reached the close"
     for a in executed:
         assert 0.0 <= a["approach_tilt_deg"] <= 90.0 and a["grasp_width_m"] > 0
+        assert a["touched_before_close"] is not None   # measured ("" when nothing was touched)
         if a["success"]:  # a pick: the pads held its object at the close and after the lift
             assert a["held_at_close"] and a["held_after_lift"] and a["close_force_n"] > 0 and a["target"]
     md = write_diagnosis(folder)

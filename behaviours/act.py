@@ -166,7 +166,8 @@ class NextCandidate(py_trees.behaviour.Behaviour):
         self.bb.candidate_index = i
         if self.bb.attempts:
             return fail(self, self.bb, OutcomeKind.MISSED, "no further candidate to try")
-        return fail(self, self.bb, OutcomeKind.UNREACHABLE, f"none of {len(ranked)} candidates is reachable ({last_err})")
+        return fail(self, self.bb, OutcomeKind.UNREACHABLE,
+                    f"none of {len(ranked)} candidates is reachable ({last_err})")
 
 
 class RememberFailedGrasp(py_trees.behaviour.Behaviour):

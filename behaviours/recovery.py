@@ -22,9 +22,10 @@ POLL_S = 0.002
 
 
 class BackOutOfBin(py_trees.behaviour.Behaviour):
-    """If the TCP is over the bin and below the lift height above its walls (:func:`planning.motion.back_out_pose`),
-    move straight up to that height (at ``motion.approach_speed``, ``motion.linear_accel``), so that a joint move home then
-    starts clear of the clutter. SUCCESS at once when the TCP is elsewhere already.
+    """If the TCP is over the bin and below the lift height above its walls
+    (:func:`planning.motion.back_out_pose`), move straight up to that height (at ``motion.approach_speed``,
+    ``motion.linear_accel``), so that a joint move home then starts clear of the clutter. SUCCESS at once when
+    the TCP is elsewhere already.
 
     FAILURE when the move fails, when ``operator`` (a :class:`cell.operator.OperatorCommands`, or None) asks
     for an abort, or when the move has not finished within ``timeout_s``; the last two stop the arm. The reason is

@@ -332,7 +332,7 @@ class LearnedPlanner:
         """The last search before "no grasp" (``perception.fallback_rims``): the geometric rule's rim couples,
         without O-PointNet's restriction, in every tile, best PGAs-Net score first, ``top_k`` tiles at a time,
         until one group gives a grasp clear for the gripper. Returns (its grasps, the tiles searched)."""
-        from perception.edge_contacts import find_edge_contacts, rim_radius_px
+        from perception.edge_contacts import rim_radius_px
 
         pc = self.cfg.perception
         order = sorted(pgas.tiles, key=lambda t: (-t.score, t.index))
@@ -340,19 +340,30 @@ class LearnedPlanner:
         seen: set[tuple[int, ...]] = set()
         searched: list[int] = []
         for i in range(0, len(order), pc.top_k):
-            found = []
-            for tile in order[i:i + pc.top_k]:
-                searched.append(tile.index)
-                cs = find_edge_contacts(frame, tile, pgas.bin_points, bin, pc, self.cfg.gripper, rim_px=rim_px,
-                                        max_width=pc.max_grasp_width)
-                for g in reconstruct(cs.points, cs.baselines, cs.widths, cs.scores, tile_index=tile.index):
-                    key = grasp_key(g)
-                    if key not in seen:
-                        seen.add(key)
-                        found.append(g)
+            group = order[i:i + pc.top_k]
+            searched += [tile.index for tile in group]
+            found = self._rim_couples(frame, bin, pgas, group, rim_px, seen, max_width=pc.max_grasp_width)
             if self._any_clear(found, pgas, bin, repeats):
                 return found, searched
         return [], searched
+
+    def _rim_couples(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage, tiles, rim_px: int,
+                     seen: set[tuple[int, ...]], **rule) -> list[Grasp]:
+        """The geometric rule's rim couples of ``tiles`` (without O-PointNet) as grasps, each once: ``seen``
+        holds the keys (:func:`planning.grasps.grasp_key`) of those already found and is added to. ``rule``:
+        options of :func:`perception.edge_contacts.find_edge_contacts` (``max_width``, ``pad_columns``)."""
+        from perception.edge_contacts import find_edge_contacts
+
+        found: list[Grasp] = []
+        for tile in tiles:
+            cs = find_edge_contacts(frame, tile, pgas.bin_points, bin, self.cfg.perception, self.cfg.gripper,
+                                    rim_px=rim_px, **rule)
+            for g in reconstruct(cs.points, cs.baselines, cs.widths, cs.scores, tile_index=tile.index):
+                key = grasp_key(g)
+                if key not in seen:
+                    seen.add(key)
+                    found.append(g)
+        return found
 
     def _relaxed_everywhere(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage,
                             repeats: Repeats | None = None) -> tuple[list[Grasp], list[str]]:
@@ -362,21 +373,11 @@ class LearnedPlanner:
         (not only ``perception.max_grasp_width``), then the same couples with the approach
         tilted about their baseline (:data:`RELAXED_TILTS_DEG`, :func:`planning.grasps.tilted_about_baseline`).
         Stops at the first of these that gives a clear grasp. Returns (the grasps, the searches made)."""
-        from perception.edge_contacts import find_edge_contacts, rim_radius_px
+        from perception.edge_contacts import rim_radius_px
         from planning.selection import filter_approach_region
 
-        pc = self.cfg.perception
-        rim_px = rim_radius_px(frame)
-        seen: set[tuple[int, ...]] = set()
-        found: list[Grasp] = []
-        for tile in sorted(pgas.tiles, key=lambda t: (-t.score, t.index)):
-            cs = find_edge_contacts(frame, tile, pgas.bin_points, bin, pc, self.cfg.gripper, rim_px=rim_px,
-                                    pad_columns=False)
-            for g in reconstruct(cs.points, cs.baselines, cs.widths, cs.scores, tile_index=tile.index):
-                key = grasp_key(g)
-                if key not in seen:
-                    seen.add(key)
-                    found.append(g)
+        order = sorted(pgas.tiles, key=lambda t: (-t.score, t.index))
+        found = self._rim_couples(frame, bin, pgas, order, rim_radius_px(frame), set(), pad_columns=False)
         steps = [f"rim couples of the whole stroke checked by the swept gripper alone in {len(pgas.tiles)} tiles"]
         if self._any_clear(found, pgas, bin, repeats):
             return found, steps

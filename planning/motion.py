@@ -252,7 +252,7 @@ def back_out_pose(T_base_tcp: np.ndarray, bin: BinGeometry, lift_height: float) 
     move home can start from where it is)."""
     T = np.asarray(T_base_tcp, dtype=float)
     c = np.asarray(bin.center, dtype=float)
-    top = c[2] + bin.wall_height
+    top = bin.top_z
     over = (abs(T[0, 3] - c[0]) <= bin.size_x / 2 + OVER_BIN_MARGIN
             and abs(T[1, 3] - c[1]) <= bin.size_y / 2 + OVER_BIN_MARGIN)
     if not over or T[2, 3] >= top + lift_height - 1e-3:

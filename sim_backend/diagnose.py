@@ -75,7 +75,7 @@ def load_attempts(folder: Path) -> list[dict]:
             for k in ("success", "collision", "held_at_close", "held_after_lift"):
                 a[k] = _bool(r.get(k, ""))
             a["target"] = r.get("target") or None
-            a["touched_before_close"] = r.get("touched_before_close") if "touched_before_close" in r else None
+            a["touched_before_close"] = r.get("touched_before_close")  # None in folders made before the column
             ext, w = a["extent_m"], a["grasp_width_m"]
             a["extent_ratio"] = ext / w if ext is not None and w else None
             rows.append(a)

@@ -2,9 +2,10 @@
 
 In the grasp frame (origin at the grasp centre between the pads, x = baseline b, z = approach a pointing into
 the object) the open gripper is a few boxes: two fingers whose inner faces stand
-``approach_clearance`` outside the contacts, and the palm ``finger_length`` behind the pad centres. The
-gripper reaches the grasp by moving along +z from the pre-grasp, so everything it sweeps is each box extended
-back along -z. A grasp is free when no obstacle point lies in any swept box: the scene (every object, the
+``approach_clearance`` outside the contacts, and the palm ``finger_length`` behind the pad centres; behind the
+flange (``d`` behind the pad centres) the arm's wrist is a cylinder about the approach axis. The gripper
+reaches the grasp by moving along +z from the pre-grasp, so everything it sweeps is each shape extended back
+along -z. A grasp is free when no obstacle point lies in any swept box: the scene (every object, the
 target included, so an object wider below its contacts or taller than the fingers is caught too), the inner
 faces of the bin's walls and its floor.
 """
@@ -22,6 +23,9 @@ from cell.types import BinGeometry, Grasp
 FINGER_TIP = 0.006
 #: How far back along the approach the sweep is checked (m): beyond it the arm is above the bin.
 SWEEP_BACK = 0.30
+#: Radius of the arm's wrist behind the flange (m): the wrist 3 housing of a UR arm is at most 90 mm across
+#: (the sim twin's is 80 mm). Wider than a slim gripper body, it meets a wall the palm clears.
+WRIST_RADIUS = 0.045
 #: Sampling step of the wall and floor obstacle points (m); the floor finer, finger tips come close to it.
 WALL_STEP = 0.008
 FLOOR_STEP = 0.004
@@ -54,7 +58,8 @@ def bin_obstacle_points(bin: BinGeometry) -> np.ndarray:
 
 
 def gripper_boxes(gripper: GripperConfig, width: float) -> np.ndarray:
-    """(3, 2, 3) boxes [lo, hi] in the grasp frame: left finger, right finger, palm; swept back along -z."""
+    """(4, 2, 3) boxes [lo, hi] in the grasp frame: left finger, right finger, palm, and the wrist's bounding box
+    (the wrist itself is the cylinder inscribed in it about z, :data:`WRIST_SHAPE`); swept back along -z."""
     c = gripper.approach_clearance
     t = gripper.finger_thickness
     fy = gripper.finger_width / 2
@@ -66,7 +71,13 @@ def gripper_boxes(gripper: GripperConfig, width: float) -> np.ndarray:
     ]
     px, py = gripper.palm_width / 2, gripper.palm_thickness / 2
     palm = [[-max(px, inner + t), -py, back], [max(px, inner + t), py, -gripper.finger_length]]
-    return np.array(fingers + [palm], dtype=float)
+    r = WRIST_RADIUS
+    wrist = [[-r, -r, back], [r, r, -gripper.d]]
+    return np.array(fingers + [palm, wrist], dtype=float)
+
+
+#: Index of the box of :func:`gripper_boxes` that stands for a cylinder about the approach axis (the wrist).
+WRIST_SHAPE = 3
 
 
 def _voxel_thin(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -141,8 +152,14 @@ def _any_inside(obstacles: np.ndarray, centres: np.ndarray, rots: np.ndarray, bo
         if not near.any():
             continue
         local = (cand[near] - centres[k]) @ rots[k]  # R^T (p - c), row-wise
-        for b in range(3):
-            if np.all((local >= boxes[k, b, 0]) & (local <= boxes[k, b, 1]), axis=1).any():
+        for b in range(boxes.shape[1]):
+            lo, hi = boxes[k, b, 0], boxes[k, b, 1]
+            inside = np.all((local >= lo) & (local <= hi), axis=1)
+            if b == WRIST_SHAPE:  # the cylinder inscribed in the box, about its z axis
+                r = 0.5 * (hi[0] - lo[0])
+                inside &= ((local[:, 0] - 0.5 * (hi[0] + lo[0])) ** 2 + (local[:, 1] - 0.5 * (hi[1] + lo[1])) ** 2
+                           <= r * r)
+            if inside.any():
                 hit[k] = True
                 break
     return hit

@@ -53,9 +53,37 @@ def test_the_box_search_agrees_with_testing_every_point():
     want = np.zeros(K, dtype=bool)
     for k in range(K):
         local = (obstacles - centres[k]) @ rots[k]
-        want[k] = any(np.all((local >= boxes[k, b, 0]) & (local <= boxes[k, b, 1]), axis=1).any() for b in range(3))
+        in_box = [np.all((local >= boxes[k, b, 0]) & (local <= boxes[k, b, 1]), axis=1) for b in range(4)]
+        in_wrist = (np.hypot(local[:, 0], local[:, 1]) <= collision.WRIST_RADIUS) & (local[:, 2] >= boxes[k, 3, 0, 2]) \
+            & (local[:, 2] <= boxes[k, 3, 1, 2])
+        want[k] = any(m.any() for m in in_box[:3]) or in_wrist.any()
     assert 0 < want.sum() < K   # both answers occur
     np.testing.assert_array_equal(got, want)
+
+
+def test_the_wrist_behind_the_flange_meets_a_wall_that_the_slim_palm_clears():
+    """A low grasp beside a wall, closing along it: the palm (25 mm to each side) and the fingers clear the wall,
+    the round wrist (45 mm) behind the flange does not; a little further from the wall, or higher, it clears."""
+    wall_y = BIN.center[1] + BIN.size_y / 2
+    empty = np.zeros((0, 3))
+    low = _top_down(0.70, 0.03, z=0.015)
+    beside = Grasp(contact=low.contact + [0.0, wall_y - 0.035, 0.0], width=0.03, approach=low.approach,
+                   baseline=low.baseline)
+    assert collision.sweep_collisions([beside], empty, BIN, GRIP)[0]
+    # Without the wrist the same grasp is clear: the palm and fingers alone do not reach the wall.
+    boxes = collision.gripper_boxes(GRIP, 0.03)[:3].astype(np.float32)
+    boxes[:, 0] -= collision.BIN_MARGIN
+    boxes[:, 1] += collision.BIN_MARGIN
+    walls = collision.bin_obstacle_points(BIN).astype(np.float32)
+    assert not collision._any_inside(walls, np.array([beside.center], np.float32), beside.rotation[None].astype(np.float32),
+                                     boxes[None])[0]
+    # 6 cm from the wall, or with the flange above the wall's top, the wrist clears it.
+    away = Grasp(contact=low.contact + [0.0, wall_y - 0.06, 0.0], width=0.03, approach=low.approach,
+                 baseline=low.baseline)
+    assert not collision.sweep_collisions([away], empty, BIN, GRIP)[0]
+    high = Grasp(contact=beside.contact + [0.0, 0.0, BIN.wall_height - GRIP.d + 0.02 - 0.015], width=0.03,
+                 approach=low.approach, baseline=low.baseline)
+    assert not collision.sweep_collisions([high], empty, BIN, GRIP)[0]
 
 
 def test_first_clear_keeps_the_order_and_asks_once_per_grasp_of_one_cloud(monkeypatch):

@@ -198,6 +198,12 @@ class PerceptionConfig(_Section):
                            "relative path is relative to that file (the default: the shipped weights)")
     contact_model: str = Field("perception/models/o_pointnet.pt", description="O-PointNet weights; relative "
                                "like pga_model")
+    ranking: Literal["height", "outcome"] = Field(
+        "height", description="learned planner: how its grasps are ranked; height: the paper's rule, the highest "
+                              "first; outcome: by the grasp-quality model's probability of holding "
+                              "(perception/grasp_quality.py), the highest first among equal ones")
+    quality_model: str = Field("perception/models/grasp_quality.pt",
+                               description="grasp-quality weights (ranking = outcome); relative like pga_model")
 
     @model_validator(mode="after")
     def _angles(self) -> "PerceptionConfig":
@@ -513,7 +519,8 @@ def parse_config(data: dict, source: str = "<dict>") -> CellConfig:
 
 
 #: Fields that name files or folders: a relative value in a config file is relative to that file.
-PATH_FIELDS = (("perception", "pga_model"), ("perception", "contact_model"), ("logging", "directory"))
+PATH_FIELDS = (("perception", "pga_model"), ("perception", "contact_model"), ("perception", "quality_model"),
+               ("logging", "directory"))
 
 
 def _paths_relative_to(data: dict, folder: Path) -> dict:

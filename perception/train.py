@@ -1,11 +1,13 @@
-"""``python -m perception.train pga|contacts``: train PGAs-Net or O-PointNet on data sets made by
-``python -m sim_backend.datagen``.
+"""``python -m perception.train pga|contacts|quality``: train PGAs-Net, O-PointNet or the grasp-quality model on
+data sets made by ``python -m sim_backend.datagen``.
 
 Paper defaults: PGAs-Net SGD with momentum 0.9, batch 64, no learning-rate decay (50 epochs in the paper);
-O-PointNet Adam 1e-3 (betas 0.9/0.999), batch 8 (26 epochs in the paper). Seeded; a checkpoint is written
+O-PointNet Adam 1e-3 (betas 0.9/0.999), batch 8 (26 epochs in the paper). The grasp-quality model
+(:mod:`perception.grasp_quality`, not in the paper) learns whether an executed grasp held, from an outcomes data
+set, with Adam 1e-3, batch 64. Seeded; a checkpoint is written
 after every epoch (``OUT/checkpoint.pt``) and a run started again with the same ``--out`` resumes from it
 (``--restart`` starts over). CPU by default, the GPU with ``--device cuda``. At the end ``OUT`` holds the
-weights (``pgas_net.pt`` / ``o_pointnet.pt``), ``model_card.json`` and ``model_card.md``: the exact command,
+weights (``pgas_net.pt`` / ``o_pointnet.pt`` / ``grasp_quality.pt``), ``model_card.json`` and ``model_card.md``: the exact command,
 data-set sizes, seed, epochs, training time and the validation metrics.
 """
 
@@ -27,11 +29,14 @@ from cell.config import CellConfig
 from cell.errors import CellError
 from perception.metrics import binary_metrics
 
-ARCH = {"pga": "pgas_net", "contacts": "o_pointnet"}
+ARCH = {"pga": "pgas_net", "contacts": "o_pointnet", "quality": "grasp_quality"}
 DEFAULTS = {
     "pga": {"epochs": 50, "batch": 64, "lr": 0.01},
     "contacts": {"epochs": 26, "batch": 8, "lr": 1e-3},
+    "quality": {"epochs": 40, "batch": 64, "lr": 1e-3},
 }
+#: What each kind trains on (the data set kind of ``python -m sim_backend.datagen``).
+DATA_KIND = {"pga": "pga", "contacts": "contacts", "quality": "outcomes"}
 #: O-PointNet as shipped: lighter than PointNet++'s ScanNet settings so it trains and runs on 2 CPU cores.
 CONTACT_HPARAMS = {"in_features": 4, "npoints": [256, 64, 16], "k": 16, "radii": [0.01, 0.025, 0.05]}
 #: Largest weight of the rare positive points in the score loss.
@@ -97,7 +102,69 @@ def load_contacts(directory: str | Path, n_points: int, max_samples: int | None 
                      "positive_fraction": float(l.mean()), "n_points": n_points, "floor_z": floor}
 
 
+def _w_max(manifest: dict) -> float:
+    try:
+        return float(manifest["config"]["cell"]["gripper"]["max_width"])
+    except (KeyError, TypeError):
+        return float(CellConfig().gripper.max_width)
+
+
+def load_quality(directory: str | Path, max_samples: int | None = None) -> tuple[tuple, np.ndarray, dict]:
+    """``((points (G, N, 3), scalars (G, 3)), held (G,), info)`` of the executed grasps of an outcomes data set,
+    as :func:`perception.grasp_quality.grasp_inputs` makes them at run time; ``info`` also holds the per-grasp
+    ``scene_id``, ``perturb_index`` and ``rank`` (for the scene-choice figure of :func:`evaluate`)."""
+    from perception.dataset import open_dataset
+    from perception.grasp_quality import inputs_from_local
+
+    ds = open_dataset(directory)
+    if ds.kind != "outcomes":
+        raise CellError(f"{directory} holds a {ds.kind!r} data set; the grasp-quality model trains on one made by "
+                        "`python -m sim_backend.datagen outcomes`")
+    a = ds.arrays("executed", "held", "local_points", "local_mask", "width", "approach", "center", "scene_id",
+                  "perturb_index", "rank")
+    keep = np.flatnonzero(a["executed"].astype(bool))
+    if max_samples is not None:
+        keep = keep[:max_samples]
+    if not len(keep):
+        raise CellError(f"{directory} has no executed grasps to learn from")
+    pts, sc = inputs_from_local(a["local_points"][keep], a["local_mask"][keep], a["width"][keep],
+                                a["approach"][keep], a["center"][keep], _floor_z(ds.manifest), _w_max(ds.manifest))
+    y = a["held"][keep].astype(np.float32)
+    info = {"dir": str(directory), "samples": int(len(y)), "scenes": ds.manifest.get("scenes"),
+            "positive_fraction": float(y.mean()), "not_executed": int(len(a["held"]) - len(keep))}
+    groups = {k: a[k][keep] for k in ("scene_id", "perturb_index", "rank")}
+    return (pts, sc), y, {**info, "_groups": groups}
+
+
+def scene_choice(y: np.ndarray, scores: np.ndarray, groups: dict) -> dict:
+    """Per scene, among the planner's own executed grasps (``perturb_index`` 0): how often the grasp the
+    selection ranks first held, against the one the model ranks first (scenes with at least two of them)."""
+    first, chosen, n = 0, 0, 0
+    own = groups["perturb_index"] == 0
+    for s in np.unique(groups["scene_id"][own]):
+        idx = np.flatnonzero(own & (groups["scene_id"] == s))
+        if len(idx) < 2:
+            continue
+        n += 1
+        first += int(y[idx[np.argmin(groups["rank"][idx])]] > 0)
+        chosen += int(y[idx[np.argmax(scores[idx])]] > 0)
+    return {"scenes": n, "rank0_held": first / n if n else None, "model_choice_held": chosen / n if n else None}
+
+
+def _rows(x, sel):
+    """Rows ``sel`` of a kind's inputs (an array, or a tuple of arrays for the quality model)."""
+    return tuple(v[sel] for v in x) if isinstance(x, tuple) else x[sel]
+
+
+def _tensors(x, dev):
+    return tuple(torch.from_numpy(v).to(dev) for v in x) if isinstance(x, tuple) else (torch.from_numpy(x).to(dev),)
+
+
 # ------------------------------------------------------------------------------------------------------ models
+#: The grasp-quality model as shipped (perception/grasp_quality.py).
+QUALITY_HPARAMS = {"widths": [32, 64, 128], "head": 64, "dropout": 0.2}
+
+
 def make_model(kind: str, tile_pixels: int = 32) -> tuple[torch.nn.Module, dict]:
     if kind == "pga":
         from perception.pgas_net import PGAsNet
@@ -105,6 +172,10 @@ def make_model(kind: str, tile_pixels: int = 32) -> tuple[torch.nn.Module, dict]
         hp = {"tile_pixels": tile_pixels}
         return PGAsNet(**hp), hp
     from perception.weights import build
+
+    if kind == "quality":
+        hp = dict(QUALITY_HPARAMS)
+        return build("grasp_quality", hp), hp
 
     hp = dict(CONTACT_HPARAMS)
     return build("o_pointnet", hp), hp
@@ -121,6 +192,17 @@ def evaluate(kind: str, model: torch.nn.Module, data: tuple, device, batch: int 
             for i in range(0, len(x), batch):
                 scores.append(torch.sigmoid(model(torch.from_numpy(x[i:i + batch]).to(device))).cpu().numpy())
             m = binary_metrics(y, np.concatenate(scores))
+        elif kind == "quality":
+            from perception.grasp_quality import roc_auc
+
+            x, y = data[:2]
+            for i in range(0, len(y), batch):
+                scores.append(torch.sigmoid(model(*_tensors(_rows(x, slice(i, i + batch)), device))).cpu().numpy())
+            s = np.concatenate(scores)
+            m = binary_metrics(y, s)
+            m["roc_auc"] = roc_auc(y, s)
+            if len(data) > 2:
+                m["scene_choice"] = scene_choice(y, s, data[2])
         else:
             x, y, w = data
             b = max(1, batch // 32)
@@ -137,9 +219,9 @@ def evaluate(kind: str, model: torch.nn.Module, data: tuple, device, batch: int 
 
 
 def _loss(kind: str, model, xb, yb, wb, pos_weight):
-    if kind == "pga":
-        return F.binary_cross_entropy_with_logits(model(xb), yb, pos_weight=pos_weight)
-    s, wl = model(xb)
+    if kind in ("pga", "quality"):
+        return F.binary_cross_entropy_with_logits(model(*xb), yb, pos_weight=pos_weight)
+    s, wl = model(*xb)
     loss = F.binary_cross_entropy_with_logits(s, yb, pos_weight=pos_weight)
     pos = yb > 0
     if pos.any():
@@ -177,13 +259,21 @@ def train(kind: str, data: str, val: str | None, out: str | Path, epochs: int | 
         x, y, info = load_pga(data, max_samples)
         val_data = load_pga(val)[:2] if val else None
         tile_pixels = x.shape[-1]
+    elif kind == "quality":
+        x, y, info = load_quality(data, max_samples)
+        info.pop("_groups")
+        val_data = None
+        if val:
+            vx, vy, vinfo = load_quality(val)
+            val_data = (vx, vy, vinfo.pop("_groups"))
+        tile_pixels = 32
     else:
         x, y, w, info = load_contacts(data, n_points, max_samples)
         val_data = load_contacts(val, n_points)[:3] if val else None
         tile_pixels = 32
     val_info = None
     if val:
-        val_info = {"dir": val, "samples": int(len(val_data[0]))}
+        val_info = {"dir": val, "samples": int(len(val_data[1]))}
     load_s = time.perf_counter() - t_load
     model, hp = make_model(kind, tile_pixels)
     model.to(dev)
@@ -194,7 +284,7 @@ def train(kind: str, data: str, val: str | None, out: str | Path, epochs: int | 
         raise CellError(f"--pos-weight must be in (0, {MAX_POS_WEIGHT}], got {pos_weight}")
     auto_weight = min(MAX_POS_WEIGHT, (1 - pos_frac) / max(pos_frac, 1e-6))
     pos_weight = torch.tensor(auto_weight if pos_weight is None else float(pos_weight), device=dev)
-    run_key = {"kind": kind, "data": str(data), "samples": int(len(x)), "batch": batch, "lr": lr, "seed": seed,
+    run_key = {"kind": kind, "data": str(data), "samples": int(len(y)), "batch": batch, "lr": lr, "seed": seed,
                "hparams": hp}
     if abs(float(pos_weight) - auto_weight) > 1e-9:  # older checkpoints (automatic weight) keep their key
         run_key["pos_weight"] = round(float(pos_weight), 6)
@@ -211,7 +301,7 @@ def train(kind: str, data: str, val: str | None, out: str | Path, epochs: int | 
         rng = np.random.default_rng(seed + start)
         torch.manual_seed(seed + start)
         print(f"resuming {kind} training at epoch {start + 1} from {ckpt}")
-    n = len(x)
+    n = len(y)
     for epoch in range(start, epochs):
         t0 = time.perf_counter()
         model.train()
@@ -220,7 +310,9 @@ def train(kind: str, data: str, val: str | None, out: str | Path, epochs: int | 
         total = 0.0
         for i in bar:
             sel = order[i:i + batch]
-            xb = torch.from_numpy(x[sel]).to(dev)
+            if len(sel) < 2 and kind == "quality":  # batch norm needs two grasps
+                continue
+            xb = _tensors(_rows(x, sel), dev)
             yb = torch.from_numpy(y[sel]).to(dev)
             wb = torch.from_numpy(w[sel]).to(dev) if kind == "contacts" else None
             loss = _loss(kind, model, xb, yb, wb, pos_weight)
@@ -234,6 +326,8 @@ def train(kind: str, data: str, val: str | None, out: str | Path, epochs: int | 
         if val_data is not None:
             m = evaluate(kind, model, val_data, dev)
             entry.update({k: m[k] for k in ("accuracy", "precision", "recall", "f1", "average_precision")})
+            if kind == "quality":
+                entry["roc_auc"] = m["roc_auc"]
             if kind == "contacts":
                 entry["width_class_accuracy"] = m["width_class_accuracy"]
         history.append(entry)
@@ -255,6 +349,10 @@ def train(kind: str, data: str, val: str | None, out: str | Path, epochs: int | 
     meta = {"w_max": CellConfig().gripper.max_width, "card": {k: card[k] for k in ("command", "seed", "epochs")}}
     if kind == "contacts":
         meta["n_points"] = n_points
+    if kind == "quality":
+        from perception.grasp_quality import LOCAL_RADIUS, QUALITY_POINTS
+
+        meta.update(n_points=QUALITY_POINTS, radius=LOCAL_RADIUS)
     weights = save_weights(model, ARCH[kind], hp, out / f"{ARCH[kind]}.pt", meta=meta, half=kind == "pga")
     card["weights"] = weights.name
     card["weights_bytes"] = weights.stat().st_size
@@ -270,7 +368,12 @@ def _fmt(v) -> str:
 def model_card_md(card: dict) -> str:
     m = card.get("val_metrics") or {}
     rows = [f"| {k} | {_fmt(m.get(k))} |" for k in ("accuracy", "precision", "recall", "f1", "average_precision",
-                                                   "width_class_accuracy") if k in m]
+                                                   "roc_auc", "width_class_accuracy") if k in m]
+    sc = m.get("scene_choice")
+    if sc:
+        rows.append(f"| held, the selection's first grasp of each scene ({sc['scenes']} scenes) | "
+                    f"{_fmt(sc['rank0_held'])} |")
+        rows.append(f"| held, the model's first choice among the same grasps | {_fmt(sc['model_choice_held'])} |")
     return "\n".join([
         f"# Model card: {card['network']}", "",
         f"- Command: `{card['command']}`",
@@ -287,8 +390,9 @@ def build_parser() -> argparse.ArgumentParser:
     from cell.cli_style import add_quiet, parser
 
     p = parser("python -m perception.train", __doc__.split(":", 1)[1].strip())
-    p.add_argument("kind", choices=("pga", "contacts"), help="pga: PGAs-Net on depth tiles; contacts: O-PointNet "
-                                                             "on PGA point clouds")
+    p.add_argument("kind", choices=("pga", "contacts", "quality"),
+                   help="pga: PGAs-Net on depth tiles; contacts: O-PointNet on PGA point clouds; quality: the "
+                        "grasp-quality model on executed grasps (an outcomes data set)")
     p.add_argument("--data", required=True, help="training data set (made on training objects)")
     p.add_argument("--val", default=None, help="validation data set (made on validation objects; default: none, "
                                                "no validation metrics)")

@@ -1,6 +1,6 @@
 """Saving and loading the networks' weights, with errors that name the file and how to get or rebuild it.
 
-A weights file is a ``torch.save`` dict: ``format``, ``arch`` ("pgas_net" or "o_pointnet"), ``hparams`` (the
+A weights file is a ``torch.save`` dict: ``format``, ``arch`` ("pgas_net", "o_pointnet" or "grasp_quality"), ``hparams`` (the
 constructor arguments), ``state_dict`` and ``meta`` (free-form: the model card's numbers). Loading checks each.
 """
 
@@ -17,6 +17,7 @@ FORMAT = "binpick-weights/1"
 TRAIN_HINT = {
     "pgas_net": "python -m perception.train pga --data DIR --out DIR",
     "o_pointnet": "python -m perception.train contacts --data DIR --out DIR",
+    "grasp_quality": "python -m perception.train quality --data DIR --out DIR",
 }
 
 
@@ -37,6 +38,13 @@ def build(arch: str, hparams: dict) -> torch.nn.Module:
             if key in hp:
                 hp[key] = tuple(hp[key])
         return OPointNet(**hp)
+    if arch == "grasp_quality":
+        from perception.grasp_quality import GraspQualityNet
+
+        hp = dict(hparams)
+        if "widths" in hp:
+            hp["widths"] = tuple(hp["widths"])
+        return GraspQualityNet(**hp)
     raise WeightsError(f"unknown network {arch!r}")
 
 

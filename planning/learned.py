@@ -104,6 +104,10 @@ class LearnedPlanner:
         # ~1e-5, float sums in another order).
         self.pga_net = self.pga_net.to(memory_format=torch.channels_last)
         self.w_max = float(self.contact_meta.get("w_max", cfg.gripper.max_width))
+        self.quality_net = None
+        if pc.ranking == "outcome":
+            self.quality_net, self.quality_meta = load_weights(model_path(pc.quality_model), "grasp_quality",
+                                                               field="perception.quality_model", device=self.device)
 
     def warm_up(self) -> None:
         """Pay before the first cycle for what its plan would otherwise pay: importing the perception modules
@@ -312,6 +316,10 @@ class LearnedPlanner:
                 relaxed, relaxed_steps = self._relaxed_everywhere(frame, bin, pgas, repeats)
                 steps += relaxed_steps
                 grasps += relaxed
+        keep_order = False
+        if self.quality_net is not None and grasps:
+            grasps = list(self.rank_by_quality(grasps, pgas.bin_points, bin))
+            keep_order = True
         grasps_s = time.perf_counter() - t0 - net_s
         reason = ""
         if not grasps:
@@ -321,7 +329,28 @@ class LearnedPlanner:
             if len(steps) > 1:
                 reason += f"; searched: {', '.join(steps)}"
         return ContactStage(tuple(grasps), contacts_s=net_s, reason=reason, searched=tuple(searched),
-                            steps=tuple(steps), grasps_s=grasps_s)
+                            steps=tuple(steps), grasps_s=grasps_s, keep_order=keep_order)
+
+    def quality(self, grasps, bin_points: np.ndarray, bin: BinGeometry) -> np.ndarray:
+        """The grasp-quality model's probability that each grasp holds (``perception.ranking = "outcome"``)."""
+        from perception.grasp_quality import grasp_inputs
+
+        pts, sc = grasp_inputs(bin_points, grasps, bin.floor_z, float(self.quality_meta.get("w_max", self.w_max)),
+                               int(self.quality_meta.get("n_points", 128)), float(self.quality_meta.get("radius", 0.05)))
+        with torch.inference_mode():
+            logits = self.quality_net(torch.from_numpy(pts).to(self.device), torch.from_numpy(sc).to(self.device))
+        return torch.sigmoid(logits).cpu().numpy()
+
+    def rank_by_quality(self, grasps, bin_points: np.ndarray, bin: BinGeometry) -> tuple[Grasp, ...]:
+        """``grasps`` best first by :meth:`quality`, the highest first among equal ones; only those inside the
+        approach region are scored (the rest cannot be selected and follow, highest first)."""
+        from perception.grasp_quality import rank_by_quality
+        from planning.selection import in_approach_region, rank_by_height
+
+        inside = [g for g in grasps if in_approach_region(g, bin)]
+        outside = [g for g in grasps if not in_approach_region(g, bin)]
+        ranked = rank_by_quality(inside, self.quality(inside, bin_points, bin)) if inside else ()
+        return (*ranked, *rank_by_height(outside))
 
     def _any_clear(self, grasps, pgas: PGAStage, bin: BinGeometry, repeats: Repeats | None = None) -> bool:
         """Whether the selection pipeline (:func:`planning.selection.select`) leaves a grasp of ``grasps``."""

@@ -229,20 +229,6 @@ def perturbed(g: Grasp, offsets: np.ndarray, max_width: float) -> tuple[Grasp, n
     return out, np.array([db, da, rot, w - g.width], dtype=np.float32)
 
 
-def local_cloud(points: np.ndarray, g: Grasp, radius: float, n: int) -> tuple[np.ndarray, np.ndarray, int]:
-    """The points within ``radius`` of the grasp centre in the grasp frame, fixed count ``n`` (as the contacts
-    kind: fpsample when more, repeats when fewer); no point: zeros and an all-False mask."""
-    from perception.dataset import fixed_count
-
-    c = np.asarray(g.center, dtype=float)
-    near = points[np.linalg.norm(points - c, axis=1) <= radius] if len(points) else np.zeros((0, 3))
-    if not len(near):
-        return np.zeros((n, 3), np.float32), np.zeros(n, bool), 0
-    local = ((near - c) @ np.asarray(g.rotation, dtype=float)).astype(np.float32)
-    idx, mask = fixed_count(local, n)
-    return local[idx], mask, int(len(near))
-
-
 def depth_patch(frame: RGBDFrame, g: Grasp) -> tuple[np.ndarray, np.ndarray]:
     """The ``PATCH_PIXELS`` square of ``frame.depth`` centred on the grasp centre's pixel (0 outside the image)
     and that pixel (row, col)."""
@@ -269,6 +255,8 @@ def _num(v) -> np.float32:
 
 def grasp_row(g: Grasp, rank: int, k: int, offsets: np.ndarray, ran: dict, frame: RGBDFrame,
               bin_points: np.ndarray, spec, scene_id: int, objects: int) -> dict:
+    from perception.grasp_quality import local_cloud
+
     o = ran["outcome"]
     d = ran["diag"]
     pts, mask, n_local = local_cloud(bin_points, g, spec.local_radius, spec.n_points)

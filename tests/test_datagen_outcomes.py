@@ -11,6 +11,7 @@ import pytest
 from cell.errors import ConfigError
 from cell.types import Grasp, OutcomeKind
 from perception import dataset as ds
+from perception.grasp_quality import local_cloud
 from sim_backend import datagen_outcomes as dgo
 from sim_backend.datagen import OUTCOME_FIELDS, DatagenSpec, build_parser, make_shard, run_datagen, spec_from_args
 
@@ -127,11 +128,11 @@ def test_a_perturbation_moves_turns_and_widens_the_grasp_as_asked():
 def test_the_local_cloud_is_in_the_grasp_frame_and_has_a_fixed_count():
     g = _grasp()
     pts = np.array([g.center + [0.01, 0, 0], g.center + [0, 0.02, 0], g.center + [0, 0, -0.03], [0.0, 0.0, 0.0]])
-    local, mask, n = dgo.local_cloud(pts, g, radius=0.05, n=8)
+    local, mask, n = local_cloud(pts, g, radius=0.05, n=8)
     assert n == 3 and local.shape == (8, 3) and mask.tolist() == [True] * 3 + [False] * 5
     # Grasp frame axes: x = b (+x), y = a x b (-y), z = a (-z).
     np.testing.assert_allclose(local[:3], [[0.01, 0, 0], [0, -0.02, 0], [0, 0, 0.03]], atol=1e-7)
-    empty, mask, n = dgo.local_cloud(pts[3:], g, radius=0.05, n=8)
+    empty, mask, n = local_cloud(pts[3:], g, radius=0.05, n=8)
     assert n == 0 and not mask.any() and not empty.any()
 
 
@@ -161,3 +162,26 @@ def test_command_line_options_of_the_outcomes_kind():
         spec_from_args(a)
     with pytest.raises(ConfigError, match="captures-per-drop must be 1"):
         _spec(captures_per_drop=2, scenes_per_shard=2)
+
+
+def test_the_quality_model_trains_on_the_executed_grasps_and_writes_its_card(made, tmp_path):
+    from perception.train import load_quality, train
+    from perception.weights import load_weights
+
+    out, _, a = made
+    (pts, sc), y, info = load_quality(out)
+    executed = a["executed"].astype(bool)
+    assert len(y) == info["samples"] == executed.sum() and info["not_executed"] == (~executed).sum()
+    np.testing.assert_array_equal(y, a["held"][executed])
+    assert pts.shape == (len(y), 128, 3) and sc.shape == (len(y), 3)
+    card = train("quality", str(out), str(out), tmp_path / "q", epochs=2, batch=64, seed=0, progress=False,
+                 argv=["quality", "--data", str(out)])
+    assert card["network"] == "grasp_quality" and card["train_data"]["samples"] == len(y)
+    assert card["command"].startswith("python -m perception.train quality") and len(card["history"]) == 2
+    assert "scene_choice" in card["val_metrics"] and "roc_auc" in card["val_metrics"]
+    net, meta = load_weights(tmp_path / "q" / "grasp_quality.pt", "grasp_quality")
+    assert meta["n_points"] == 128 and meta["radius"] == 0.05
+    # The same command again resumes at the end: nothing more to train, the same card.
+    again = train("quality", str(out), str(out), tmp_path / "q", epochs=2, batch=64, seed=0, progress=False,
+                  argv=["quality", "--data", str(out)])
+    assert again["history"] == card["history"]

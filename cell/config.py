@@ -174,8 +174,15 @@ class PerceptionConfig(_Section):
     outlier_neighbors: int = Field(12, ge=2)
     outlier_std_ratio: float = Field(2.0, gt=0.0)
     friction: float = Field(0.5, gt=0.0, le=2.0, description="friction coefficient mu of the cone test")
-    baseline_angle_min_deg: float = Field(60.0, ge=0.0, le=90.0)
-    baseline_angle_max_deg: float = Field(120.0, ge=90.0, le=180.0)
+    baseline_angle_min_deg: float = Field(60.0, ge=0.0, le=90.0,
+                                          description="the baseline's angle to vertical, least (the paper's rule, "
+                                                      "for the labels and the planners)")
+    baseline_angle_max_deg: float = Field(120.0, ge=90.0, le=180.0, description="and most")
+    max_baseline_tilt_deg: float = Field(
+        20.0, ge=0.0, le=90.0,
+        description="planners: the steepest baseline they grasp along, in degrees from horizontal (the approach's "
+                    "tilt from vertical), within the baseline_angle rule; 90: that rule alone. Steeper grasps held "
+                    "far less often (the forearm met the bin's wall, objects slipped: docs/method.md)")
     free_radius: float = Field(0.03, gt=0.0, le=0.1, description="free sphere around contacts (labels), m")
     score_threshold: float = Field(0.5, gt=0.0, lt=1.0, description="O-PointNet point score threshold")
     max_candidates: int = Field(400, ge=1, description="contact candidates kept per tile (speed bound)")
@@ -210,6 +217,12 @@ class PerceptionConfig(_Section):
         if self.baseline_angle_min_deg >= self.baseline_angle_max_deg:
             raise ValueError("perception.baseline_angle_min_deg must be below baseline_angle_max_deg")
         return self
+
+    def grasp_baseline_window(self) -> tuple[float, float]:
+        """The planners' baseline window, degrees from vertical: the baseline_angle rule narrowed to
+        ``90 -+ max_baseline_tilt_deg`` (never empty: both hold 90)."""
+        t = self.max_baseline_tilt_deg
+        return max(self.baseline_angle_min_deg, 90.0 - t), min(self.baseline_angle_max_deg, 90.0 + t)
 
 
 class MotionConfig(_Section):

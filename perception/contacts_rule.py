@@ -6,7 +6,8 @@ tile's cloud closes an antipodal grasp with it:
 - width ``|q - p|`` in ``[gripper.min_width + 5 mm, gripper.max_width - 5 mm]``;
 - ``d = (q - p) / |q - p|`` inside p's friction cone around ``b = -n`` and inside q's cone around ``n_q``
   (half angle ``atan(cfg.friction)``); ``d`` is the grasp baseline;
-- the angle between ``d`` and world +z in ``[cfg.baseline_angle_min_deg, cfg.baseline_angle_max_deg]``;
+- the angle between ``d`` and world +z in the planners' window (``cfg.grasp_baseline_window()``: the
+  ``baseline_angle`` rule narrowed by ``max_baseline_tilt_deg``);
 - room for both fingers: pad centres at ``p - d * (finger_thickness / 2 + 4 mm)`` and
   ``q + d * (same)``, each at least ``finger_thickness`` inside the bin's inner walls, and no scene point in
   the vertical column of radius ``finger_width / 2`` (less a 2 mm tolerance, see ``COLUMN_TOL``) around
@@ -181,12 +182,13 @@ def find_contacts(cloud: TileCloud, scene_points: np.ndarray, bin: BinGeometry, 
 
     alpha = math.atan(cfg.friction)
     cos_a = math.cos(alpha)
-    dz_lo = math.cos(math.radians(cfg.baseline_angle_max_deg))
-    dz_hi = math.cos(math.radians(cfg.baseline_angle_min_deg))
+    amin, amax = cfg.grasp_baseline_window()
+    dz_lo = math.cos(math.radians(amax))
+    dz_hi = math.cos(math.radians(amin))
     # d within alpha of b = -n_p, and of n_q, with angle(d, z) in [min, max]: so angle(b, z) and
     # angle(n_q, z) lie in [min - alpha, max + alpha]. Cheap prefilter on both ends.
-    a_lo = math.radians(cfg.baseline_angle_min_deg) - alpha
-    a_hi = math.radians(cfg.baseline_angle_max_deg) + alpha
+    a_lo = math.radians(amin) - alpha
+    a_hi = math.radians(amax) + alpha
     ang_b = np.arccos(np.clip(-Nrm[:, 2], -1.0, 1.0))
     ang_n = np.arccos(np.clip(Nrm[:, 2], -1.0, 1.0))
     I = np.flatnonzero(good & (ang_b >= a_lo) & (ang_b <= a_hi))

@@ -12,7 +12,8 @@ parallel gripper close on exactly those sides. This rule infers them from the 2.
    for a finger tip to pass below the contact are dropped.
 2. **Antipodal couples** ``(p, q)``: ``d = (q - p) / |q - p|``; width in the gripper's stroke; ``d``'s
    horizontal part inside p's friction cone around ``-o_p`` and q's around ``o_q`` (half angle ``atan(mu)``);
-   angle of ``d`` to world z in ``[min, max]`` (60-120 deg by default).
+   angle of ``d`` to world z in the planners' window (``cfg.grasp_baseline_window()``: 70-110 deg by default,
+   the paper's 60-120 narrowed by ``max_baseline_tilt_deg``).
 3. **Solid between**: at 25, 50 and 75 % of the way from p to q the scene's surface (nearest bin-cloud point in
    xy) stands at least as high as the lower contact: the fingers close on one object, not across a gap.
 4. **Room for the fingers**: the same vertical-column test as the cloud rule (no scene point above a finger pad
@@ -166,9 +167,10 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
     cp = -(d[:, 0] * out[I, 0] + d[:, 1] * out[I, 1]) / hxy
     cq = (d[:, 0] * out[J, 0] + d[:, 1] * out[J, 1]) / hxy
     dz = d[:, 2] / np.maximum(dist, 1e-12)
-    dz_lo = math.cos(math.radians(cfg.baseline_angle_max_deg))
-    dz_hi = math.cos(math.radians(cfg.baseline_angle_min_deg))
-    # The baseline window, per orientation (the same for both with the default 60-120 degrees).
+    amin, amax = cfg.grasp_baseline_window()
+    dz_lo = math.cos(math.radians(amax))
+    dz_hi = math.cos(math.radians(amin))
+    # The baseline window, per orientation (the same for both when it is symmetric about 90 degrees).
     fw = (dz >= dz_lo) & (dz <= dz_hi)
     bw = (-dz >= dz_lo) & (-dz <= dz_hi)
     ok = (dist >= wmin) & (dist <= wmax) & (cp >= cos_a) & (cq >= cos_a) & (fw | bw)

@@ -10,7 +10,7 @@ Points with score > ``perception.score_threshold`` (the positives) become grasps
 - ``perception.refine_learned`` (the default): the **rim couples near the positives**. A positive point says
   that a valid contact lies within the labels' radius (eq. 5, 5 mm) of it. The rims of the depth image within
   that radius of a positive are paired into antipodal couples by the rule of
-  :mod:`perception.edge_contacts` (friction cones, 60-120 degree baseline, solid between the pads, room for
+  :mod:`perception.edge_contacts` (friction cones, 70-110 degree baseline, solid between the pads, room for
   the finger tips below the rim): pads below the rim, closing across the object, the opening the measured
   width. A grasp's score is the lower of its two contacts' nearest positive scores. The network decides
   *where* to grasp; the depth image gives the pose, which the single view shows better than one point's

@@ -547,7 +547,7 @@ DATA_SECTIONS = ("bin", "camera", "gripper", "perception", "sim")
 #: Fields of those sections that only the run-time planners or the real devices' drivers read.
 RUNTIME_FIELDS = {
     "perception": ("pga_model", "contact_model", "score_threshold", "refine_learned", "next_pgas", "ranking",
-                   "quality_model"),
+                   "quality_model", "max_baseline_tilt_deg"),
     "camera": ("serial", "recording", "preset", "fps", "loop_recording", "timeout_s"),
     "gripper": ("model", "host", "port", "modbus_unit", "timeout_s", "motion_timeout_s", "activation_timeout_s",
                 "speed"),

@@ -25,6 +25,14 @@ def test_defaults_are_the_papers():
     assert 0.085 <= c.gripper.max_width <= 0.110
 
 
+def test_the_planners_baseline_window_is_the_papers_narrowed_by_the_tilt_limit():
+    p = CellConfig().perception
+    assert p.grasp_baseline_window() == (70.0, 110.0)
+    assert p.model_copy(update={"max_baseline_tilt_deg": 90.0}).grasp_baseline_window() == (60.0, 120.0)
+    assert parse_config({"perception": {"baseline_angle_min_deg": 89.0, "max_baseline_tilt_deg": 2.0}}) \
+        .perception.grasp_baseline_window() == (89.0, 92.0)
+
+
 def test_bad_value_names_the_field():
     with pytest.raises(ConfigError) as e:
         parse_config({"gripper": {"max_width": -0.1}})

@@ -177,9 +177,17 @@ def test_baseline_angle_to_vertical_is_limited():
     tilted = [np.sin(np.radians(45)), 0.0, -np.cos(np.radians(45))]  # 135 deg from +z
     cloud = _facing_patches(tilted, 0.05)
     assert len(find_contacts(cloud, np.zeros((0, 3)), BIN, CFG, GRIP)) == 0
-    loose = CFG.model_copy(update={"baseline_angle_max_deg": 150.0})
+    loose = CFG.model_copy(update={"baseline_angle_max_deg": 150.0, "max_baseline_tilt_deg": 90.0})
     cs = find_contacts(cloud, np.zeros((0, 3)), BIN, loose, GRIP)
     assert len(cs) == 9 and np.allclose(_angle_to_z(cs.baselines), 135.0, atol=1e-3)
+    # The planners' tilt limit narrows the paper's 60-120 deg: 30 deg from horizontal is refused by default,
+    # 10 deg is not (pairs of the patches' points lean up to 6 deg more or less), the paper's rule alone takes both.
+    for tilt, found in ((30.0, False), (10.0, True)):
+        b = [np.cos(np.radians(tilt)), 0.0, -np.sin(np.radians(tilt))]
+        pair = _facing_patches(b, 0.05)
+        assert (len(find_contacts(pair, np.zeros((0, 3)), BIN, CFG, GRIP)) > 0) == found, tilt
+        paper = CFG.model_copy(update={"max_baseline_tilt_deg": 90.0})
+        assert len(find_contacts(pair, np.zeros((0, 3)), BIN, paper, GRIP)) > 0, tilt
     level = _facing_patches([1.0, 0.0, 0.0], 0.05)
     assert len(find_contacts(level, np.zeros((0, 3)), BIN, CFG, GRIP)) == 18  # both patches serve as p
 

@@ -229,8 +229,7 @@ class MotionConfig(_Section):
     joint_speed: float = Field(1.5, gt=0.0, le=3.14, description="rad/s")
     joint_accel: float = Field(3.0, gt=0.0, le=40.0, description="rad/s^2")
     linear_speed: float = Field(0.4, gt=0.0, le=1.0, description="m/s")
-    linear_accel: float = Field(0.5, gt=0.0, le=10.0, description="m/s^2; approach, lift, retreat and back-out "
-                                "moves (0.5 held more picks than 1.5 on the validation objects: docs/benchmarks.md)")
+    linear_accel: float = Field(1.5, gt=0.0, le=10.0, description="m/s^2")
     approach_speed: float = Field(0.2, gt=0.0, le=1.0, description="last straight segment to the grasp, m/s")
     pregrasp_distance: float = Field(0.10, gt=0.0, le=0.5, description="back-off along -a before the grasp, m")
     pregrasp_above_rim: float = Field(0.03, ge=0.0, le=0.5,

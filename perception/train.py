@@ -4,11 +4,11 @@ data sets made by ``python -m sim_backend.datagen``.
 Paper defaults: PGAs-Net SGD with momentum 0.9, batch 64, no learning-rate decay (50 epochs in the paper);
 O-PointNet Adam 1e-3 (betas 0.9/0.999), batch 8 (26 epochs in the paper). The grasp-quality model
 (:mod:`perception.grasp_quality`, not in the paper) learns whether an executed grasp held, from an outcomes data
-set, with Adam 1e-3, batch 64. Seeded; a checkpoint is written
-after every epoch (``OUT/checkpoint.pt``) and a run started again with the same ``--out`` resumes from it
-(``--restart`` starts over). CPU by default, the GPU with ``--device cuda``. At the end ``OUT`` holds the
-weights (``pgas_net.pt`` / ``o_pointnet.pt`` / ``grasp_quality.pt``), ``model_card.json`` and ``model_card.md``: the exact command,
-data-set sizes, seed, epochs, training time and the validation metrics.
+set, with Adam 1e-3, batch 64. Seeded; a checkpoint is written after every epoch (``OUT/checkpoint.pt``) and a
+run started again with the same ``--out`` resumes from it (``--restart`` starts over). CPU by default, the GPU
+with ``--device cuda``. At the end ``OUT`` holds the weights (``pgas_net.pt`` / ``o_pointnet.pt`` /
+``grasp_quality.pt``), ``model_card.json`` and ``model_card.md``: the exact command, data-set sizes, seed,
+epochs, training time and the validation metrics.
 """
 
 from __future__ import annotations
@@ -35,8 +35,6 @@ DEFAULTS = {
     "contacts": {"epochs": 26, "batch": 8, "lr": 1e-3},
     "quality": {"epochs": 40, "batch": 64, "lr": 1e-3},
 }
-#: What each kind trains on (the data set kind of ``python -m sim_backend.datagen``).
-DATA_KIND = {"pga": "pga", "contacts": "contacts", "quality": "outcomes"}
 #: O-PointNet as shipped: lighter than PointNet++'s ScanNet settings so it trains and runs on 2 CPU cores.
 CONTACT_HPARAMS = {"in_features": 4, "npoints": [256, 64, 16], "k": 16, "radii": [0.01, 0.025, 0.05]}
 #: Largest weight of the rare positive points in the score loss.
@@ -109,10 +107,11 @@ def _w_max(manifest: dict) -> float:
         return float(CellConfig().gripper.max_width)
 
 
-def load_quality(directory: str | Path, max_samples: int | None = None) -> tuple[tuple, np.ndarray, dict]:
-    """``((points (G, N, 3), scalars (G, 3)), held (G,), info)`` of the executed grasps of an outcomes data set,
-    as :func:`perception.grasp_quality.grasp_inputs` makes them at run time; ``info`` also holds the per-grasp
-    ``scene_id``, ``perturb_index`` and ``rank`` (for the scene-choice figure of :func:`evaluate`)."""
+def load_quality(directory: str | Path, max_samples: int | None = None
+                 ) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray, dict[str, np.ndarray], dict]:
+    """``((points (G, N, 3), scalars (G, 3)), held (G,), groups, info)`` of the executed grasps of an outcomes
+    data set, as :func:`perception.grasp_quality.grasp_inputs` makes them at run time; ``groups``: the per-grasp
+    ``scene_id``, ``perturb_index`` and ``rank`` (for :func:`scene_choice`)."""
     from perception.dataset import open_dataset
     from perception.grasp_quality import inputs_from_local
 
@@ -133,7 +132,7 @@ def load_quality(directory: str | Path, max_samples: int | None = None) -> tuple
     info = {"dir": str(directory), "samples": int(len(y)), "scenes": ds.manifest.get("scenes"),
             "positive_fraction": float(y.mean()), "not_executed": int(len(a["held"]) - len(keep))}
     groups = {k: a[k][keep] for k in ("scene_id", "perturb_index", "rank")}
-    return (pts, sc), y, {**info, "_groups": groups}
+    return (pts, sc), y, groups, info
 
 
 def scene_choice(y: np.ndarray, scores: np.ndarray, groups: dict) -> dict:
@@ -260,12 +259,8 @@ def train(kind: str, data: str, val: str | None, out: str | Path, epochs: int | 
         val_data = load_pga(val)[:2] if val else None
         tile_pixels = x.shape[-1]
     elif kind == "quality":
-        x, y, info = load_quality(data, max_samples)
-        info.pop("_groups")
-        val_data = None
-        if val:
-            vx, vy, vinfo = load_quality(val)
-            val_data = (vx, vy, vinfo.pop("_groups"))
+        x, y, _, info = load_quality(data, max_samples)
+        val_data = load_quality(val)[:3] if val else None
         tile_pixels = 32
     else:
         x, y, w, info = load_contacts(data, n_points, max_samples)

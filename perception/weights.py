@@ -1,7 +1,8 @@
 """Saving and loading the networks' weights, with errors that name the file and how to get or rebuild it.
 
-A weights file is a ``torch.save`` dict: ``format``, ``arch`` ("pgas_net", "o_pointnet" or "grasp_quality"), ``hparams`` (the
-constructor arguments), ``state_dict`` and ``meta`` (free-form: the model card's numbers). Loading checks each.
+A weights file is a ``torch.save`` dict: ``format``, ``arch`` ("pgas_net", "o_pointnet" or "grasp_quality"),
+``hparams`` (the constructor arguments), ``state_dict`` and ``meta`` (free-form: the model card's numbers).
+Loading checks each.
 """
 
 from __future__ import annotations

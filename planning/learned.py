@@ -333,10 +333,11 @@ class LearnedPlanner:
 
     def quality(self, grasps, bin_points: np.ndarray, bin: BinGeometry) -> np.ndarray:
         """The grasp-quality model's probability that each grasp holds (``perception.ranking = "outcome"``)."""
-        from perception.grasp_quality import grasp_inputs
+        from perception.grasp_quality import LOCAL_RADIUS, QUALITY_POINTS, grasp_inputs
 
-        pts, sc = grasp_inputs(bin_points, grasps, bin.floor_z, float(self.quality_meta.get("w_max", self.w_max)),
-                               int(self.quality_meta.get("n_points", 128)), float(self.quality_meta.get("radius", 0.05)))
+        meta = self.quality_meta
+        pts, sc = grasp_inputs(bin_points, grasps, bin.floor_z, float(meta.get("w_max", self.w_max)),
+                               int(meta.get("n_points", QUALITY_POINTS)), float(meta.get("radius", LOCAL_RADIUS)))
         with torch.inference_mode():
             logits = self.quality_net(torch.from_numpy(pts).to(self.device), torch.from_numpy(sc).to(self.device))
         return torch.sigmoid(logits).cpu().numpy()
@@ -347,8 +348,9 @@ class LearnedPlanner:
         from perception.grasp_quality import rank_by_quality
         from planning.selection import in_approach_region, rank_by_height
 
-        inside = [g for g in grasps if in_approach_region(g, bin)]
-        outside = [g for g in grasps if not in_approach_region(g, bin)]
+        inside, outside = [], []
+        for g in grasps:
+            (inside if in_approach_region(g, bin) else outside).append(g)
         ranked = rank_by_quality(inside, self.quality(inside, bin_points, bin)) if inside else ()
         return (*ranked, *rank_by_height(outside))
 

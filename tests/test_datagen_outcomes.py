@@ -169,7 +169,7 @@ def test_the_quality_model_trains_on_the_executed_grasps_and_writes_its_card(mad
     from perception.weights import load_weights
 
     out, _, a = made
-    (pts, sc), y, info = load_quality(out)
+    (pts, sc), y, _, info = load_quality(out)
     executed = a["executed"].astype(bool)
     assert len(y) == info["samples"] == executed.sum() and info["not_executed"] == (~executed).sum()
     np.testing.assert_array_equal(y, a["held"][executed])

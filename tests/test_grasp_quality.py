@@ -11,6 +11,7 @@ from cell.config import CellConfig
 from cell.types import Grasp
 from perception.grasp_quality import (LOCAL_RADIUS, GraspQualityNet, grasp_inputs, inputs_from_local, local_cloud,
                                       rank_by_quality, roc_auc)
+from tests.support.sim import sim_frame
 
 
 def _grasp(center=(0.6, 0.0, 0.05), width=0.04, score=0.9, approach=(0.0, 0.0, -1.0)) -> Grasp:
@@ -88,7 +89,6 @@ def test_weights_round_trip_and_name_their_network(tmp_path):
 def test_the_learned_planner_ranks_by_the_quality_model_when_asked(tmp_path, monkeypatch):
     from perception.weights import WeightsError, save_weights
     from planning.learned import LearnedPlanner
-    from sim_backend.backend import make_sim_backend
 
     cfg = CellConfig().with_overrides(sim={"objects": 4, "seed": 5})
     with pytest.raises(WeightsError, match=r"perception\.quality_model.*perception\.train quality"):
@@ -97,11 +97,7 @@ def test_the_learned_planner_ranks_by_the_quality_model_when_asked(tmp_path, mon
     path = save_weights(GraspQualityNet(), "grasp_quality", {}, tmp_path / "q.pt",
                         meta={"n_points": 128, "radius": LOCAL_RADIUS, "w_max": cfg.gripper.max_width})
     planner = LearnedPlanner(cfg.with_overrides(perception={"ranking": "outcome", "quality_model": str(path)}))
-    be = make_sim_backend(cfg)
-    try:
-        frame = be.camera.capture()
-    finally:
-        be.world.close()
+    frame = sim_frame(cfg)
     bin_geom = cfg.bin.geometry()
     pgas = planner.find_pgas(frame, bin_geom)
     some = planner.detect_contacts(frame, bin_geom, pgas).candidates[:5]

@@ -10,6 +10,7 @@ import pytest
 
 from cell.config import CellConfig
 from perception.weights import WeightsError
+from tests.support.sim import sim_frame
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.sim
@@ -65,14 +66,9 @@ def test_learned_planner_finds_a_grasp_on_a_lone_object():
 
 def test_next_pgas_are_searched_when_the_top_ones_give_no_grasp(monkeypatch):
     from planning.learned import LearnedPlanner
-    from sim_backend.backend import make_sim_backend
 
     cfg = CellConfig().with_overrides(sim={"objects": 6, "seed": 1})
-    be = make_sim_backend(cfg)
-    try:
-        frame = be.camera.capture()
-    finally:
-        be.world.close()
+    frame = sim_frame(cfg)
     bin = cfg.bin.geometry()
     planner = LearnedPlanner(cfg)
     stage = planner.find_pgas(frame, bin)
@@ -162,15 +158,10 @@ def test_missing_weights_name_the_file_and_the_fix(tmp_path):
 
 def test_ablation_without_step_one_plans_on_the_whole_bin():
     from planning.planner import make_planner
-    from sim_backend.backend import make_sim_backend
 
     cfg = CellConfig().with_overrides(sim={"objects": 3, "seed": 2})
     planner = make_planner("learned-nopga", cfg)
-    be = make_sim_backend(cfg)
-    try:
-        frame = be.camera.capture()
-    finally:
-        be.world.close()
+    frame = sim_frame(cfg)
     stage = planner.find_pgas(frame, cfg.bin.geometry())
     (tile,) = stage.selected
     assert tile.index == -1 and (tile.row1 - tile.row0) > 150 and (tile.col1 - tile.col0) > 200  # the whole bin
@@ -182,14 +173,9 @@ def test_warm_up_changes_no_plan():
     """The start-up warm-up runs the networks on made-up inputs only: a planner warmed up plans every frame
     exactly (bit for bit) as a cold one."""
     from planning.learned import LearnedPlanner
-    from sim_backend.backend import make_sim_backend
 
     cfg = CellConfig().with_overrides(sim={"objects": 4, "seed": 5})
-    be = make_sim_backend(cfg)
-    try:
-        frame = be.camera.capture()
-    finally:
-        be.world.close()
+    frame = sim_frame(cfg)
     bin_geom = cfg.bin.geometry()
     cold = LearnedPlanner(cfg).plan(frame, bin_geom)
     warm_planner = LearnedPlanner(cfg)

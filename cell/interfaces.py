@@ -145,7 +145,11 @@ class AttemptDiagnostics:
     - ``target``: model name of the object seen at the grasp's contact point (None: no object there).
     - ``target_mass_kg``, ``target_friction``: its mass and friction coefficient.
     - ``extent_m``: the object's true extent along the closing line through the grasp centre, at pad height.
+    - ``centre_offset_m``: how far the grasp centre lies from the middle of that extent, along the closing line
+      (the first pad to arrive pushes the object by about this much before the other one meets it).
     - ``top_above_pads_m``: how far the object's top above the grasp centre stands above the pads' centre.
+    - ``opening_before_close_m``: the fingers' opening when the close began; wider than the opening the
+      approach started with where the fingers came down on an object and were pushed apart.
     - ``held_at_close``: the target (or another object) touched by both pads when the close ended.
     - ``close_force_n``: summed normal force of the pads' contacts on that object when the close ended.
     - ``width_at_close_m``: the fingers' opening when the close ended.
@@ -159,7 +163,9 @@ class AttemptDiagnostics:
     target_mass_kg: float | None = None
     target_friction: float | None = None
     extent_m: float | None = None
+    centre_offset_m: float | None = None
     top_above_pads_m: float | None = None
+    opening_before_close_m: float | None = None
     held_at_close: bool | None = None
     close_force_n: float | None = None
     width_at_close_m: float | None = None

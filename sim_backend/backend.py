@@ -386,6 +386,11 @@ class SimOracleImpl(SimOracle):
 
     def mark_closing(self) -> None:
         self._recording = False
+        self._diag = replace(self._diag, opening_before_close_m=self._finger_width())
+
+    def _finger_width(self) -> float:
+        return float(sum(s[0] for s in self.world.pb.getJointStates(
+            self.world.robot, self.world.finger_joints, physicsClientId=self.world.client)))
 
     # -- diagnostics (the benchmark's --diagnose) -----------------------------------------------------------
     def _object(self, body: int | None):
@@ -405,16 +410,19 @@ class SimOracleImpl(SimOracle):
         # (None when something else is in the way).
         hits = pb.rayTestBatch([(c - reach * b).tolist(), (c + reach * b).tolist()], [c.tolist(), c.tolist()],
                                physicsClientId=w.client)
-        extent = None
+        extent = offset = None
         if all(h[0] == obj.body for h in hits):
+            near, far = (float(np.linalg.norm(np.asarray(h[3]) - c)) for h in hits)
             extent = float(np.linalg.norm(np.asarray(hits[0][3]) - np.asarray(hits[1][3])))
+            offset = abs(near - far) / 2
         top = pb.rayTest([c[0], c[1], c[2] + 0.5], [c[0], c[1], c[2] - 0.05], physicsClientId=w.client)[0]
         if top[0] == obj.body:
             top_z = float(top[3][2])
         else:  # something else lies on it there: its bounding box's top
             top_z = float(pb.getAABB(obj.body, physicsClientId=w.client)[1][2])
         return AttemptDiagnostics(target=obj.name, target_mass_kg=float(dyn[0]), target_friction=float(dyn[1]),
-                                  extent_m=extent, top_above_pads_m=top_z - float(c[2]))
+                                  extent_m=extent, centre_offset_m=offset,
+                                  top_above_pads_m=top_z - float(c[2]))
 
     def _between_pads(self) -> tuple[int | None, float]:
         """The object both pads touch, and the summed normal force of their contacts on it."""
@@ -429,8 +437,7 @@ class SimOracleImpl(SimOracle):
 
     def closed(self) -> None:
         body, force = self._between_pads()
-        width = float(sum(s[0] for s in self.world.pb.getJointStates(
-            self.world.robot, self.world.finger_joints, physicsClientId=self.world.client)))
+        width = self._finger_width()
         self._diag = replace(self._diag, held_at_close=body is not None, close_force_n=force,
                              width_at_close_m=width)
 

@@ -90,11 +90,14 @@ class AttemptRow:
     # not measured. Read by ``--diagnose`` (sim_backend/diagnose.py).
     approach_tilt_deg: float | None = None
     grasp_width_m: float | None = None
+    opening_m: float | None = None  # the opening the approach started with
     target: str | None = None
     target_mass_kg: float | None = None
     target_friction: float | None = None
     extent_m: float | None = None
+    centre_offset_m: float | None = None
     top_above_pads_m: float | None = None
+    opening_before_close_m: float | None = None
     held_at_close: bool | None = None
     close_force_n: float | None = None
     width_at_close_m: float | None = None
@@ -230,7 +233,9 @@ def _attempt_diagnostics(runner, outcome) -> dict:
     g = attempts[-1].grasp
     tilt = float(np.degrees(np.arccos(np.clip(-float(g.approach[2]), -1.0, 1.0))))
     d = runner.backend.oracle.diagnostics()
-    return {"approach_tilt_deg": round(tilt, 2), "grasp_width_m": round(float(g.width), 5), **asdict(d)}
+    opening = runner.cfg.gripper.pregrasp_opening(float(g.width))
+    return {"approach_tilt_deg": round(tilt, 2), "grasp_width_m": round(float(g.width), 5),
+            "opening_m": round(opening, 5), **asdict(d)}
 
 
 def summarize(rounds: list[RoundRow]) -> dict:

@@ -19,7 +19,7 @@ in this order:
 
 The report counts the causes (most frequent first) and gives the success rate by the target's mass, the
 approach's tilt from vertical, the pads' depth below the object's top and the object's true extent against the
-grasp's width, with a picture of each (``diagnose.png``); and, for the approaches that stopped short ("arm
+grasp's width and the grasp centre's offset from the object's middle along the closing line, with a picture of each (``diagnose.png``); and, for the approaches that stopped short ("arm
 blocked"), what they touched (:func:`touched_kinds`).
 """
 
@@ -44,6 +44,10 @@ FACTORS = (
     ("top_above_pads_m", "pads below the object's top (m)", (-np.inf, 0.005, 0.01, 0.015, 0.02, 0.03, np.inf)),
     # The grasp's width is the rim couple's (top edges seen from above); the pads open wider than it.
     ("extent_ratio", "true extent / grasp width", (0.0, 0.8, 1.0, 1.2, 1.4, 2.0, np.inf)),
+    # Off the object's middle, the first pad to arrive pushes it (light objects turn or slide away).
+    ("centre_offset_m", "grasp centre off the object's middle (m)", (0.0, 0.002, 0.005, 0.01, 0.02, np.inf)),
+    # The fingers came down on an object and were pushed apart on the approach.
+    ("pushed_open_m", "fingers pushed apart on the approach (m)", (-np.inf, 0.002, 0.005, 0.01, np.inf)),
 )
 
 
@@ -70,7 +74,8 @@ def load_attempts(folder: Path) -> list[dict]:
         for r in csv.DictReader(f):
             a = dict(r)
             for k in ("approach_tilt_deg", "grasp_width_m", "target_mass_kg", "target_friction", "extent_m",
-                      "top_above_pads_m", "close_force_n", "width_at_close_m"):
+                      "centre_offset_m", "top_above_pads_m", "close_force_n", "width_at_close_m", "opening_m",
+                      "opening_before_close_m"):
                 a[k] = _num(r.get(k, ""))
             for k in ("success", "collision", "held_at_close", "held_after_lift"):
                 a[k] = _bool(r.get(k, ""))
@@ -78,6 +83,8 @@ def load_attempts(folder: Path) -> list[dict]:
             a["touched_before_close"] = r.get("touched_before_close")  # None in folders made before the column
             ext, w = a["extent_m"], a["grasp_width_m"]
             a["extent_ratio"] = ext / w if ext is not None and w else None
+            o, o_close = a["opening_m"], a["opening_before_close_m"]
+            a["pushed_open_m"] = o_close - o if o is not None and o_close is not None else None
             rows.append(a)
     return rows
 
@@ -120,11 +127,12 @@ def diagnose(rows: list[dict]) -> dict:
     for col, label, edges in FACTORS:
         bins = []
         for lo, hi in zip(edges[:-1], edges[1:]):
-            sel = [a for a in rows if a[col] is not None and lo <= a[col] < hi]
+            sel = [a for a in rows if a.get(col) is not None and lo <= a[col] < hi]
             if sel:
                 bins.append({"lo": lo, "hi": hi, "attempts": len(sel),
                              "success_rate": metrics.success_rate(sum(bool(a["success"]) for a in sel), len(sel))})
-        factors[col] = {"label": label, "bins": bins}
+        if bins:  # a folder made before a column was measured has none
+            factors[col] = {"label": label, "bins": bins}
     held = [a["close_force_n"] for a in rows if a["held_at_close"] and a["close_force_n"] is not None]
     blocked: dict[str, int] = {}
     for a in rows:

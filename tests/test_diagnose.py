@@ -83,6 +83,8 @@ def test_a_sim_round_records_what_the_simulator_knew_about_each_attempt(tmp_path
     for a in executed:
         assert 0.0 <= a["approach_tilt_deg"] <= 90.0 and a["grasp_width_m"] > 0
         assert a["touched_before_close"] is not None   # measured ("" when nothing was touched)
+        # The opening the approach started with, and the one the close began from (a push only widens it).
+        assert a["opening_m"] > a["grasp_width_m"] and a["pushed_open_m"] > -0.003
         if a["success"]:  # a pick: the pads held its object at the close and after the lift
             assert a["held_at_close"] and a["held_after_lift"] and a["close_force_n"] > 0 and a["target"]
     md = write_diagnosis(folder)

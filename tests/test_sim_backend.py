@@ -131,8 +131,13 @@ def test_scripted_top_down_grasp_picks_and_places_the_object(backend):
     centre = (lo + hi) / 2
     g = Grasp(contact=centre - b * width / 2, width=width, approach=approach_from_baseline(b), baseline=b)
     plan = plan_pick(g, np.array(m.home_joints), m, cfg.gripper, cfg.bin.geometry())
+    top = np.array([centre[0], centre[1], hi[2]])
+    # The same grasp 8 mm off along its closing line: the oracle measures the offset from the object's middle.
+    shifted = Grasp(contact=g.contact + 0.008 * b, width=width, approach=g.approach, baseline=b)
+    backend.oracle.begin_attempt(top, grasp=shifted)
+    off_shifted = backend.oracle.diagnostics().centre_offset_m
     # As the tree does before the first motion; the camera sees the object's top at its centre.
-    backend.oracle.begin_attempt(np.array([centre[0], centre[1], hi[2]]), grasp=g)
+    backend.oracle.begin_attempt(top, grasp=g)
     backend.gripper.open()
     assert run(backend.gripper).status is MotionStatus.SUCCEEDED
     backend.arm.move_joints(plan.q_pregrasp, m.joint_speed, m.joint_accel)
@@ -142,11 +147,14 @@ def test_scripted_top_down_grasp_picks_and_places_the_object(backend):
     # its top above the pads (the grasp centre is at the box's half height, the top no higher than the box's).
     assert d.target == obj.name and d.target_mass_kg > 0 and 0 < d.target_friction <= 1
     assert 0.01 < d.extent_m <= width + 1e-3
+    assert abs(off_shifted - d.centre_offset_m) == pytest.approx(0.008, abs=0.0015)
     assert 0.005 < d.top_above_pads_m <= ext[2] / 2 + 1e-3
     backend.arm.move_linear(plan.T_base_grasp, m.approach_speed, m.linear_accel)
     assert run(backend.arm).status is MotionStatus.SUCCEEDED
     np.testing.assert_allclose(backend.arm.state().T_base_tcp[:3, 3], plan.T_base_grasp[:3, 3], atol=0.005)
     backend.oracle.mark_closing()
+    # Opened fully, and nothing pushed the fingers apart on the way down.
+    assert backend.oracle.diagnostics().opening_before_close_m == pytest.approx(cfg.gripper.max_width, abs=0.002)
     backend.gripper.close()
     run(backend.gripper)
     backend.oracle.closed()

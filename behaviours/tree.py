@@ -106,9 +106,9 @@ def build_tree(backend: Backend, planner: StagedPlanner, cfg: CellConfig) -> py_
 
     attempt = py_trees.composites.Sequence("Attempt", memory=True, children=[
         NextCandidate(arm, cfg, bin_geom, oracle),
-        # Open only as wide as the grasp needs: the free-space checks assumed the pads right beside the contacts.
+        # Open only as wide as the swept-gripper check found room for (planning.collision.widen_openings).
         GripperAction("Open gripper", gripper, close=False, reads=("pick_plan",),
-                      width=lambda bb: cfg.gripper.pregrasp_opening(bb.pick_plan.grasp.width)),
+                      width=lambda bb: cfg.gripper.approach_opening(bb.pick_plan.grasp)),
         SafePoint("Pre-grasp"),
         MoveJoints("Pre-grasp", arm, lambda bb: bb.pick_plan.q_pregrasp, m.joint_speed, m.joint_accel,
                    reads=("pick_plan",), failure_kind=OutcomeKind.COLLISION),

@@ -45,6 +45,10 @@ class GripperConfig(_Section):
     object_detect_width: float = Field(0.004, ge=0.0, description="stalled wider than this = object held, m")
     approach_clearance: float = Field(0.008, ge=0.0, le=0.05,
                                       description="gap between each contact and its open pad on approach, m")
+    approach_clearance_max: float = Field(0.008, ge=0.0, le=0.05,
+                                          description="the pads open up to this far outside the contacts where the "
+                                          "swept-gripper check finds room (then halfway), m; at most "
+                                          "approach_clearance: always that")
     # Networked real grippers (cell/real/onrobot.py, cell/real/robotiq.py; docs/real-grippers.md).
     host: str | None = Field(None, description="OnRobot Compute Box IP (default 192.168.1.1) or, for a Robotiq "
                                                "URCap, the UR controller (default robot.host)")
@@ -67,9 +71,16 @@ class GripperConfig(_Section):
             raise ValueError(f"gripper.model must be sim or a registered real gripper: {', '.join(models)}")
         return v
 
-    def pregrasp_opening(self, width: float) -> float:
-        """Opening for the approach to a grasp of ``width``: the contacts plus the clearance on each side."""
-        return float(min(self.max_width, width + 2 * self.approach_clearance))
+    def pregrasp_opening(self, width: float, clearance: float | None = None) -> float:
+        """Opening for the approach to a grasp of ``width``: the contacts plus the clearance on each side
+        (default ``approach_clearance``)."""
+        c = self.approach_clearance if clearance is None else clearance
+        return float(min(self.max_width, width + 2 * c))
+
+    def approach_opening(self, grasp) -> float:
+        """The opening the approach to ``grasp`` starts with: its own (:attr:`cell.types.Grasp.opening`), else
+        :meth:`pregrasp_opening`."""
+        return float(grasp.opening) if grasp.opening is not None else self.pregrasp_opening(grasp.width)
 
     @property
     def d(self) -> float:

@@ -183,6 +183,9 @@ class Grasp:
     - ``width`` w: distance between the two contacts, m.
     - ``approach`` a: unit vector **from the gripper toward the object** (the gripper's tool z axis).
     - ``baseline`` b: unit vector from the first contact across the object to the second.
+    - ``opening``: the pads' opening for the approach, m; None: the gripper's
+      :meth:`~cell.config.GripperConfig.pregrasp_opening` of ``width`` (the swept-gripper check widens it where
+      it finds room, :func:`planning.collision.widen_openings`).
 
     Convention for pose (1): the grasp frame sits at the grasp centre ``p + (w/2)·b`` (midway between the
     fingertip pads, which is where the TCP is configured), with rotation (2) ``R = [b, a×b, a]``. The gripper
@@ -196,6 +199,7 @@ class Grasp:
     baseline: np.ndarray
     score: float = 1.0
     tile_index: int = -1
+    opening: float | None = None
 
     def __post_init__(self) -> None:
         # Planners make hundreds of grasps per frame: the checks use array methods, not numpy's wrappers.
@@ -206,6 +210,8 @@ class Grasp:
             object.__setattr__(self, name, v)
         if not (math.isfinite(self.width) and self.width >= 0):
             raise InputError(f"grasp width must be finite and >= 0, got {self.width}")
+        if self.opening is not None and not (math.isfinite(self.opening) and self.opening >= self.width):
+            raise InputError(f"grasp opening must be finite and at least its width {self.width}, got {self.opening}")
         for name in ("approach", "baseline"):
             v = getattr(self, name)
             n = math.sqrt(float(v @ v))

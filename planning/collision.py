@@ -13,6 +13,7 @@ faces of the bin's walls and its floor.
 from __future__ import annotations
 
 import functools
+from dataclasses import replace
 
 import numpy as np
 
@@ -57,13 +58,14 @@ def bin_obstacle_points(bin: BinGeometry) -> np.ndarray:
     return pts
 
 
-def gripper_boxes(gripper: GripperConfig, width: float) -> np.ndarray:
+def gripper_boxes(gripper: GripperConfig, width: float, opening: float | None = None) -> np.ndarray:
     """(4, 2, 3) boxes [lo, hi] in the grasp frame: left finger, right finger, palm, and the wrist's bounding box
-    (the wrist itself is the cylinder inscribed in it about z, :data:`WRIST_SHAPE`); swept back along -z."""
-    c = gripper.approach_clearance
+    (the wrist itself is the cylinder inscribed in it about z, :data:`WRIST_SHAPE`); swept back along -z. The
+    fingers' inner faces stand ``opening / 2`` from the centre (default: ``approach_clearance`` outside the
+    contacts)."""
     t = gripper.finger_thickness
     fy = gripper.finger_width / 2
-    inner = width / 2 + c
+    inner = width / 2 + gripper.approach_clearance if opening is None else opening / 2
     back = -(gripper.d + SWEEP_BACK)
     fingers = [
         [[inner, -fy, back], [inner + t, fy, FINGER_TIP]],
@@ -116,7 +118,7 @@ def sweep_collisions(grasps: tuple[Grasp, ...] | list[Grasp], scene_points: np.n
     walls = bin_obstacle_points(bin)
     centres = np.array([g.center for g in grasps], dtype=np.float32)
     rots = np.array([g.rotation for g in grasps], dtype=np.float32)  # (K, 3, 3), columns b, a x b, a
-    boxes = np.array([gripper_boxes(gripper, g.width) for g in grasps], dtype=np.float32)  # (K, 3, 2, 3)
+    boxes = np.array([gripper_boxes(gripper, g.width, g.opening) for g in grasps], dtype=np.float32)  # (K, 4, 2, 3)
     for obs, grow in ((scene, -tolerance), (walls.astype(np.float32), BIN_MARGIN)):
         grown = boxes.copy()
         grown[:, :, 0] -= grow
@@ -182,7 +184,7 @@ class SweptClearance:
     @staticmethod
     def _key(g: Grasp) -> bytes:
         return (np.asarray(g.center, dtype=float).tobytes() + np.asarray(g.rotation, dtype=float).tobytes()
-                + np.float64(g.width).tobytes())
+                + np.float64(g.width).tobytes() + np.float64(-1.0 if g.opening is None else g.opening).tobytes())
 
     def first_clear(self, ranked: tuple[Grasp, ...] | list[Grasp], n: int, chunk: int = 8) -> tuple[Grasp, ...]:
         """The first ``n`` grasps of ``ranked`` (in order) whose swept gripper is free, checking ``chunk`` at a
@@ -204,20 +206,55 @@ class SweptClearance:
             out.extend(g for g, k in zip(part, keys) if not self._blocked[k])
         return tuple(out[:n])
 
+    def widen(self, grasps: tuple[Grasp, ...] | list[Grasp]) -> tuple[Grasp, ...]:
+        """Each grasp with the widest approach opening the sweep finds free: the pads
+        ``approach_clearance_max`` outside the contacts, else halfway between it and ``approach_clearance``, else
+        as it was. An opening only as wide as the rim couple lands a pad on an object whose side bulges beyond
+        its top edge (the rims are the top's edges seen from above); a pad that comes down on it pushes the
+        fingers apart and the object aside."""
+        g0, g1 = self.gripper.approach_clearance, self.gripper.approach_clearance_max
+        out = list(grasps)
+        if g1 <= g0 or not out:
+            return tuple(out)
+        todo = [i for i, g in enumerate(out) if g.opening is None]
+        for c in (g1, (g0 + g1) / 2):
+            if not todo:
+                break
+            trial = [replace(out[i], opening=self.gripper.pregrasp_opening(out[i].width, c)) for i in todo]
+            if self._obstacles is None:
+                self._obstacles = obstacle_cloud(self.scene_points, self.bin)
+            hit = sweep_collisions(trial, self.scene_points, self.bin, self.gripper, obstacles=self._obstacles)
+            for i, t, h in zip(todo, trial, hit):
+                if not h:
+                    out[i] = t
+            todo = [i for i, h in zip(todo, hit) if h]
+        return tuple(out)
+
 
 #: The last scene's checks (one entry: a new bin cloud replaces it).
 _LAST: list[SweptClearance] = []
 
 
-def first_clear(ranked: tuple[Grasp, ...] | list[Grasp], scene_points: np.ndarray, bin: BinGeometry,
-                gripper: GripperConfig, n: int, chunk: int = 8) -> tuple[Grasp, ...]:
-    """The first ``n`` grasps of ``ranked`` (in order) whose swept gripper is free (:class:`SweptClearance`).
-    Asked again about the same read-only ``scene_points`` array (the planners' bin clouds are), it reuses the
-    answers it already has; a writable array could have changed since, and is checked afresh."""
+def _checker(scene_points: np.ndarray, bin: BinGeometry, gripper: GripperConfig) -> SweptClearance:
+    """The last scene's :class:`SweptClearance` when asked again about the same read-only ``scene_points`` array
+    (the planners' bin clouds are), reusing the answers it has; a writable array could have changed since, and is
+    checked afresh."""
     if isinstance(scene_points, np.ndarray) and not scene_points.flags.writeable:
         last = _LAST[0] if _LAST else None
         if last is None or not last.matches(scene_points, bin, gripper):
             last = SweptClearance(scene_points, bin, gripper)
             _LAST[:] = [last]
-        return last.first_clear(ranked, n, chunk)
-    return SweptClearance(scene_points, bin, gripper).first_clear(ranked, n, chunk)
+        return last
+    return SweptClearance(scene_points, bin, gripper)
+
+
+def first_clear(ranked: tuple[Grasp, ...] | list[Grasp], scene_points: np.ndarray, bin: BinGeometry,
+                gripper: GripperConfig, n: int, chunk: int = 8) -> tuple[Grasp, ...]:
+    """The first ``n`` grasps of ``ranked`` (in order) whose swept gripper is free (:class:`SweptClearance`)."""
+    return _checker(scene_points, bin, gripper).first_clear(ranked, n, chunk)
+
+
+def widen_openings(grasps: tuple[Grasp, ...] | list[Grasp], scene_points: np.ndarray, bin: BinGeometry,
+                   gripper: GripperConfig) -> tuple[Grasp, ...]:
+    """Clear grasps with the widest approach opening the sweep finds free (:meth:`SweptClearance.widen`)."""
+    return _checker(scene_points, bin, gripper).widen(grasps)

@@ -233,7 +233,7 @@ def _attempt_diagnostics(runner, outcome) -> dict:
     g = attempts[-1].grasp
     tilt = float(np.degrees(np.arccos(np.clip(-float(g.approach[2]), -1.0, 1.0))))
     d = runner.backend.oracle.diagnostics()
-    opening = runner.cfg.gripper.pregrasp_opening(float(g.width))
+    opening = runner.cfg.gripper.approach_opening(g)
     return {"approach_tilt_deg": round(tilt, 2), "grasp_width_m": round(float(g.width), 5),
             "opening_m": round(opening, 5), **asdict(d)}
 

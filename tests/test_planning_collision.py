@@ -4,6 +4,7 @@ one, and the answers :func:`first_clear` keeps for one bin cloud."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from cell.config import CellConfig
@@ -116,3 +117,32 @@ def test_first_clear_keeps_the_order_and_asks_once_per_grasp_of_one_cloud(monkey
     wide = GRIP.model_copy(update={"finger_thickness": 0.03})
     collision.first_clear(ranked, scene, BIN, wide, 1)
     assert len(asked) == 5
+
+
+def test_the_opening_widens_as_far_as_the_sweep_finds_room():
+    """widen_openings: the pads as far out as approach_clearance_max where nothing is in the way, halfway where
+    only that fits, the default where neither does; and the sweep checks the opening a grasp carries."""
+    grip = GRIP.model_copy(update={"approach_clearance_max": 0.02})
+    box = box_surface((0.68, -0.02, 0.0), (0.72, 0.02, 0.05))   # 4 cm across x
+    g = _top_down(0.70, 0.04)
+    # Pads 8 mm outside the contacts by default; 20 mm, 14 mm (halfway) when widened. The +x finger is 12 mm
+    # thick: its outer face stands at 0.740, 0.752 and 0.746; a neighbour's face beyond it leaves room.
+    cases = {0.80: 0.04 + 2 * 0.02,      # neighbour far away: the widest opening
+             0.749: 0.04 + 2 * 0.014,    # room for halfway only
+             0.743: None}                # room for the default only: left as it was
+    for near_x, opening in cases.items():
+        neighbour = box_surface((near_x, -0.02, 0.0), (near_x + 0.03, 0.02, 0.06))
+        scene = np.concatenate([box, neighbour])
+        scene.setflags(write=False)
+        assert not collision.sweep_collisions([g], scene, BIN, grip)[0]
+        (w,) = collision.widen_openings([g], scene, BIN, grip)
+        assert w.opening is None if opening is None else w.opening == pytest.approx(opening)
+        assert not collision.sweep_collisions([w], scene, BIN, grip)[0]
+        # The widest opening swept against the same scene: blocked unless it was chosen.
+        wide = Grasp(contact=g.contact, width=g.width, approach=g.approach, baseline=g.baseline, opening=0.08)
+        assert collision.sweep_collisions([wide], scene, BIN, grip)[0] == (opening != 0.08)
+    # approach_clearance_max no wider than approach_clearance (the default): nothing changes.
+    assert collision.widen_openings([g], box, BIN, GRIP)[0] is g
+    assert GRIP.approach_opening(g) == GRIP.pregrasp_opening(0.04)
+    assert grip.approach_opening(Grasp(contact=g.contact, width=0.04, approach=g.approach, baseline=g.baseline,
+                                       opening=0.07)) == 0.07

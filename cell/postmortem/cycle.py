@@ -56,7 +56,8 @@ def grasp_from_record(r: dict | None):
     try:
         return Grasp(np.asarray(r["contact"], float), float(r["width"]), np.asarray(r["approach"], float),
                      np.asarray(r["baseline"], float), score=float(r["score"] if r["score"] is not None else np.nan),
-                     tile_index=int(r["tile_index"]))
+                     tile_index=int(r["tile_index"]),
+                     opening=None if r.get("opening") is None else float(r["opening"]))
     except (CellError, KeyError, TypeError, ValueError):
         return None
 

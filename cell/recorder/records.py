@@ -53,6 +53,7 @@ def grasp_record(g: Grasp | None) -> dict[str, Any] | None:
         "baseline": jsonable(g.baseline),
         "score": jsonable(g.score),
         "tile_index": int(g.tile_index),
+        "opening": None if g.opening is None else float(g.opening),
     }
 
 

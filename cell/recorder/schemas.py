@@ -68,8 +68,10 @@ _GRASP_SCHEMA = _obj(
         "baseline": _VEC3,
         "score": _NUM,
         "tile_index": _INT,
+        "opening": _NUM,
     },
-    description="Antipodal grasp (p, w, a, b) in the base frame, m",
+    description="Antipodal grasp (p, w, a, b) in the base frame, and the approach's opening (null: the "
+                "gripper's default), m",
 )
 _GRASP_OR_NULL = {"anyOf": [_GRASP_SCHEMA, {"type": "null"}]}
 _PLAN_TIMINGS_SCHEMA = _obj(

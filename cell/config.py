@@ -57,7 +57,8 @@ class GripperConfig(_Section):
     timeout_s: float = Field(2.0, gt=0.0, le=30.0, description="connect / reply timeout of a gripper link, s")
     motion_timeout_s: float = Field(6.0, gt=0.0, le=60.0, description="an open/close longer than this fails, s")
     activation_timeout_s: float = Field(10.0, gt=0.0, le=60.0, description="Robotiq activation on connect, s")
-    speed: float = Field(1.0, gt=0.0, le=1.0, description="finger speed as a fraction of the maximum (Robotiq)")
+    speed: float = Field(1.0, gt=0.0, le=1.0, description="finger speed as a fraction of the gripper's top "
+                         "speed (Robotiq; the sim gripper: of 220 mm/s between the pads)")
 
     @field_validator("model")
     @classmethod

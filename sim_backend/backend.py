@@ -33,7 +33,9 @@ SETTLE_TIMEOUT_S = 0.5
 #: configured physics rate by ``SimWorld.motor_gain``, so the servo does not change with the rate).
 ARM_GAIN = 0.3
 FINGER_GAIN = 0.2
-#: Finger speed (m/s each): an RG2 closes its 110 mm in about half a second.
+#: Top finger speed (m/s each; ``gripper.speed`` is the fraction of it the sim gripper moves at): 220 mm/s between
+#: the pads, faster than an RG2's 127 mm/s. At the RG2's speed (``gripper.speed = 0.577``) the twin loses more
+#: held objects in the lift (``docs/benchmarks.md``, *The physics*).
 FINGER_SPEED = 0.11
 
 
@@ -267,8 +269,11 @@ class SimGripper(Gripper):
         pb = self.world.pb
         for j in self.world.finger_joints:
             pb.setJointMotorControl2(self.world.robot, j, pb.POSITION_CONTROL, targetPosition=half, force=force,
-                                     positionGain=self.world.motor_gain(FINGER_GAIN), maxVelocity=FINGER_SPEED, physicsClientId=self.world.client)
-        self._busy_until = self.world.sim_time + 1.5
+                                     positionGain=self.world.motor_gain(FINGER_GAIN), maxVelocity=FINGER_SPEED * self.cfg.gripper.speed,
+                                     physicsClientId=self.world.client)
+        # A full stroke at the set speed, and some time to settle.
+        stroke_s = self.max_width / (2 * FINGER_SPEED * self.cfg.gripper.speed)
+        self._busy_until = self.world.sim_time + max(1.5, stroke_s + 0.5)
         self._status = MotionProgress(MotionStatus.RUNNING)
         self._still = 0
 

@@ -204,3 +204,31 @@ def test_the_twin_takes_the_configured_arm_and_its_calibration():
         assert chk.level == "ok" and chk.deviation_m < 1e-5 and chk.model == "UR10e"
     finally:
         be.world.close()
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("speed", [1.0, 0.5])
+def test_the_sim_fingers_move_at_the_configured_speed(speed):
+    """Closing on nothing, the pads' opening shrinks at ``gripper.speed`` times the twin's 220 mm/s."""
+    from sim_backend.backend import FINGER_SPEED
+
+    cfg = CellConfig().with_overrides(sim={"objects": 1, "seed": 3}, camera={"depth_noise": False},
+                                      gripper={"speed": speed})
+    be = make_sim_backend(cfg)
+    try:
+        g, w = be.gripper, be.world
+        g.open()
+        run(g)
+        g.close()
+        t0, widths = w.sim_time, []
+        while g.poll().status is MotionStatus.RUNNING:
+            widths.append((w.sim_time - t0, g.state().width))
+        # The middle of the stroke, away from the start and the stop.
+        mid = [(t, x) for t, x in widths if 0.02 < x < 0.09]
+        (t_a, x_a), (t_b, x_b) = mid[0], mid[-1]
+        rate = (x_a - x_b) / (t_b - t_a)
+        assert rate == pytest.approx(2 * FINGER_SPEED * speed, rel=0.1)
+        assert 2 * FINGER_SPEED == pytest.approx(0.22)
+        assert g.state().width < 0.002
+    finally:
+        be.world.close()

@@ -323,8 +323,9 @@ class SimConfig(_Section):
                           "dropped instead of the built-in objects (sim_backend/user_objects.py); object_split and "
                           "object_scale then do not apply, object_density and object_friction only where the "
                           "folder sets nothing")
-    object_split: Literal["all", "train", "val", "test"] = Field(
-        "all", description="which objects scenes draw from (sim_backend/splits.py); all: every random_urdfs object")
+    object_split: Literal["all", "train", "val", "test", "household"] = Field(
+        "all", description="which objects scenes draw from (sim_backend/splits.py); all: every random_urdfs object; "
+                           "household: the test split's household models alone")
     object_density: tuple[float, float] | None = Field(
         (300.0, 1200.0), description="kg/m^3 range; mass = density x convex-hull volume. None: object_mass")
     object_mass: float = Field(0.1, gt=0.0, le=5.0, description="kg, when object_density is None")

@@ -33,6 +33,8 @@ SPLIT_SEED = 20_240_617
 FRACTIONS = (0.8, 0.1, 0.1)
 N_RANDOM_URDFS = 1000
 SPLITS = ("train", "val", "test")
+#: The test split's household models alone (a scene draws from them only; not a split of its own in manifests).
+HOUSEHOLD_SPLIT = "household"
 #: Fraction of the gripper's maximum opening the middle extent of an object may take (as in fits_gripper).
 MIDDLE_EXTENT_FRACTION = 0.8
 
@@ -75,8 +77,11 @@ class ObjectSplit:
     test: tuple[ObjectSpec, ...]
 
     def objects(self, split: str) -> tuple[ObjectSpec, ...]:
+        """The split's models; ``"household"``: the test split's household models alone."""
+        if split == HOUSEHOLD_SPLIT:
+            return tuple(o for o in self.test if o.source == "household")
         if split not in SPLITS:
-            raise ConfigError(f"unknown object split {split!r}; choose one of {', '.join(SPLITS)}")
+            raise ConfigError(f"unknown object split {split!r}; choose one of {', '.join((*SPLITS, HOUSEHOLD_SPLIT))}")
         return getattr(self, split)
 
     def names(self, split: str) -> list[str]:

@@ -24,6 +24,8 @@ def test_no_object_is_in_two_splits_and_test_holds_no_training_object():
     assert all(n.startswith("ru:") for n in names["train"] | names["val"])
     household = {n for n in names["test"] if n.startswith("hh:")}
     assert len(household) >= 5
+    # The household split is exactly the test split's household models.
+    assert set(s.names("household")) == household
     ids = {int(n[3:]) for k in SPLITS for n in names[k] if n.startswith("ru:")}
     assert ids == set(range(1000)) - set(BROKEN_OBJECTS)
     assert 0.78 < len(names["train"]) / len(ids) < 0.82

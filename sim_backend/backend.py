@@ -264,9 +264,34 @@ class SimGripper(Gripper):
         self._closing = False
         self._status = MotionProgress(MotionStatus.IDLE)
         self._still = 0
+        self._force = 0.0
+        #: While holding, the force each finger presses with (N; 0: the position motors drive the fingers).
+        self._squeeze = 0.0
+        world.step_hooks.hooks.append(self._on_step)
+
+    def _on_step(self) -> None:
+        # pybullet clears joint forces after every step: the holding force is applied again before each one.
+        if self._squeeze > 0.0:
+            pb = self.world.pb
+            for j in self.world.finger_joints:
+                pb.setJointMotorControl2(self.world.robot, j, pb.TORQUE_CONTROL, force=-self._squeeze,
+                                         physicsClientId=self.world.client)
+
+    def _hold(self) -> None:
+        """Stalled on an object: from now on each finger presses with the close's force, as a force-controlled
+        gripper holds. A position motor still driving a blocked finger is a velocity constraint, and how hard it
+        holds in pybullet's solver depends on its speed limit, not only on its force limit: held objects were lost
+        in the lift at a slower closing speed with the same 20 N (docs/benchmarks.md, *The physics*)."""
+        pb = self.world.pb
+        for j in self.world.finger_joints:
+            pb.setJointMotorControl2(self.world.robot, j, pb.VELOCITY_CONTROL, targetVelocity=0.0, force=0.0,
+                                     physicsClientId=self.world.client)
+        self._squeeze = self._force
+        self._on_step()
 
     def _command(self, half: float, force: float) -> None:
         pb = self.world.pb
+        self._squeeze, self._force = 0.0, force
         for j in self.world.finger_joints:
             pb.setJointMotorControl2(self.world.robot, j, pb.POSITION_CONTROL, targetPosition=half, force=force,
                                      positionGain=self.world.motor_gain(FINGER_GAIN), maxVelocity=FINGER_SPEED * self.cfg.gripper.speed,
@@ -299,6 +324,8 @@ class SimGripper(Gripper):
         self._still = self._still + 1 if speed < 0.002 else 0
         if self._still >= 2 or self.world.sim_time >= self._busy_until:
             self._status = MotionProgress(MotionStatus.SUCCEEDED)
+            if self._closing and sum(s[0] for s in st) > self.cfg.gripper.object_detect_width:
+                self._hold()
         return self._status
 
     def state(self) -> GripperState:

@@ -120,17 +120,23 @@ def test_joint_target_outside_limits_is_refused(backend):
     assert backend.arm.poll().status is MotionStatus.FAILED
 
 
+def _aabb_grasp(backend):
+    """A top-down grasp across the first object's narrow side from its AABB, its pick plan, and the AABB."""
+    w, cfg, m = backend.world, backend.world.cfg, backend.world.cfg.motion
+    lo, hi = (np.asarray(v) for v in w.pb.getAABB(w.objects[0].body, physicsClientId=w.client))
+    ext = hi - lo
+    b = np.array([1.0, 0, 0]) if ext[0] < ext[1] else np.array([0, 1.0, 0])
+    width = float(ext @ b)
+    g = Grasp(contact=(lo + hi) / 2 - b * width / 2, width=width, approach=approach_from_baseline(b), baseline=b)
+    return g, plan_pick(g, np.array(m.home_joints), m, cfg.gripper, cfg.bin.geometry()), lo, hi
+
+
 def test_scripted_top_down_grasp_picks_and_places_the_object(backend):
     """Interfaces end to end without the planner: a grasp across the object's narrow side from its AABB."""
     w, cfg, m = backend.world, backend.world.cfg, backend.world.cfg.motion
     obj = w.objects[0]
-    lo, hi = (np.asarray(v) for v in w.pb.getAABB(obj.body, physicsClientId=w.client))
-    ext = hi - lo
-    b = np.array([1.0, 0, 0]) if ext[0] < ext[1] else np.array([0, 1.0, 0])
-    width = float(ext @ b)
-    centre = (lo + hi) / 2
-    g = Grasp(contact=centre - b * width / 2, width=width, approach=approach_from_baseline(b), baseline=b)
-    plan = plan_pick(g, np.array(m.home_joints), m, cfg.gripper, cfg.bin.geometry())
+    g, plan, lo, hi = _aabb_grasp(backend)
+    ext, b, width, centre = hi - lo, g.baseline, g.width, (lo + hi) / 2
     top = np.array([centre[0], centre[1], hi[2]])
     # The same grasp 8 mm off along its closing line: the oracle measures the offset from the object's middle.
     shifted = Grasp(contact=g.contact + 0.008 * b, width=width, approach=g.approach, baseline=b)
@@ -230,5 +236,35 @@ def test_the_sim_fingers_move_at_the_configured_speed(speed):
         assert rate == pytest.approx(2 * FINGER_SPEED * speed, rel=0.1)
         assert 2 * FINGER_SPEED == pytest.approx(0.22)
         assert g.state().width < 0.002
+    finally:
+        be.world.close()
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("speed, force", [(1.0, 20.0), (0.4, 30.0)])
+def test_a_held_object_is_pressed_with_the_configured_force_at_any_closing_speed(speed, force):
+    """Once the fingers stall on an object each presses with ``gripper.force`` (a force-controlled hold), through
+    the lift, whatever the closing speed."""
+    cfg = CellConfig().with_overrides(sim={"objects": 1, "seed": 3}, camera={"depth_noise": False},
+                                      gripper={"speed": speed, "force": force})
+    be = make_sim_backend(cfg)
+    try:
+        w, m = be.world, cfg.motion
+        g, plan, _, _ = _aabb_grasp(be)
+        be.gripper.open()
+        run(be.gripper)
+        for move in (lambda: be.arm.move_joints(plan.q_pregrasp, m.joint_speed, m.joint_accel),
+                     lambda: be.arm.move_linear(plan.T_base_grasp, m.approach_speed, m.linear_accel)):
+            move()
+            assert run(be.arm).status is MotionStatus.SUCCEEDED
+        be.gripper.close()
+        run(be.gripper)
+        be.arm.move_linear(plan.T_base_lift, m.linear_speed, m.linear_accel)
+        assert run(be.arm).status is MotionStatus.SUCCEEDED
+        body = w.objects[0].body
+        pads = [sum(c[9] for c in w.pb.getContactPoints(bodyA=w.robot, bodyB=body, linkIndexA=j,
+                                                         physicsClientId=w.client)) for j in w.finger_joints]
+        assert be.gripper.state().object_detected
+        assert pads == [pytest.approx(force, rel=0.15)] * 2
     finally:
         be.world.close()

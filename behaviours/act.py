@@ -4,6 +4,7 @@ blocking a tick) and is stopped in ``terminate`` when the behaviour is interrupt
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from typing import Callable
 
 import numpy as np
@@ -14,8 +15,9 @@ from behaviours.common import AttemptRecord, client, fail, update_last_attempt
 from cell.config import CellConfig
 from cell.errors import CellError
 from cell.interfaces import Arm, Gripper, SimOracle
-from cell.types import BinGeometry, MotionStatus, OutcomeKind
+from cell.types import BinGeometry, Grasp, MotionStatus, OutcomeKind
 from planning import selection
+from planning.collision import widen_openings
 from planning.motion import plan_pick
 
 
@@ -132,8 +134,8 @@ class NextCandidate(py_trees.behaviour.Behaviour):
                  name: str = "Next candidate"):
         super().__init__(name)
         self.arm, self.cfg, self.bin, self.oracle = arm, cfg, bin, oracle
-        self.bb = client(self, reads=("ranked", "candidate_index", "attempts", "failure"),
-                         writes=("candidate_index", "pick_plan", "attempts", "failure"))
+        self.bb = client(self, reads=("ranked", "candidate_index", "attempts", "failure", "pgas", "timing"),
+                         writes=("candidate_index", "pick_plan", "attempts", "failure", "timing"))
 
     def update(self) -> Status:
         ranked, i = self.bb.ranked, self.bb.candidate_index
@@ -155,6 +157,8 @@ class NextCandidate(py_trees.behaviour.Behaviour):
                 skipped += 1
                 last_err = str(err)
                 continue
+            g = self._widened(g)
+            plan = replace(plan, grasp=g)
             self.bb.candidate_index = i
             self.bb.pick_plan = plan
             self.bb.attempts = self.bb.attempts + (AttemptRecord(grasp=g),)
@@ -168,6 +172,18 @@ class NextCandidate(py_trees.behaviour.Behaviour):
             return fail(self, self.bb, OutcomeKind.MISSED, "no further candidate to try")
         return fail(self, self.bb, OutcomeKind.UNREACHABLE,
                     f"none of {len(ranked)} candidates is reachable ({last_err})")
+
+    def _widened(self, g: Grasp) -> Grasp:
+        """The grasp with the widest approach opening the swept check finds room for in the capture's bin cloud
+        (``gripper.approach_clearance_max``); its time counts to the selection's."""
+        pgas = self.bb.pgas
+        if pgas is None or self.cfg.gripper.approach_clearance_max <= self.cfg.gripper.approach_clearance:
+            return g
+        t0 = time.perf_counter()
+        (g,) = widen_openings([g], pgas.bin_points, self.bin, self.cfg.gripper)
+        if self.bb.timing is not None:
+            self.bb.timing.select_s += time.perf_counter() - t0
+        return g
 
 
 class RememberFailedGrasp(py_trees.behaviour.Behaviour):

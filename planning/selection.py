@@ -12,8 +12,9 @@ The cell's whole selection pipeline is defined here once, one function per step,
 2. :func:`ranking_step` - highest first, or the planner's own order (``ContactStage.keep_order``);
 3. :func:`repeats_step` - without the grasps that failed on earlier captures (:class:`Repeats`; the tree's
    failed-grasp memory), so that they neither end the search nor take the places of the grasps to try;
-4. :func:`clearance_step` - the first grasps whose swept gripper is free (:func:`planning.collision.first_clear`),
-   each with the widest approach opening the sweep finds room for (:func:`planning.collision.widen_openings`).
+4. :func:`clearance_step` - the first grasps whose swept gripper is free (:func:`planning.collision.first_clear`).
+   The tree gives the grasp it is about to try the widest approach opening the sweep finds room for
+   (:func:`planning.collision.widen_openings`, in ``behaviours.act.NextCandidate``).
 
 The behaviour tree runs them as nodes (``behaviours/perceive.py``; the repeats are dropped in its clearance node);
 :func:`select` runs them all in one call (``Planner.plan``, the learned planner's search for a clear grasp).
@@ -30,7 +31,7 @@ import numpy as np
 from cell.config import GripperConfig
 from cell.errors import InputError
 from cell.types import BinGeometry, Grasp
-from planning.collision import first_clear, widen_openings
+from planning.collision import first_clear
 
 __all__ = [
     "approach_line_point", "in_approach_region", "filter_approach_region", "rank_by_height", "select_grasps",
@@ -214,7 +215,7 @@ def clearance_step(ranked: Iterable[Grasp], scene_points: np.ndarray, bin: BinGe
     (``ContactStage.steps``), named in the reason."""
     t0 = time.perf_counter()
     ranked = tuple(ranked)
-    clear = widen_openings(first_clear(ranked, scene_points, bin, gripper, keep), scene_points, bin, gripper)
+    clear = first_clear(ranked, scene_points, bin, gripper, keep)
     reason = ""
     if not clear:
         reason = BLOCKED.format(n=len(ranked))

@@ -74,8 +74,10 @@ class ScriptedGripper(Gripper):
         self.holding = False
         self.drop_in_transport = drop_in_transport
         self._left = 0
+        self.openings: list[float | None] = []
 
     def open(self, width=None):
+        self.openings.append(width)
         self.closed, self.holding = False, False
         self._left = 1
 

@@ -83,6 +83,17 @@ def test_successful_cycle_commands_the_pick_motions_in_order(cfg):
     assert bb.ranked[0].center[2] == pytest.approx(0.05)
 
 
+def test_the_approach_opens_as_wide_as_the_swept_check_allows(cfg):
+    # The scripted bin holds nothing near the grasp: the pads open approach_clearance_max outside the contacts.
+    wide = cfg.with_overrides(gripper={"approach_clearance_max": 0.02})
+    for c, clearance in ((cfg, cfg.gripper.approach_clearance), (wide, 0.02)):
+        tree, root, backend, bb = make(c)
+        run_to_end(tree, root)
+        assert root.status == Status.SUCCESS
+        assert backend.gripper.openings[0] == pytest.approx(0.04 + 2 * clearance)
+        assert bb.attempts[-1].grasp.opening == (None if c is cfg else pytest.approx(0.08))
+
+
 def test_missed_grasp_backs_off_and_tries_the_next_candidate(cfg):
     tree, root, backend, bb = make(cfg, holds=(2,))
     run_to_end(tree, root)

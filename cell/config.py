@@ -45,7 +45,7 @@ class GripperConfig(_Section):
     object_detect_width: float = Field(0.004, ge=0.0, description="stalled wider than this = object held, m")
     approach_clearance: float = Field(0.008, ge=0.0, le=0.05,
                                       description="gap between each contact and its open pad on approach, m")
-    approach_clearance_max: float = Field(0.008, ge=0.0, le=0.05,
+    approach_clearance_max: float = Field(0.012, ge=0.0, le=0.05,
                                           description="the pads open up to this far outside the contacts where the "
                                           "swept-gripper check finds room (then halfway), m; at most "
                                           "approach_clearance: always that")

@@ -141,8 +141,9 @@ def test_the_opening_widens_as_far_as_the_sweep_finds_room():
         # The widest opening swept against the same scene: blocked unless it was chosen.
         wide = Grasp(contact=g.contact, width=g.width, approach=g.approach, baseline=g.baseline, opening=0.08)
         assert collision.sweep_collisions([wide], scene, BIN, grip)[0] == (opening != 0.08)
-    # approach_clearance_max no wider than approach_clearance (the default): nothing changes.
-    assert collision.widen_openings([g], box, BIN, GRIP)[0] is g
+    # approach_clearance_max no wider than approach_clearance: nothing changes.
+    narrow = GRIP.model_copy(update={"approach_clearance_max": GRIP.approach_clearance})
+    assert collision.widen_openings([g], box, BIN, narrow)[0] is g
     assert GRIP.approach_opening(g) == GRIP.pregrasp_opening(0.04)
     assert grip.approach_opening(Grasp(contact=g.contact, width=0.04, approach=g.approach, baseline=g.baseline,
                                        opening=0.07)) == 0.07

@@ -31,6 +31,12 @@ def make(cfg, planner=None, **gripper_kw):
     return tree, root, backend, bb
 
 
+def same(tried, planned) -> bool:
+    """The grasp the tree tried is the planned one (with the approach opening the tree gave it)."""
+    return (np.array_equal(tried.contact, planned.contact) and np.array_equal(tried.baseline, planned.baseline)
+            and np.array_equal(tried.approach, planned.approach) and tried.width == planned.width)
+
+
 def statuses(root) -> dict[str, Status]:
     return {b.name: b.status for b in root.iterate()}
 
@@ -84,14 +90,16 @@ def test_successful_cycle_commands_the_pick_motions_in_order(cfg):
 
 
 def test_the_approach_opens_as_wide_as_the_swept_check_allows(cfg):
-    # The scripted bin holds nothing near the grasp: the pads open approach_clearance_max outside the contacts.
+    # The scripted bin holds nothing near the grasp: the pads open approach_clearance_max outside the contacts;
+    # no wider than approach_clearance, the opening is the default one.
+    narrow = cfg.with_overrides(gripper={"approach_clearance_max": cfg.gripper.approach_clearance})
     wide = cfg.with_overrides(gripper={"approach_clearance_max": 0.02})
-    for c, clearance in ((cfg, cfg.gripper.approach_clearance), (wide, 0.02)):
+    for c, clearance in ((narrow, cfg.gripper.approach_clearance), (wide, 0.02)):
         tree, root, backend, bb = make(c)
         run_to_end(tree, root)
         assert root.status == Status.SUCCESS
         assert backend.gripper.openings[0] == pytest.approx(0.04 + 2 * clearance)
-        assert bb.attempts[-1].grasp.opening == (None if c is cfg else pytest.approx(0.08))
+        assert bb.attempts[-1].grasp.opening == (None if c is narrow else pytest.approx(0.08))
 
 
 def test_missed_grasp_backs_off_and_tries_the_next_candidate(cfg):
@@ -197,7 +205,7 @@ def test_a_grasp_that_failed_is_not_tried_again_on_the_next_capture(cfg):
     far = reachable_grasp(x=0.7, y=0.06, z=0.04)
     first, second, status = _second_cycle_grasp(cfg1, (reachable_grasp(z=0.05), near, far))
     assert first.center[2] == pytest.approx(0.05)
-    assert second is far and status == Status.SUCCESS
+    assert same(second, far) and status == Status.SUCCESS
     # Without the memory, every capture forgets the failure and repeats the same grasp.
     off = cfg1.with_overrides(cycle={"failed_grasp_memory": 0})
     first, second, _ = _second_cycle_grasp(off, (reachable_grasp(z=0.05), near, far))
@@ -216,7 +224,7 @@ def test_the_same_spot_closed_across_another_line_is_tried_after_a_failure(cfg):
     along = Grasp(contact=np.array([0.705, 0.0, 0.049]) - 0.02 * b20, width=0.04, approach=np.array([0, 0, -1.0]),
                   baseline=b20)
     first, second, status = _second_cycle_grasp(cfg1, (first_grasp, along, across))
-    assert first is first_grasp and second is across and status == Status.SUCCESS
+    assert same(first, first_grasp) and same(second, across) and status == Status.SUCCESS
     # With the angle at 90 deg the spot alone decides, and nothing is left to try.
     spot = cfg1.with_overrides(cycle={"failed_grasp_angle": 90.0})
     tree, root, backend, bb = make(spot, ScriptedPlanner((first_grasp, along, across)), holds=())
@@ -248,7 +256,7 @@ def test_a_planner_that_takes_repeats_is_given_the_failed_grasp_memory(cfg):
     assert [len(r.failed) for r in planner.given] == [0, 1]
     memory = planner.given[1]
     assert memory.failed[0] is first and memory.radius == 0.02 and memory.angle_deg == 40.0
-    assert not memory.allows(first) and bb.attempts[0].grasp is not first
+    assert not memory.allows(first) and not same(bb.attempts[0].grasp, first)
 
 
 def test_only_repeats_of_failed_grasps_left_is_a_named_no_grasp(cfg):
@@ -273,10 +281,10 @@ def test_a_planner_that_ranks_its_own_grasps_keeps_its_order(cfg):
     low, high = reachable_grasp(y=0.05, z=0.03), reachable_grasp(z=0.05)
     tree, root, backend, bb = make(cfg, _OwnOrder((low, high)))
     run_to_end(tree, root)
-    assert bb.attempts[0].grasp is low  # not re-ranked highest first
+    assert same(bb.attempts[0].grasp, low)  # not re-ranked highest first
     tree, root, backend, bb = make(cfg, ScriptedPlanner((low, high)))
     run_to_end(tree, root)
-    assert bb.attempts[0].grasp is high
+    assert same(bb.attempts[0].grasp, high)
 
 
 def test_a_stop_is_sent_only_to_a_running_motion(cfg):

@@ -177,7 +177,7 @@ class NextCandidate(py_trees.behaviour.Behaviour):
         """The grasp with the widest approach opening the swept check finds room for in the capture's bin cloud
         (``gripper.approach_clearance_max``); its time counts to the selection's."""
         pgas = self.bb.pgas
-        if pgas is None or self.cfg.gripper.approach_clearance_max <= self.cfg.gripper.approach_clearance:
+        if pgas is None:
             return g
         t0 = time.perf_counter()
         (g,) = widen_openings([g], pgas.bin_points, self.bin, self.cfg.gripper)

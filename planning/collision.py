@@ -118,7 +118,8 @@ def sweep_collisions(grasps: tuple[Grasp, ...] | list[Grasp], scene_points: np.n
     walls = bin_obstacle_points(bin)
     centres = np.array([g.center for g in grasps], dtype=np.float32)
     rots = np.array([g.rotation for g in grasps], dtype=np.float32)  # (K, 3, 3), columns b, a x b, a
-    boxes = np.array([gripper_boxes(gripper, g.width, g.opening) for g in grasps], dtype=np.float32)  # (K, 4, 2, 3)
+    boxes = np.array([gripper_boxes(gripper, g.width, g.opening) for g in grasps],
+                     dtype=np.float32)  # (K, 4, 2, 3)
     for obs, grow in ((scene, -tolerance), (walls.astype(np.float32), BIN_MARGIN)):
         grown = boxes.copy()
         grown[:, :, 0] -= grow

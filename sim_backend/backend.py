@@ -264,17 +264,16 @@ class SimGripper(Gripper):
         self._closing = False
         self._status = MotionProgress(MotionStatus.IDLE)
         self._still = 0
-        self._force = 0.0
-        #: While holding, the force each finger presses with (N; 0: the position motors drive the fingers).
-        self._squeeze = 0.0
+        self._force = 0.0   # of the last open or close, N
+        self._holding = False  # force control: each finger presses with ``_force`` (else the position motors)
         world.step_hooks.hooks.append(self._on_step)
 
     def _on_step(self) -> None:
         # pybullet clears joint forces after every step: the holding force is applied again before each one.
-        if self._squeeze > 0.0:
+        if self._holding:
             pb = self.world.pb
             for j in self.world.finger_joints:
-                pb.setJointMotorControl2(self.world.robot, j, pb.TORQUE_CONTROL, force=-self._squeeze,
+                pb.setJointMotorControl2(self.world.robot, j, pb.TORQUE_CONTROL, force=-self._force,
                                          physicsClientId=self.world.client)
 
     def _hold(self) -> None:
@@ -286,16 +285,16 @@ class SimGripper(Gripper):
         for j in self.world.finger_joints:
             pb.setJointMotorControl2(self.world.robot, j, pb.VELOCITY_CONTROL, targetVelocity=0.0, force=0.0,
                                      physicsClientId=self.world.client)
-        self._squeeze = self._force
+        self._holding = True
         self._on_step()
 
     def _command(self, half: float, force: float) -> None:
         pb = self.world.pb
-        self._squeeze, self._force = 0.0, force
+        self._holding, self._force = False, force
         for j in self.world.finger_joints:
             pb.setJointMotorControl2(self.world.robot, j, pb.POSITION_CONTROL, targetPosition=half, force=force,
-                                     positionGain=self.world.motor_gain(FINGER_GAIN), maxVelocity=FINGER_SPEED * self.cfg.gripper.speed,
-                                     physicsClientId=self.world.client)
+                                     positionGain=self.world.motor_gain(FINGER_GAIN),
+                                     maxVelocity=FINGER_SPEED * self.cfg.gripper.speed, physicsClientId=self.world.client)
         # A full stroke at the set speed, and some time to settle.
         stroke_s = self.max_width / (2 * FINGER_SPEED * self.cfg.gripper.speed)
         self._busy_until = self.world.sim_time + max(1.5, stroke_s + 0.5)
@@ -324,13 +323,12 @@ class SimGripper(Gripper):
         self._still = self._still + 1 if speed < 0.002 else 0
         if self._still >= 2 or self.world.sim_time >= self._busy_until:
             self._status = MotionProgress(MotionStatus.SUCCEEDED)
-            if self._closing and sum(s[0] for s in st) > self.cfg.gripper.object_detect_width:
+            if self._closing and self.world.finger_width() > self.cfg.gripper.object_detect_width:
                 self._hold()
         return self._status
 
     def state(self) -> GripperState:
-        st = self._finger_states()
-        width = float(sum(s[0] for s in st))
+        width = self.world.finger_width()
         busy = self._status.status is MotionStatus.RUNNING
         detected = self._closing and not busy and width > self.cfg.gripper.object_detect_width
         return GripperState(width=width, object_detected=bool(detected), busy=busy,
@@ -418,11 +416,7 @@ class SimOracleImpl(SimOracle):
 
     def mark_closing(self) -> None:
         self._recording = False
-        self._diag = replace(self._diag, opening_before_close_m=self._finger_width())
-
-    def _finger_width(self) -> float:
-        return float(sum(s[0] for s in self.world.pb.getJointStates(
-            self.world.robot, self.world.finger_joints, physicsClientId=self.world.client)))
+        self._diag = replace(self._diag, opening_before_close_m=self.world.finger_width())
 
     # -- diagnostics (the benchmark's --diagnose) -----------------------------------------------------------
     def _object(self, body: int | None):
@@ -469,7 +463,7 @@ class SimOracleImpl(SimOracle):
 
     def closed(self) -> None:
         body, force = self._between_pads()
-        width = self._finger_width()
+        width = self.world.finger_width()
         self._diag = replace(self._diag, held_at_close=body is not None, close_force_n=force,
                              width_at_close_m=width)
 

@@ -547,7 +547,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-bin", action="store_true", help="a flat tray of the same floor, no walls")
     p.add_argument("--noise", choices=("on", "off"), default="on", help="simulated depth noise")
     p.add_argument("--objects-split", choices=("all", "train", "val", "test", "household"), default="all",
-                   help="which object set the scenes draw from (household: the test split's household models alone)")
+                   help="which object set the scenes draw from "
+                        "(household: the test split's household models alone)")
     p.add_argument("--max-attempts", type=int, default=None, help="per round (default: 2 x objects + 5)")
     p.add_argument("--first-only", action="store_true", help="only each round's first attempt (Fig. 7 left)")
     p.add_argument("--planner-timeout", type=float, default=30.0, help="s; a slower plan is a failed attempt")

@@ -18,9 +18,10 @@ in this order:
 | other | none of the above |
 
 The report counts the causes (most frequent first) and gives the success rate by the target's mass, the
-approach's tilt from vertical, the pads' depth below the object's top and the object's true extent against the
-grasp's width and the grasp centre's offset from the object's middle along the closing line, with a picture of each (``diagnose.png``); and, for the approaches that stopped short ("arm
-blocked"), what they touched (:func:`touched_kinds`).
+approach's tilt from vertical, the pads' depth below the object's top, the object's true extent against the
+grasp's width, the grasp centre's offset from the object's middle along the closing line and how far the fingers
+were pushed apart on the approach, with a picture of each (``diagnose.png``); and, for the approaches that stopped
+short ("arm blocked"), what they touched (:func:`touched_kinds`).
 """
 
 from __future__ import annotations

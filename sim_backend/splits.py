@@ -81,7 +81,8 @@ class ObjectSplit:
         if split == HOUSEHOLD_SPLIT:
             return tuple(o for o in self.test if o.source == "household")
         if split not in SPLITS:
-            raise ConfigError(f"unknown object split {split!r}; choose one of {', '.join((*SPLITS, HOUSEHOLD_SPLIT))}")
+            raise ConfigError(f"unknown object split {split!r}; "
+                              f"choose one of {', '.join((*SPLITS, HOUSEHOLD_SPLIT))}")
         return getattr(self, split)
 
     def names(self, split: str) -> list[str]:

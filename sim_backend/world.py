@@ -249,6 +249,11 @@ class SimWorld:
             if left > 0:
                 time.sleep(left)
 
+    def finger_width(self) -> float:
+        """The opening between the pads (m): the two prismatic fingers' joint values."""
+        return float(sum(s[0] for s in self.pb.getJointStates(self.robot, self.finger_joints,
+                                                              physicsClientId=self.client)))
+
     def motor_gain(self, gain_at_reference: float) -> float:
         """A position-motor gain that gives the same servo at any physics rate.
 

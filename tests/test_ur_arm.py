@@ -10,6 +10,8 @@ tests of a group; each group opens one arm, so the number of connects stays smal
 from __future__ import annotations
 
 import math
+import os
+import signal
 import time
 
 import numpy as np
@@ -17,6 +19,7 @@ import pytest
 
 from cell.config import CellConfig
 from cell.errors import ArmError, DeviceError
+from cell.real import rtde_process
 from cell.real.io_gripper import DigitalIOGripper
 from cell.real.ur_arm import URArm, pose_to_ur, ur_to_pose
 from cell.types import MotionStatus, RobotMode, SafetyStatus
@@ -290,6 +293,43 @@ def test_lost_link_is_reported_repaired_and_a_dead_controller_ends_with_the_caus
                 a.state()   # and it stays that way
         finally:
             a.disconnect()
+
+
+@pytest.mark.parametrize("fault, cause", [("crash", "SIGSEGV"), ("hang", "did not answer")])
+def test_a_crashed_or_hung_sdk_process_is_a_lost_link_that_is_repaired(fault, cause, monkeypatch):
+    """The SDK runs in a process of its own: its crash (or a call that never returns) is a lost link for the
+    cell, repaired with a new process, never the end of the cell's own."""
+    monkeypatch.setattr(rtde_process, "CALL_TIMEOUT_S", 1.0)
+    host = {"crash": "127.0.0.36", "hang": "127.0.0.37"}[fault]
+    with URControllerEmulator(host):
+        a = URArm(_cfg(host))
+        a.connect()
+        try:
+            pid = a.sdk_pid
+            assert pid is not None and pid != os.getpid()
+            q0 = a.state().joints
+            os.kill(pid, signal.SIGSEGV if fault == "crash" else signal.SIGSTOP)
+            st = a.state()   # the first read after the fault sees it (a hung call waits CALL_TIMEOUT_S)
+            assert st.mode is RobotMode.DISCONNECTED and st.faulted and cause in st.message, st.message
+            a.move_joints(q0, 0.5, 1.0)   # while it is repaired, a move fails at once
+            assert a.poll().status is MotionStatus.FAILED
+            assert _until(lambda: a.state().mode is RobotMode.RUNNING, timeout_s=10.0)
+            assert a.sdk_pid not in (None, pid)
+            with pytest.raises(ProcessLookupError):   # the old process is gone (a stopped one was killed)
+                _wait_gone(pid)
+            a.move_joints(q0 + np.array([0.1, 0, 0, 0, 0, 0]), 1.0, 2.0)
+            assert _wait(a).status is MotionStatus.SUCCEEDED
+        finally:
+            a.disconnect()
+    assert a.sdk_pid is None
+
+
+def _wait_gone(pid: int, timeout_s: float = 10.0) -> None:
+    """Raise ProcessLookupError once ``pid`` no longer exists (reaped), or return after ``timeout_s``."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        os.kill(pid, 0)
+        time.sleep(0.05)
 
 
 def test_missing_sdk_names_the_install_command(monkeypatch):

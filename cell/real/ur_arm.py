@@ -20,16 +20,16 @@ interface (uploads its script), TCP offset and payload; then the kinematic model
 and proved: the controller's ``actual_TCP_pose`` against the model's FK at the current joints
 (:meth:`URArm.kinematics_check`; :meth:`cell.interfaces.Backend.connect` refuses a run above the limits).
 
-One hazard of the SDK, measured against the emulator: ``RTDEIOInterface``'s destructor aborts the process when
-the controller vanished without a clean pause handshake (``write: Broken pipe`` thrown from a destructor). An
-IO client whose ``disconnect()`` failed is therefore kept alive on purpose until the process ends
-(:func:`_retire`); its socket closes with the process.
+The SDK runs in a child process (:mod:`cell.real.rtde_process`), one per connection: its clients' own threads
+have crashed the process hosting them when a controller died (a segmentation fault; ``RTDEIOInterface``'s
+destructor aborting on a broken pipe). A crash or a hung call there is a lost link here, repaired like any
+other; retiring a connection ends its process.
 """
 
 from __future__ import annotations
 
-import ctypes
 import math
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -40,6 +40,7 @@ from scipy.spatial.transform import Rotation
 from cell.config import CellConfig
 from cell.errors import ArmError, CellError, ConfigError, DeviceError, LatchedStopError
 from cell.interfaces import Arm
+from cell.real.rtde_process import SDKMissing, SDKProcess
 from cell.types import MotionProgress, MotionStatus, RobotMode, RobotState, SafetyStatus, check_transform
 from planning import kinematics
 from planning.kinematics import Kinematics, KinematicsCheck, compare_tcp
@@ -97,35 +98,15 @@ _LATCHED_ADVICE = {
 #: stop is reported by its name rather than as "the control script stopped".
 _SCRIPT_STOP_GRACE_S = 0.5
 
-_RETIRED: list = []   # SDK clients whose destructor would abort the process (see the module docstring)
-
-
-def _retire(client) -> None:
-    """Disconnect ``client``; if that fails, keep it alive until the process ends instead of letting its C++
-    destructor run (RTDEIOInterface then throws from the destructor and aborts)."""
-    if client is None:
-        return
-    try:
-        client.disconnect()
-        return
-    except Exception:  # noqa: BLE001 - any SDK error: the object is not safe to destroy
-        pass
-    _RETIRED.append(client)
-    ctypes.pythonapi.Py_IncRef(ctypes.py_object(client))  # never freed, not even at interpreter exit
-
-
 def _retire_all(clients: _Clients | None, wait_s: float = 3.0) -> None:
-    """Retire the four clients, each in its own daemon thread: on a silent link a disconnect can block (a
-    pause handshake nobody answers, a thread stuck in a connect), and that must not hold up the caller."""
+    """End a connection: its clients are disconnected in their process, which then ends (killed after
+    ``wait_s``), in a daemon thread: on a silent link a disconnect can block (a pause handshake nobody answers),
+    and that must not hold up the caller beyond ``wait_s``."""
     if clients is None:
         return
-    threads = [threading.Thread(target=_retire, args=(cl,), daemon=True, name="ur-retire")
-               for cl in (clients.io, clients.control, clients.receive, clients.dashboard)]
-    for t in threads:
-        t.start()
-    t_end = time.monotonic() + wait_s
-    for t in threads:
-        t.join(max(0.0, t_end - time.monotonic()))
+    t = threading.Thread(target=clients.process.close, args=(wait_s,), daemon=True, name="ur-retire")
+    t.start()
+    t.join(wait_s + 1.0)
 
 
 def pose_to_ur(T_base_tcp: np.ndarray) -> list[float]:
@@ -149,6 +130,7 @@ class _Clients:
     receive: object
     control: object
     io: object
+    process: SDKProcess
 
 
 @dataclass
@@ -202,45 +184,51 @@ class URArm(Arm):
         self._stale_s = max(float(cfg.robot.stale_data_s), 5.0 / float(cfg.robot.frequency))
 
     # -- connection ------------------------------------------------------------------------------------------
-    def _sdk(self):
-        try:
-            import dashboard_client
-            import rtde_control
-            import rtde_io
-            import rtde_receive
-        except ImportError as err:
-            raise DeviceError(f"{self.name}: the ur-rtde SDK is not installed ({err}); install it with "
-                              "`pip install -e .[real]`") from None
-        return dashboard_client, rtde_control, rtde_receive, rtde_io
+    def _missing_sdk(self, why: str) -> DeviceError:
+        return DeviceError(f"{self.name}: the ur-rtde SDK is not installed ({why}); install it with "
+                           "`pip install -e .[real]`")
+
+    def _check_sdk(self) -> None:
+        """The SDK is importable here (it runs in its own process; this names the fix before one starts)."""
+        import importlib.util
+
+        for module in ("dashboard_client", "rtde_control", "rtde_receive", "rtde_io"):
+            try:
+                found = importlib.util.find_spec(module) is not None
+            except (ImportError, ValueError):
+                found = False
+            if not found:
+                raise self._missing_sdk(f"No module named {module!r}")
 
     def _open(self) -> _Clients:
-        """Build and configure the four clients; ArmError naming the host and the fix when that fails."""
-        dashboard_client, rtde_control, rtde_receive, rtde_io = self._sdk()
+        """Start an SDK process and build and configure the four clients in it; ArmError naming the host and
+        the fix when that fails."""
+        self._check_sdk()
         host, freq = self.host, float(self.rc.frequency)
-        made: list = []
         try:
-            dash = dashboard_client.DashboardClient(host)
+            proc = SDKProcess(label=host)
+        except SDKMissing as err:
+            raise self._missing_sdk(str(err)) from None
+        except (OSError, RuntimeError) as err:
+            raise ArmError(f"{self.name}: could not start the ur-rtde process ({err}); check that "
+                           f"`{sys.executable} -c 'import rtde_control'` works") from None
+        try:
+            dash = proc.create("dashboard", host)
             dash.connect()   # 2 s timeout: an unreachable host fails here, fast
-            made.append(dash)
-            recv = rtde_receive.RTDEReceiveInterface(host, freq)
-            made.append(recv)
+            recv = proc.create("receive", host, freq)
             self._refuse_if_not_ready(recv)
-            ctrl = rtde_control.RTDEControlInterface(host, freq)
-            made.append(ctrl)
-            io = rtde_io.RTDEIOInterface(host)
-            made.append(io)
-            c = _Clients(dash, recv, ctrl, io)
+            ctrl = proc.create("control", host, freq)
+            io = proc.create("io", host)
+            c = _Clients(dash, recv, ctrl, io, proc)
             self._configure(c)
             self._read_info(c)
             self._choose_model()
             return c
         except CellError:
-            for cl in reversed(made):
-                _retire(cl)
+            proc.close()
             raise
         except Exception as err:  # noqa: BLE001 - the SDK raises RuntimeError for every network problem
-            for cl in reversed(made):
-                _retire(cl)
+            proc.close()
             raise ArmError(
                 f"{self.name}: cannot connect to the controller at {host} ({err}); check that the robot is "
                 f"powered on and reachable at robot.host = {host} (ping it), that ports 29999, 30003 and 30004 "
@@ -333,6 +321,12 @@ class URArm(Arm):
             "kinematics_check", model=chk.model, deviation_mm=round(chk.deviation_m * 1000, 2),
             deviation_deg=round(math.degrees(chk.deviation_rad), 3), level=chk.level, reported=self._reported)
         return chk
+
+    @property
+    def sdk_pid(self) -> int | None:
+        """The process id of the connection's SDK process (:mod:`cell.real.rtde_process`); None when down."""
+        c = self._clients
+        return c.process.pid if c is not None else None
 
     @property
     def kinematics(self) -> Kinematics:

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 from rich.console import Console, Group
+from rich.file_proxy import FileProxy
 from rich.live import Live
 from rich.panel import Panel
 from rich.table import Table
@@ -467,6 +468,47 @@ class KeyReader:
 # The console
 
 
+class _SerialisedRedirect:
+    """Live's redirect of stdout or stderr, each write made under Live's own lock.
+
+    A line printed through Live's redirect draws the view below it, rendered in the printing thread and written
+    when that print ends, outside the lock Live's refresh thread draws under: two frames drawn within one refresh
+    could reach the terminal in either order, and the clock on screen stepped back. Under Live's lock each frame
+    is rendered and written before the next one starts."""
+
+    def __init__(self, stream: FileProxy, lock):
+        self.stream, self._lock = stream, lock
+
+    def write(self, text: str) -> int:
+        with self._lock:
+            return self.stream.write(text)
+
+    def flush(self) -> None:
+        with self._lock:
+            self.stream.flush()
+
+    def __getattr__(self, name: str):
+        return getattr(self.stream, name)
+
+
+def _start_live(live: Live) -> None:
+    """Start ``live`` with its redirects serialised (:class:`_SerialisedRedirect`)."""
+    live.start()
+    for name in ("stdout", "stderr"):
+        stream = getattr(sys, name)
+        if isinstance(stream, FileProxy):
+            setattr(sys, name, _SerialisedRedirect(stream, live._lock))
+
+
+def _stop_live(live: Live) -> None:
+    """Stop ``live``: its own redirects are put back first, so that Live restores the real streams."""
+    for name in ("stdout", "stderr"):
+        stream = getattr(sys, name)
+        if isinstance(stream, _SerialisedRedirect):
+            setattr(sys, name, stream.stream)
+    live.stop()
+
+
 class _Screen:
     """The console's view at the size of the terminal it is drawn on (measured at each redraw, so a resized
     terminal is followed), with a clock so that a redraw shows the console is alive. Live's own thread draws
@@ -517,7 +559,7 @@ class LoadingScreen:
     def start(self) -> "LoadingScreen":
         self._live = Live(self, console=self.console, auto_refresh=True, refresh_per_second=8, transient=True,
                           redirect_stdout=False, redirect_stderr=True, vertical_overflow="crop")
-        self._live.start()
+        _start_live(self._live)
         return self
 
     def step(self, what: str) -> None:
@@ -531,7 +573,7 @@ class LoadingScreen:
 
     def stop(self) -> None:
         if self._live is not None:
-            self._live.stop()
+            _stop_live(self._live)
             self._live = None
 
 
@@ -643,7 +685,7 @@ class OperatorConsole:
         self._t0 = self._screen.t0 = time.monotonic()
         self._live = Live(self._screen, console=self.console, auto_refresh=True, refresh_per_second=8,
                           transient=False, redirect_stdout=True, redirect_stderr=True, vertical_overflow="crop")
-        self._live.start()
+        _start_live(self._live)
         self._relog()
         if self.key_fd is not None:
             self._keys = KeyReader(self.key_fd, self.handle_key)
@@ -658,7 +700,7 @@ class OperatorConsole:
             try:
                 self.draw()
             finally:
-                self._live.stop()
+                _stop_live(self._live)
                 self._live = None
                 self.console.print()  # the summary that follows starts on its own line
                 self._relog()

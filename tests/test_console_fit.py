@@ -212,11 +212,10 @@ def test_a_sim_run_keeps_banner_and_counters_on_screen(tmp_path, cols, rows):
     assert "STOP REQUESTED: the run ends after this cycle" in raw
     # Redrawn steadily: every frame the console wrote carries its clock, which never jumps by more than a
     # couple of seconds, even while a tick blocks (read from the byte stream: screens are sampled when it pauses).
-    # A log line printed from the tree's thread draws the view as well, and rich writes each thread's frame when
-    # that thread's render ends: two frames drawn within one refresh (1/8 s) may reach the terminal in either
-    # order. A clock that goes back by more than that, or restarts, is a fault.
+    # A log line printed from the tree's thread draws the view as well: every frame still reaches the terminal in
+    # the order it was drawn, so the clock never steps back.
     clocks = [float(x) for x in re.findall(r"t=\s*([\d.]+) s", raw)]
     gaps = np.diff(clocks)
-    assert clocks[-1] >= 3.0 and len(clocks) > 15 and gaps.min() >= -0.15 and gaps.max() < 2.0, clocks
+    assert clocks[-1] >= 3.0 and len(clocks) > 15 and gaps.min() >= 0.0 and gaps.max() < 2.0, clocks
     # No stale copies of the view in the scrollback: at most the last frame, pushed up by the summary.
     assert sum("success rate" in ln and "│" in ln for ln in history) <= 1 + (cols >= 110), "\n".join(history)

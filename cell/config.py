@@ -312,9 +312,13 @@ class SimConfig(_Section):
     seed: int = 0
     object_scale: tuple[float, float] = (0.55, 0.70)
     physics_hz: int = Field(480, ge=60, le=2000,
-                            description="physics steps per sim second; grasps stop changing with the rate from 480 Hz "
-                                        "with 100 solver iterations (docs/benchmarks.md, 'The physics')")
+                            description="physics steps per sim second while the cell runs (the drop: drop_physics_hz); "
+                                        "docs/benchmarks.md, 'The physics'")
     solver_iterations: int = Field(100, ge=1, le=500, description="contact solver iterations per step")
+    drop_physics_hz: int = Field(
+        480, ge=0, le=2000, description="the rate the objects are dropped into the bin and settled at, whatever "
+                                        "physics_hz: the same seed makes the same scene at any physics_hz, so two "
+                                        "rates are compared on the same scenes; 0: physics_hz")
     time_scale: float = Field(0.0, ge=0.0, le=10.0, description="0: as fast as possible; 1: real time")
     poll_dt: float = Field(0.05, gt=0.0, le=1.0, description="sim seconds advanced per motion poll")
     gui: bool = False
@@ -331,6 +335,13 @@ class SimConfig(_Section):
     object_mass: float = Field(0.1, gt=0.0, le=5.0, description="kg, when object_density is None")
     object_friction: tuple[float, float] = Field(
         (0.4, 0.8), description="range of each object's friction coefficient (pads are rubber, mu = 1)")
+
+    @field_validator("drop_physics_hz")
+    @classmethod
+    def _drop_rate(cls, v):
+        if 0 < v < 60:
+            raise ValueError(f"drop_physics_hz = {v}: 0 (the cell's physics_hz) or at least 60")
+        return v
 
     @field_validator("object_density", "object_friction", "object_scale")
     @classmethod

@@ -170,12 +170,28 @@ class SimWorld:
     def spawn_objects(self, n: int, max_tries: int | None = None) -> list[SceneObject]:
         """Drop ``n`` objects that fit the gripper into the pick bin and let them settle. Each gets a mass from
         the configured density range (times its convex-hull volume) and a friction coefficient from the
-        configured range."""
+        configured range. The drop settles at ``sim.drop_physics_hz`` whatever the cell's rate, so the same seed
+        makes the same scene at any ``sim.physics_hz``."""
+        pb, c, sim = self.pb, self.client, self.cfg.sim
+        tries = max_tries if max_tries is not None else 20 * max(n, 1)
+        drop_dt = 1.0 / (sim.drop_physics_hz or sim.physics_hz)
+        run_dt, switch = self.dt, abs(drop_dt - self.dt) > 1e-12
+        if switch:
+            pb.setTimeStep(drop_dt, physicsClientId=c)
+            self.dt = drop_dt
+        try:
+            placed = self._drop(n, tries)
+        finally:
+            if switch:
+                pb.setTimeStep(run_dt, physicsClientId=c)
+                self.dt = run_dt
+        return placed
+
+    def _drop(self, n: int, tries: int) -> list[SceneObject]:
         pb, c, rng = self.pb, self.client, self.rng
         b = self.cfg.bin
         sim = self.cfg.sim
         gmax = self.cfg.gripper.max_width
-        tries = max_tries if max_tries is not None else 20 * max(n, 1)
         placed: list[SceneObject] = []
         for k in range(tries):
             if len(placed) >= n:

@@ -88,6 +88,25 @@ def test_scenes_are_reproducible_by_seed():
         b.world.close()
 
 
+def test_the_same_seed_drops_the_same_scene_at_any_physics_rate():
+    """The drop settles at sim.drop_physics_hz, so two physics rates are compared on the same scenes; dropped at
+    the cell's own rate (drop_physics_hz = 0) the scene is another one."""
+    def poses(**sim):
+        be = make_sim_backend(CellConfig().with_overrides(sim={"objects": 5, "seed": 3, **sim}))
+        try:
+            w = be.world
+            assert w.dt == pytest.approx(1.0 / be.world.cfg.sim.physics_hz)   # the cell runs at its own rate
+            return np.array([w.body_position(o.body) for o in w.objects])
+        finally:
+            be.world.close()
+
+    at_480 = poses(physics_hz=480)
+    assert len(at_480) >= 4
+    np.testing.assert_array_equal(poses(physics_hz=960), at_480)
+    own_rate = poses(physics_hz=960, drop_physics_hz=0)
+    assert own_rate.shape != at_480.shape or np.abs(own_rate - at_480).max() > 1e-3
+
+
 def test_spawned_objects_fit_the_gripper():
     from sim_backend.objects import fits_gripper, unit_extents
 

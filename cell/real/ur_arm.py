@@ -40,7 +40,7 @@ from scipy.spatial.transform import Rotation
 from cell.config import CellConfig
 from cell.errors import ArmError, CellError, ConfigError, DeviceError, LatchedStopError
 from cell.interfaces import Arm
-from cell.real.rtde_process import SDKMissing, SDKProcess
+from cell.real.rtde_process import SDK_CLASSES, SDKMissing, SDKProcess
 from cell.types import MotionProgress, MotionStatus, RobotMode, RobotState, SafetyStatus, check_transform
 from planning import kinematics
 from planning.kinematics import Kinematics, KinematicsCheck, compare_tcp
@@ -192,7 +192,7 @@ class URArm(Arm):
         """The SDK is importable here (it runs in its own process; this names the fix before one starts)."""
         import importlib.util
 
-        for module in ("dashboard_client", "rtde_control", "rtde_receive", "rtde_io"):
+        for module, _ in SDK_CLASSES.values():
             try:
                 found = importlib.util.find_spec(module) is not None
             except (ImportError, ValueError):

@@ -163,8 +163,10 @@ def run_in_pty(cols: int, rows: int, argv: list[str], stop_after_cycle_starts: b
                     continue  # a frame still arriving: look at the screen once the output pauses (or every 0.5 s)
                 screens.append(list(scr.display))
                 last_sample = time.monotonic()
-                clock = [float(x) for ln in scr.display for x in re.findall(r"^t=\s*([\d.]+) s", ln)]
-                if stop_after_cycle_starts and not sent and clock and clock[0] >= stop_not_before_s and any(
+                # The clock from the byte stream: on a loaded machine a sampled screen can be a frame still being
+                # drawn, without its bottom line.
+                clock = [float(x) for x in re.findall(rb"t=\s*([\d.]+) s", bytes(raw[-20000:]))]
+                if stop_after_cycle_starts and not sent and clock and clock[-1] >= stop_not_before_s and any(
                         f"▶ {m}  running" in ln for ln in scr.display for m in EARLY_MOTIONS):
                     os.write(master, b"s")
                     sent = True

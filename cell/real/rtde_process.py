@@ -98,8 +98,7 @@ def _describe_exit(code: int | None) -> str:
 class SDKProcess:
     """One child process holding the SDK clients of one connection; thread-safe (calls are serialised)."""
 
-    def __init__(self, label: str = ""):
-        self.label = label
+    def __init__(self):
         parent, child = socket.socketpair()
         try:
             # -P: this folder stays off the child's import path (its modules' names must not shadow any)
@@ -120,10 +119,6 @@ class SDKProcess:
     @property
     def pid(self) -> int:
         return self._proc.pid
-
-    @property
-    def alive(self) -> bool:
-        return not self._dead and self._proc.poll() is None
 
     def _end(self, why: str) -> None:
         """Mark the child dead with ``why`` and make sure it is gone."""
@@ -203,10 +198,6 @@ class ClientProxy:
 
     def __init__(self, process: SDKProcess, name: str):
         self._process, self._name = process, name
-
-    @property
-    def process(self) -> SDKProcess:
-        return self._process
 
     def __getattr__(self, method: str):
         if method.startswith("_"):

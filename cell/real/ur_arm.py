@@ -206,7 +206,7 @@ class URArm(Arm):
         self._check_sdk()
         host, freq = self.host, float(self.rc.frequency)
         try:
-            proc = SDKProcess(label=host)
+            proc = SDKProcess()
         except SDKMissing as err:
             raise self._missing_sdk(str(err)) from None
         except (OSError, RuntimeError) as err:

@@ -335,6 +335,12 @@ class SimConfig(_Section):
     object_mass: float = Field(0.1, gt=0.0, le=5.0, description="kg, when object_density is None")
     object_friction: tuple[float, float] = Field(
         (0.4, 0.8), description="range of each object's friction coefficient (pads are rubber, mu = 1)")
+    object_rolling_friction: float = Field(
+        0.001, ge=0.0, le=0.01,
+        description="each object's rolling resistance, m: the lever of the torque that resists rolling per newton "
+                    "of contact force (pybullet's rollingFriction; times the other body's friction). Without it a "
+                    "lying shaft or a ball pushed once rolls until a wall stops it; 1 mm is a hard part on a "
+                    "plastic bin floor. 0: none")
 
     @field_validator("drop_physics_hz")
     @classmethod

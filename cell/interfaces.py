@@ -153,6 +153,12 @@ class AttemptDiagnostics:
     - ``held_at_close``: the target (or another object) touched by both pads when the close ended.
     - ``close_force_n``: summed normal force of the pads' contacts on that object when the close ended.
     - ``width_at_close_m``: the fingers' opening when the close ended.
+    - ``contact_angle_deg``: at the close, the larger of the two pads' angles between the object's surface normal
+      at the pad (force-weighted over its contact points) and the closing line. Above the friction angle
+      ``atan(target_friction)`` the squeeze alone cannot hold the object: it slides out along the surface.
+    - ``lever_arm_m``: at the close, the lever of the object's weight about the closing line (its torque about
+      the line over the weight; for a level line, the centre of mass's horizontal distance from it): the object
+      turns in the grasp when the pads cannot resist that torque.
     - ``held_after_lift``: an object between both pads after the lift (whatever the gripper reported).
     - ``touched_before_close``: what the arm and gripper touched from the start of the attempt until the close
       (``body:link``, ``; ``-joined, the target included; ``""``: nothing): where an approach stopped short, what
@@ -169,6 +175,8 @@ class AttemptDiagnostics:
     held_at_close: bool | None = None
     close_force_n: float | None = None
     width_at_close_m: float | None = None
+    contact_angle_deg: float | None = None
+    lever_arm_m: float | None = None
     held_after_lift: bool | None = None
     touched_before_close: str | None = None
 

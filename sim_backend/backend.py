@@ -450,22 +450,49 @@ class SimOracleImpl(SimOracle):
                                   extent_m=extent, centre_offset_m=offset,
                                   top_above_pads_m=top_z - float(c[2]))
 
-    def _between_pads(self) -> tuple[int | None, float]:
-        """The object both pads touch, and the summed normal force of their contacts on it."""
+    def _between_pads(self) -> tuple[int | None, float, float | None, float | None]:
+        """The object both pads touch, the summed normal force of their contacts on it, the larger of the pads'
+        angles (deg) between its surface normal and the closing line, and the lever of its weight about that line
+        (m) (``AttemptDiagnostics``)."""
         pb, w = self.world.pb, self.world
         left, right = w.finger_joints
         for o in w.objects:
             cl = pb.getContactPoints(bodyA=w.robot, bodyB=o.body, linkIndexA=left, physicsClientId=w.client)
             cr = pb.getContactPoints(bodyA=w.robot, bodyB=o.body, linkIndexA=right, physicsClientId=w.client)
             if cl and cr:
-                return o.body, float(sum(p[9] for p in cl) + sum(p[9] for p in cr))
-        return None, 0.0
+                force = float(sum(p[9] for p in cl) + sum(p[9] for p in cr))
+                angle, lever = self._grip_geometry(o.body, cl, cr)
+                return o.body, force, angle, lever
+        return None, 0.0, None, None
+
+    def _grip_geometry(self, body: int, cl, cr) -> tuple[float | None, float | None]:
+        """Contact angle and lever arm of a grip (:meth:`_between_pads`) from the pads' contact points."""
+        pb, w = self.world.pb, self.world
+        # Contact rows: [5] position on the finger, [7] normal on the object (pointing to the finger), [9] force.
+        pos = [np.array([p[5] for p in c]) for c in (cl, cr)]
+        force = [np.array([max(p[9], 0.0) for p in c]) + 1e-12 for c in (cl, cr)]
+        mid = [(x * f[:, None]).sum(axis=0) / f.sum() for x, f in zip(pos, force)]
+        u = mid[1] - mid[0]   # the closing line, left pad to right pad
+        if np.linalg.norm(u) < 1e-6:
+            return None, None
+        u /= np.linalg.norm(u)
+        angles = []
+        for c, f, toward in ((cl, force[0], -u), (cr, force[1], u)):
+            n = (np.array([p[7] for p in c]) * f[:, None]).sum(axis=0)
+            if np.linalg.norm(n) < 1e-9:
+                return None, None
+            n /= np.linalg.norm(n)
+            angles.append(float(np.degrees(np.arccos(np.clip(n @ toward, -1.0, 1.0)))))
+        com = np.asarray(pb.getBasePositionAndOrientation(body, physicsClientId=w.client)[0])
+        r = com - (mid[0] + mid[1]) / 2
+        # The weight's torque about the closing line over the weight: the COM's horizontal distance from a level line.
+        return max(angles), abs(float(u[0] * r[1] - u[1] * r[0]))
 
     def closed(self) -> None:
-        body, force = self._between_pads()
+        body, force, angle, lever = self._between_pads()
         width = self.world.finger_width()
         self._diag = replace(self._diag, held_at_close=body is not None, close_force_n=force,
-                             width_at_close_m=width)
+                             width_at_close_m=width, contact_angle_deg=angle, lever_arm_m=lever)
 
     def diagnostics(self) -> AttemptDiagnostics:
         if self._touched is None:
@@ -497,7 +524,7 @@ class SimOracleImpl(SimOracle):
                 self._hits.add(touched)
 
     def attempt_truth(self) -> AttemptTruth:
-        held, _ = self._between_pads()
+        held = self._between_pads()[0]
         self._diag = replace(self._diag, held_after_lift=held is not None)
         return AttemptTruth(held_object=held, collision=bool(self._hits), collision_with=tuple(sorted(self._hits)))
 

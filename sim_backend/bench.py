@@ -101,6 +101,8 @@ class AttemptRow:
     held_at_close: bool | None = None
     close_force_n: float | None = None
     width_at_close_m: float | None = None
+    contact_angle_deg: float | None = None
+    lever_arm_m: float | None = None
     held_after_lift: bool | None = None
     touched_before_close: str | None = None
 

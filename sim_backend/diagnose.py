@@ -20,8 +20,10 @@ in this order:
 The report counts the causes (most frequent first) and gives the success rate by the target's mass, the
 approach's tilt from vertical, the pads' depth below the object's top, the object's true extent against the
 grasp's width, the grasp centre's offset from the object's middle along the closing line and how far the fingers
-were pushed apart on the approach, with a picture of each (``diagnose.png``); and, for the approaches that stopped
-short ("arm blocked"), what they touched (:func:`touched_kinds`).
+were pushed apart on the approach, how far the surface normal at a pad leaned off the closing line at the close
+(and that lean against the object's friction angle), and the lever of the object's weight about the closing line,
+with a picture of each (``diagnose.png``); the success and most frequent cause per target model; and, for the
+approaches that stopped short ("arm blocked"), what they touched (:func:`touched_kinds`).
 """
 
 from __future__ import annotations
@@ -49,6 +51,13 @@ FACTORS = (
     ("centre_offset_m", "grasp centre off the object's middle (m)", (0.0, 0.002, 0.005, 0.01, 0.02, np.inf)),
     # The fingers came down on an object and were pushed apart on the approach.
     ("pushed_open_m", "fingers pushed apart on the approach (m)", (-np.inf, 0.002, 0.005, 0.01, np.inf)),
+    # Sloped or curved sides: the surface normal at a pad leans away from the closing line.
+    ("contact_angle_deg", "surface normal off the closing line at the close (deg)",
+     (0.0, 5.0, 10.0, 20.0, 30.0, 45.0, 180.0)),
+    # The object's friction angle less that lean: below 0 the squeeze alone cannot hold it.
+    ("friction_margin_deg", "friction angle less the normal's lean (deg)", (-np.inf, -10.0, 0.0, 10.0, 20.0, np.inf)),
+    # The weight's lever about the closing line: gripped off its centre of mass, the object turns.
+    ("lever_arm_m", "centre of mass off the closing line (m)", (0.0, 0.005, 0.01, 0.02, 0.04, np.inf)),
 )
 
 
@@ -76,7 +85,7 @@ def load_attempts(folder: Path) -> list[dict]:
             a = dict(r)
             for k in ("approach_tilt_deg", "grasp_width_m", "target_mass_kg", "target_friction", "extent_m",
                       "centre_offset_m", "top_above_pads_m", "close_force_n", "width_at_close_m", "opening_m",
-                      "opening_before_close_m"):
+                      "opening_before_close_m", "contact_angle_deg", "lever_arm_m"):
                 a[k] = _num(r.get(k, ""))
             for k in ("success", "collision", "held_at_close", "held_after_lift"):
                 a[k] = _bool(r.get(k, ""))
@@ -84,6 +93,9 @@ def load_attempts(folder: Path) -> list[dict]:
             a["touched_before_close"] = r.get("touched_before_close")  # None in folders made before the column
             ext, w = a["extent_m"], a["grasp_width_m"]
             a["extent_ratio"] = ext / w if ext is not None and w else None
+            ang, mu = a["contact_angle_deg"], a["target_friction"]
+            a["friction_margin_deg"] = float(np.degrees(np.arctan(mu))) - ang \
+                if ang is not None and mu is not None else None
             o, o_close = a["opening_m"], a["opening_before_close_m"]
             a["pushed_open_m"] = o_close - o if o is not None and o_close is not None else None
             rows.append(a)
@@ -140,7 +152,23 @@ def diagnose(rows: list[dict]) -> dict:
         if cause(a) == "arm blocked" and a.get("touched_before_close") is not None:
             for what in touched_kinds(a["touched_before_close"]):
                 blocked[what] = blocked.get(what, 0) + 1
+    models: dict[str, dict] = {}
+    for a in rows:
+        if a["target"] is None:
+            continue
+        m = models.setdefault(a["target"], {"attempts": 0, "successes": 0, "causes": {}})
+        m["attempts"] += 1
+        m["successes"] += bool(a["success"])
+        c = cause(a)
+        if c is not None:
+            m["causes"][c] = m["causes"].get(c, 0) + 1
+    for m in models.values():
+        m["success_rate"] = metrics.success_rate(m["successes"], m["attempts"])
+        m["top_cause"] = max(m["causes"].items(), key=lambda kv: (kv[1], -CAUSES.index(kv[0])))[0] \
+            if m["causes"] else None
+    by_model = dict(sorted(models.items(), key=lambda kv: (kv[1]["success_rate"], kv[0])))
     return {"attempts": len(rows), "failures": sum(counts.values()), "causes": ranked, "factors": factors,
+            "models": by_model,
             "close_force_n_p5_p50_p95": [float(np.percentile(held, q)) for q in (5, 50, 95)] if held else None,
             "arm_blocked_touched": dict(sorted(blocked.items(), key=lambda kv: (-kv[1], kv[0])))}
 
@@ -174,6 +202,10 @@ def report_md(d: dict) -> str:
     if d["close_force_n_p5_p50_p95"]:
         p5, p50, p95 = d["close_force_n_p5_p50_p95"]
         lines += ["", f"pad force on the held object at the close: p5 {p5:.1f} N, p50 {p50:.1f} N, p95 {p95:.1f} N"]
+    if d.get("models"):
+        lines += ["", "| target model (worst first) | attempts | success | most frequent cause |", "|---|---|---|---|"]
+        lines += [f"| {name} | {m['attempts']} | {100 * m['success_rate']:.1f} % | {m['top_cause'] or '-'} |"
+                  for name, m in d["models"].items()]
     if d.get("arm_blocked_touched"):
         lines += ["", "| an approach stopped short (arm blocked) touched | attempts |", "|---|---|"]
         lines += [f"| {what} | {k} |" for what, k in d["arm_blocked_touched"].items()]

@@ -27,6 +27,10 @@ from sim_backend.robot_urdf import write_urdf
 GAIN_REFERENCE_HZ = 240.0
 #: pybullet's own default position gain, used where no other is set.
 DEFAULT_MOTOR_GAIN = 0.1
+#: A dropped scene settles at most this long (sim s), and at least 1.5 s.
+SETTLE_MAX_S = 5.0
+#: ... and counts as at rest when no point of an object within 5 cm of its centre moves faster (m/s).
+STILL_SPEED = 0.003
 
 
 
@@ -228,10 +232,13 @@ class SimWorld:
                 else:
                     mass = sim.object_mass
                 friction = float(rng.uniform(*sim.object_friction))
-            pb.changeDynamics(body, -1, mass=mass, lateralFriction=friction, physicsClientId=c)
+            pb.changeDynamics(body, -1, mass=mass, lateralFriction=friction,
+                              rollingFriction=sim.object_rolling_friction, physicsClientId=c)
             placed.append(SceneObject(body, idx, scale, name))
             self._settle(0.15)
-        self._settle(1.5, until_still=True)
+        # The cell's first capture must see a scene at rest: settle, then on until everything is still.
+        self._settle(1.5)
+        self._settle(SETTLE_MAX_S - 1.5, still=[o.body for o in (*self.objects, *placed)])
         self.objects.extend(placed)
         # Whatever bounced out of the bin is not part of the scene.
         for o in list(self.objects):
@@ -240,15 +247,24 @@ class SimWorld:
                 self.objects.remove(o)
         return [o for o in placed if o in self.objects]
 
-    def _settle(self, seconds: float, until_still: bool = False) -> None:
+    def _settle(self, seconds: float, still: list[int] | None = None) -> None:
+        """Step ``seconds``; with ``still`` (bodies), stop early once none of them moves faster than
+        ``STILL_SPEED`` (checked every 24 steps)."""
         pb, c = self.pb, self.client
         steps = int(seconds / self.dt)
         for i in range(steps):
+            if still and i % 24 == 0 and self.fastest(still) < STILL_SPEED:
+                break
             pb.stepSimulation(physicsClientId=c)
-            if until_still and i % 24 == 23 and self.objects:
-                v = max(np.linalg.norm(pb.getBaseVelocity(o.body, physicsClientId=c)[0]) for o in self.objects)
-                if v < 0.01:
-                    break
+
+    def fastest(self, bodies: list[int]) -> float:
+        """The largest speed (m/s) of a point within 5 cm of a body's centre of mass, over ``bodies``."""
+        pb, c = self.pb, self.client
+        v = 0.0
+        for b in bodies:
+            lin, ang = pb.getBaseVelocity(b, physicsClientId=c)
+            v = max(v, float(np.linalg.norm(lin)) + 0.05 * float(np.linalg.norm(ang)))
+        return v
 
     # ----------------------------------------------------------------------------------------------- physics
     def step(self, n: int = 1) -> None:

@@ -195,6 +195,10 @@ class PerceptionConfig(_Section):
         description="planners: the steepest baseline they grasp along, in degrees from horizontal (the approach's "
                     "tilt from vertical), within the baseline_angle rule; 90: that rule alone. Steeper grasps held "
                     "far less often (the forearm met the bin's wall, objects slipped: docs/method.md)")
+    side_slope: bool = Field(
+        True, description="rim couples (perception/edge_contacts.py): measure the slope of the side below each rim "
+                          "where the camera sees it (a cone, a chamfer, a wedge's face) and refuse couples whose "
+                          "sides lean out of the friction cone; false: every side is taken as vertical")
     free_radius: float = Field(0.03, gt=0.0, le=0.1, description="free sphere around contacts (labels), m")
     score_threshold: float = Field(0.5, gt=0.0, lt=1.0, description="O-PointNet point score threshold")
     max_candidates: int = Field(400, ge=1, description="contact candidates kept per tile (speed bound)")

@@ -10,8 +10,17 @@ parallel gripper close on exactly those sides. This rule infers them from the 2.
    side's outward normal. The contact sits on that side, ``depth`` below the rim:
    ``depth = clip(min(drop / 2, drop - FINGER_TIP_CLEARANCE), 0, MAX_DEPTH)``; rims with a drop too small
    for a finger tip to pass below the contact are dropped.
+   **Side slope** (``cfg.side_slope``): where the camera sees the side (it leans outward as it goes down: a
+   cone, a chamfer, a wedge's face), the depth image says how much. From the rim pixel outward along ``o``, the
+   surface crosses the height band ``SLOPE_BAND`` above and below the contact (each crossing interpolated
+   between neighbouring pixels); the horizontal run between the two crossings over the band's height gives the
+   side's lean from vertical, ``tilt`` (0 where the surface drops through the whole band between two pixels: a
+   vertical side, or one the camera does not see). The side's outward normal is ``(cos(tilt) o, sin(tilt))``.
 2. **Antipodal couples** ``(p, q)``: ``d = (q - p) / |q - p|``; width in the gripper's stroke; ``d``'s
-   horizontal part inside p's friction cone around ``-o_p`` and q's around ``o_q`` (half angle ``atan(mu)``);
+   horizontal part inside p's friction cone around ``-o_p`` and q's around ``o_q`` (half angle ``atan(mu)``),
+   and in the vertical, ``d``'s elevation ``e`` within ``atan(mu)`` of both sides' normals
+   (``|e + tilt_p|``, ``|e - tilt_q|``): a squeeze across two sides that lean more than the friction angle
+   pushes the object out of the grasp, as a cone slips up out of a pinch;
    angle of ``d`` to world z in the planners' window (``cfg.grasp_baseline_window()``: 70-110 deg by default,
    the paper's 60-120 narrowed by ``max_baseline_tilt_deg``).
 3. **Solid between**: at 25, 50 and 75 % of the way from p to q the scene's surface (nearest bin-cloud point in
@@ -50,6 +59,19 @@ MAX_DEPTH = 0.02
 MIN_DEPTH = 0.003
 #: Rim pixels kept per tile (deterministic stride) to bound the pair search.
 MAX_RIM_POINTS = 800
+#: The side's slope is measured over this height (m) above and below the contact (less where the rim's top or
+#: the surface below limits it).
+SLOPE_BAND = 0.006
+#: ... and not at all where less than this height (m) is left of the band.
+MIN_SLOPE_BAND = 0.004
+#: How far (in rim radii) the slope measurement looks outward from the rim pixel.
+SLOPE_REACH = 3
+
+
+def contact_depth(drop: np.ndarray) -> np.ndarray:
+    """How deep below the rim (m) the contact sits, for the rim's drop (m): half the drop, leaving the finger tip
+    its clearance, at most ``MAX_DEPTH`` (rims with less than ``MIN_DEPTH`` are not used)."""
+    return np.minimum(np.minimum(drop / 2, drop - FINGER_TIP_CLEARANCE), MAX_DEPTH)
 
 
 def rim_radius_px(frame: RGBDFrame) -> int:
@@ -60,10 +82,11 @@ def rim_radius_px(frame: RGBDFrame) -> int:
     return max(1, int(round(EDGE_RADIUS * frame.intrinsics.fx / max(depth_c, 1e-3))))
 
 
-def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry, k: int | None = None
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rim pixels of the tile: (points (M,3), outward directions (M,3) horizontal unit, drop heights (M,)).
-    ``k``: the neighbourhood radius in pixels, :func:`rim_radius_px` when not given."""
+def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry, k: int | None = None, pixels: bool = False
+               ) -> tuple[np.ndarray, ...]:
+    """Rim pixels of the tile: (points (M,3), outward directions (M,3) horizontal unit, drop heights (M,)), and
+    with ``pixels`` their image (row, col) (M, 2) as well. ``k``: the neighbourhood radius in pixels,
+    :func:`rim_radius_px` when not given."""
     K = frame.intrinsics
     k = rim_radius_px(frame) if k is None else int(k)
     r0 = max(tile.row0 - k, 0)
@@ -109,11 +132,76 @@ def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry, k: int | None 
         rim = inside & (drop > 0) & np.isfinite(z) & (norm > 1e-6) & (z > bin.floor_z + MIN_DROP)
     if not np.any(rim):
         z3 = np.zeros((0, 3))
-        return z3, z3.copy(), np.zeros(0)
+        return (z3, z3.copy(), np.zeros(0)) + ((np.zeros((0, 2), dtype=np.int64),) if pixels else ())
     pts = P[rim]
     out = np.zeros_like(pts)
     out[:, :2] = acc[rim] / norm[rim][:, None]
-    return pts, out, drop[rim]
+    if not pixels:
+        return pts, out, drop[rim]
+    rr, cc = np.nonzero(rim)
+    return pts, out, drop[rim], np.column_stack([rr + r0, cc + c0])
+
+
+def side_tilts(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, drop: np.ndarray, pixels: np.ndarray,
+               reach_px: int) -> np.ndarray:
+    """The lean from vertical (rad, >= 0) of the side below each rim point at its contact's height (module doc,
+    *Side slope*): ``pts``, ``out``, ``drop`` and ``pixels`` as :func:`rim_points` gives them; the surface is
+    read along ``out`` up to ``reach_px`` pixels from the rim pixel."""
+    m = len(pts)
+    tilt = np.zeros(m)
+    if m == 0:
+        return tilt
+    K = frame.intrinsics
+    # The outward direction in the image: the camera's view of it (a camera above the bin sees xy nearly
+    # undistorted); the run along it is measured on the base-frame points themselves.
+    R_cb = np.asarray(frame.T_base_camera, dtype=np.float64)[:3, :3].T
+    oc = out @ R_cb.T
+    du, dv = oc[:, 0] * K.fx, oc[:, 1] * K.fy
+    n = np.maximum(np.hypot(du, dv), 1e-9)
+    du, dv = du / n, dv / n
+    steps = np.arange(0, reach_px + 1)
+    rows = np.clip(np.rint(pixels[:, :1] + dv[:, None] * steps[None, :]).astype(np.int64), 0, K.height - 1)
+    cols = np.clip(np.rint(pixels[:, 1:] + du[:, None] * steps[None, :]).astype(np.int64), 0, K.width - 1)
+    r0, r1, c0, c1 = int(rows.min()), int(rows.max()) + 1, int(cols.min()), int(cols.max()) + 1
+    G = depth_to_grid(frame.depth, K, frame.T_base_camera, (r0, r1, c0, c1))
+    S = G[rows - r0, cols - c0]                                   # (M, steps, 3), NaN where invalid
+    S[:, 0] = pts                                                 # the rim pixel itself
+    z = S[..., 2]
+    run = np.einsum("msk,mk->ms", S[..., :2] - pts[:, None, :2], out[:, :2])
+    zc = pts[:, 2] - contact_depth(drop)
+    hi = np.minimum(zc + SLOPE_BAND, pts[:, 2])
+    lo = np.maximum(zc - SLOPE_BAND, pts[:, 2] - drop + 0.001)
+    valid = np.isfinite(z)
+    # For each sample, the last valid one at or before it (the rim pixel, sample 0, is valid).
+    idx = np.where(valid, np.arange(z.shape[1])[None, :], 0)
+    last = np.maximum.accumulate(idx, axis=1)
+    ar = np.arange(m)
+
+    def crossing(level):
+        """(the first sample at or below ``level``, the run where the surface crosses it, found): the run
+        interpolated between that sample and the valid one just before it, where they are neighbours."""
+        with np.errstate(invalid="ignore"):
+            below = valid & (z <= level[:, None])
+        found = below.any(axis=1)
+        s = np.argmax(below, axis=1)
+        p = last[ar, np.maximum(s - 1, 0)]
+        z1, z0, t1, t0 = z[ar, s], z[ar, p], run[ar, s], run[ar, p]
+        frac = np.clip((z0 - level) / np.where(z0 - z1 > 1e-9, z0 - z1, 1.0), 0.0, 1.0)
+        t = np.where((s >= 1) & (p == s - 1), t0 + frac * (t1 - t0), t1)
+        return s, t, found
+
+    s_hi, t_hi, has_hi = crossing(hi)
+    s_lo, t_lo, has_lo = crossing(lo)
+    # The surface drops through the whole band between two samples: a vertical side, or one the camera does
+    # not see (hidden below a bulge, or in a shadow). Otherwise the run across the band over its height.
+    ok = (hi - lo >= MIN_SLOPE_BAND) & has_hi & has_lo & (s_lo > s_hi)
+    tilt[ok] = np.arctan2(np.maximum(t_lo - t_hi, 0.0)[ok], (hi - lo)[ok])
+    # The surface never got below the band within reach: a shallow slope, from the lowest point seen.
+    zmin = np.where(valid, z, np.inf)
+    i_min = np.argmin(zmin, axis=1)
+    far = (hi - lo >= MIN_SLOPE_BAND) & has_hi & ~has_lo & (hi - zmin[ar, i_min] > 0.002)
+    tilt[far] = np.arctan2(np.maximum(run[ar, i_min] - t_hi, 0.0)[far], (hi - zmin[ar, i_min])[far])
+    return np.nan_to_num(tilt, nan=0.0)
 
 
 def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray, bin: BinGeometry,
@@ -126,20 +214,21 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
     (the learned planner passes O-PointNet's positive points). ``rim_px``: :func:`rim_radius_px` of the frame,
     when the caller has it. ``pad_columns=False``: no column test above the pads (step 4; the pads stay inside
     the bin's walls). ``max_width``: the widest couple (m), when narrower than the gripper's stroke allows."""
-    pts, out, drop = rim_points(frame, tile, bin, rim_px)
+    k = rim_radius_px(frame) if rim_px is None else int(rim_px)
+    pts, out, drop, px = rim_points(frame, tile, bin, k, pixels=True)
     if near is not None:
         near = np.asarray(near, dtype=np.float64).reshape(-1, 3)
         if len(near) == 0 or len(pts) == 0:
             return ContactSet.empty()
         dist, _ = cKDTree(near[:, :2]).query(pts[:, :2], distance_upper_bound=near_radius)
         close = np.isfinite(dist)
-        pts, out, drop = pts[close], out[close], drop[close]
-    depth = np.minimum(np.minimum(drop / 2, drop - FINGER_TIP_CLEARANCE), MAX_DEPTH)
+        pts, out, drop, px = pts[close], out[close], drop[close], px[close]
+    depth = contact_depth(drop)
     keep = depth >= MIN_DEPTH
-    pts, out, depth = pts[keep], out[keep], depth[keep]
+    pts, out, depth, drop, px = pts[keep], out[keep], depth[keep], drop[keep], px[keep]
     if len(pts) > MAX_RIM_POINTS:
         sel = np.linspace(0, len(pts) - 1, MAX_RIM_POINTS).round().astype(int)
-        pts, out, depth = pts[sel], out[sel], depth[sel]
+        pts, out, depth, drop, px = pts[sel], out[sel], depth[sel], drop[sel], px[sel]
     n = len(pts)
     wmin, wmax = gripper.min_width + WIDTH_MARGIN, gripper.max_width - WIDTH_MARGIN
     if max_width is not None:
@@ -151,6 +240,7 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
     pairs = cKDTree(c[:, :2]).query_pairs(wmax, output_type="ndarray")
     if len(pairs) == 0:
         return ContactSet.empty()
+    tilt = side_tilts(frame, pts, out, drop, px, SLOPE_REACH * k) if cfg.side_slope else np.zeros(n)
     # The tests below do not depend on which contact is the first (the two cones swap with the direction, the
     # samples between the contacts and the two pads are the same), except the baseline window, which is kept per
     # orientation: they run once per unordered pair, and both orientations are made at the end.
@@ -174,6 +264,10 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
     fw = (dz >= dz_lo) & (dz <= dz_hi)
     bw = (-dz >= dz_lo) & (-dz <= dz_hi)
     ok = (dist >= wmin) & (dist <= wmax) & (cp >= cos_a) & (cq >= cos_a) & (fw | bw)
+    # The sides' lean against the baseline's elevation (the same for both orderings of the pair).
+    elev = np.arcsin(np.clip(dz, -1.0, 1.0))
+    half = math.atan(cfg.friction)
+    ok &= (np.abs(elev + tilt[I]) <= half) & (np.abs(elev - tilt[J]) <= half)
     I, J, d, dist, cp, cq, fw, bw = (a[ok] for a in (I, J, d, dist, cp, cq, fw, bw))
     if I.size == 0:
         return ContactSet.empty()

@@ -1,5 +1,6 @@
 """Exact synthetic depth images for tests and examples: a pinhole camera ray-cast against a floor plane,
-axis-aligned boxes and horizontal cylinders (base frame). No physics, no noise unless asked."""
+axis-aligned boxes, horizontal cylinders and convex polytopes such as sloped ridges (base frame). No physics, no
+noise unless asked."""
 
 from __future__ import annotations
 
@@ -29,6 +30,31 @@ class CylinderY:
     y1: float
 
 
+@dataclass(frozen=True)
+class Polytope:
+    """Convex polytope, base frame: the points ``p`` with ``n . p <= c`` for every plane ``(nx, ny, nz, c)``."""
+
+    planes: tuple[tuple[float, float, float, float], ...]
+
+
+def ridge_y(x: float, y0: float, y1: float, bottom: float, height: float, lean_deg: float,
+            floor_z: float = 0.0) -> Polytope:
+    """A prism along base y from ``y0`` to ``y1`` on the floor, centred on ``x``: ``bottom`` wide (m) at the
+    floor and ``height`` tall, its two long sides leaning ``lean_deg`` from vertical toward each other (a
+    trapezoid in section, as a wedge or a chamfered bar; the top must stay wider than 0)."""
+    t = float(np.tan(np.radians(lean_deg)))
+    if bottom / 2 - height * t <= 0:
+        raise ValueError("the sides meet below the top: a lower height or a smaller lean")
+    c, s = float(np.cos(np.radians(lean_deg))), float(np.sin(np.radians(lean_deg)))
+    # Right side: through (x + bottom/2, floor), outward normal (cos, 0, sin); left side mirrored.
+    return Polytope(planes=(
+        (0.0, 0.0, -1.0, -floor_z), (0.0, 0.0, 1.0, floor_z + height),
+        (0.0, -1.0, 0.0, -y0), (0.0, 1.0, 0.0, y1),
+        (c, 0.0, s, c * (x + bottom / 2) + s * floor_z),
+        (-c, 0.0, s, -c * (x - bottom / 2) + s * floor_z),
+    ))
+
+
 def top_down_pose(x: float, y: float, height: float, yaw: float = 0.0) -> np.ndarray:
     """``T_base_camera`` of a camera at ``(x, y, height)`` looking straight down (camera z = base -z); with
     ``yaw = 0`` camera x is base +x and camera y is base -y; ``yaw`` turns the camera about base z."""
@@ -42,7 +68,7 @@ def top_down_pose(x: float, y: float, height: float, yaw: float = 0.0) -> np.nda
 
 def render_depth(intrinsics: CameraIntrinsics, T_base_camera: np.ndarray, floor_z: float | None = 0.0,
                  boxes: tuple[Box, ...] = (), cylinders: tuple[CylinderY, ...] = (),
-                 noise_std: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
+                 polytopes: tuple[Polytope, ...] = (), noise_std: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
     """Metric depth (float32, along the optical axis) of the scene; 0 where a ray hits nothing."""
     h, w = intrinsics.height, intrinsics.width
     cols, rows = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
@@ -73,6 +99,19 @@ def render_depth(intrinsics: CameraIntrinsics, T_base_camera: np.ndarray, floor_
             y = o[1] + t * d[:, 1]
             hit = (disc >= 0) & (t > 0) & (y >= cy.y0) & (y <= cy.y1)
             best = np.where(hit, np.minimum(best, t), best)
+        for poly in polytopes:
+            enter = np.zeros(d.shape[0])
+            leave = np.full(d.shape[0], np.inf)
+            for nx, ny, nz, c in poly.planes:
+                n = np.array([nx, ny, nz])
+                den = d @ n
+                t = (c - n @ o) / den
+                enter = np.where(den < 0, np.maximum(enter, t), enter)
+                leave = np.where(den > 0, np.minimum(leave, t), leave)
+                if n @ o > c:   # outside this plane and moving along it: never inside
+                    leave = np.where(den == 0, -np.inf, leave)
+            hit = (enter <= leave) & (enter > 0)
+            best = np.where(hit, np.minimum(best, enter), best)
     depth = np.where(np.isfinite(best), best, 0.0)
     if noise_std > 0:
         rng = rng if rng is not None else np.random.default_rng(0)

@@ -51,6 +51,39 @@ def test_causes_are_counted_most_frequent_first_and_factors_binned():
     assert set(d["causes"]) <= set(CAUSES)
 
 
+def test_the_lean_of_the_contact_normal_is_read_against_the_friction_angle_and_models_are_ranked():
+    # atan(0.5) = 26.6 deg: a normal leaning 35 deg off the closing line is outside the friction cone.
+    rows = [_row(target="cone", contact_angle_deg=35.0, target_friction=0.5, lever_arm_m=0.001)] * 3 + [
+        _row(target="block", success=True, contact_angle_deg=4.0, target_friction=0.5, lever_arm_m=0.015)] * 2 + [
+        _row(target="block", held_at_close=False, contact_angle_deg=None, target_friction=0.5, lever_arm_m=None)]
+    for a in rows:  # as load_attempts derives it
+        a["friction_margin_deg"] = (26.565 - a["contact_angle_deg"]) if a["contact_angle_deg"] is not None else None
+    d = diagnose(rows)
+    margin = {b["lo"]: (b["attempts"], b["success_rate"]) for b in d["factors"]["friction_margin_deg"]["bins"]}
+    assert margin == {-10.0: (3, 0.0), 20.0: (2, 1.0)}
+    lean = {b["lo"]: b["attempts"] for b in d["factors"]["contact_angle_deg"]["bins"]}
+    assert lean == {0.0: 2, 30.0: 3}
+    lever = {b["lo"]: b["attempts"] for b in d["factors"]["lever_arm_m"]["bins"]}
+    assert lever == {0.0: 3, 0.01: 2}
+    # Worst model first, with its most frequent cause.
+    assert list(d["models"]) == ["cone", "block"]
+    assert d["models"]["cone"]["top_cause"] == "lost in the lift" and d["models"]["block"]["attempts"] == 3
+    assert d["models"]["block"]["top_cause"] == "closed beside the object"
+    md = report_md(d)
+    assert "| cone | 3 | 0.0 % | lost in the lift |" in md and "| block | 3 | 66.7 % |" in md
+
+
+def test_the_friction_margin_is_derived_when_a_folder_is_loaded(tmp_path):
+    row = AttemptRow(0, 1, 0, 1, "missed", False, False, "nothing held after lift", 0, 0, 0, 0, 0, 0, 0,
+                     target="cone", target_friction=1.0, contact_angle_deg=50.0, lever_arm_m=0.002)
+    with open(tmp_path / "attempts.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=[fl.name for fl in fields(AttemptRow)])
+        w.writeheader()
+        w.writerow(asdict(row))
+    (a,) = load_attempts(tmp_path)
+    assert a["friction_margin_deg"] == pytest.approx(45.0 - 50.0) and a["lever_arm_m"] == pytest.approx(0.002)
+
+
 def test_what_a_blocked_approach_touched_is_counted_by_kind():
     from sim_backend.diagnose import touched_kinds
 
@@ -87,6 +120,8 @@ def test_a_sim_round_records_what_the_simulator_knew_about_each_attempt(tmp_path
         assert a["opening_m"] > a["grasp_width_m"] and a["pushed_open_m"] > -0.003
         if a["success"]:  # a pick: the pads held its object at the close and after the lift
             assert a["held_at_close"] and a["held_after_lift"] and a["close_force_n"] > 0 and a["target"]
+            # ... on surfaces whose normals lie near the closing line, within reach of its weight's lever.
+            assert 0.0 <= a["contact_angle_deg"] < 60.0 and 0.0 <= a["lever_arm_m"] < 0.1
     md = write_diagnosis(folder)
     assert (folder / "diagnose.md").read_text().strip() == md.strip()
     assert f"of {len(rows)} attempts failed" in md

@@ -122,3 +122,48 @@ def test_max_width_drops_the_wider_couples_only():
     assert len(full) < CFG.max_candidates
     keys = {tuple(np.round(p, 6)) for p in full.points}
     assert all(tuple(np.round(p, 6)) in keys for p in capped.points)
+
+
+def _ridge(lean_deg: float):
+    """A 50 mm wide (at the floor), 30 mm tall ridge along y whose long sides lean ``lean_deg`` from vertical."""
+    from perception.synthetic import ridge_y
+
+    intr = default_intrinsics(CameraConfig())
+    T = top_down_pose(0.7, 0.0, 1.0)
+    depth = render_depth(intr, T, 0.0, polytopes=(ridge_y(0.7, -0.065, 0.065, 0.05, 0.03, lean_deg),))
+    frame = RGBDFrame(np.zeros((intr.height, intr.width, 3), np.uint8), depth, intr, T, 0.0)
+    pts, _ = depth_to_points(depth, intr, T)
+    tile = PGATile(index=0, row0=180, col0=260, row1=300, col1=380, score=1.0, n_couples=10)
+    return frame, tile, pts[crop_to_bin(pts, BIN)]
+
+
+def test_the_lean_of_a_side_the_camera_sees_is_measured_and_a_vertical_side_reads_zero():
+    from perception.edge_contacts import MIN_DEPTH, SLOPE_REACH, contact_depth, rim_points, rim_radius_px, side_tilts
+
+    for lean in (0.0, 15.0, 25.0):
+        frame, tile, _ = _ridge(lean) if lean else _scene()
+        k = rim_radius_px(frame)
+        pts, out, drop, px = rim_points(frame, tile, BIN, k, pixels=True)
+        keep = contact_depth(drop) >= MIN_DEPTH
+        tilt = np.degrees(side_tilts(frame, pts[keep], out[keep], drop[keep], px[keep], SLOPE_REACH * k))
+        # The long sides (outward along x); the ends of the ridge are vertical.
+        side = np.abs(out[keep][:, 0]) > 0.95
+        assert side.sum() > 20
+        if lean == 0.0:
+            assert np.all(tilt == 0.0)
+        else:
+            assert abs(np.median(tilt[side]) - lean) < 2.0, (lean, np.median(tilt[side]))
+
+
+def test_sides_leaning_out_of_the_friction_cone_make_no_couple_across_them():
+    # mu = 0.4: the friction angle is 21.8 deg. Across a ridge whose sides lean 25 deg a squeeze slips up and out.
+    cfg = CFG.model_copy(update={"friction": 0.4})
+    frame, tile, scene = _ridge(25.0)
+    across = find_edge_contacts(frame, tile, scene, BIN, cfg, GRIP)
+    assert len(across) == 0 or not np.any(np.abs(across.baselines[:, 0]) > 0.9)
+    # Taken as vertical (the rule without the slope), they would be gripped there.
+    flat = find_edge_contacts(frame, tile, scene, BIN, cfg.model_copy(update={"side_slope": False}), GRIP)
+    assert np.sum(np.abs(flat.baselines[:, 0]) > 0.9) > 10
+    # Sides leaning 15 deg are inside the cone: gripped across.
+    frame, tile, scene = _ridge(15.0)
+    assert np.sum(np.abs(find_edge_contacts(frame, tile, scene, BIN, cfg, GRIP).baselines[:, 0]) > 0.9) > 10

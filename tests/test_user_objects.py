@@ -99,3 +99,36 @@ def test_the_example_parts_all_load_and_fit_the_gripper(tmp_path):
     for o in s.objects:   # millimetre CAD, scaled to metres by their objects.toml
         assert o.scale == (0.0009, 0.0011) and o.density == 2700.0
         assert 20 <= min(o.extents_m) * 0.0009 * 1000 and max(o.extents_m) * 0.0011 * 1000 <= 160
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("rolling, at_rest", [(0.001, True), (0.0, False)])
+def test_lying_shafts_come_to_rest_before_the_cell_starts(tmp_path, rolling, at_rest):
+    """Rolling resistance (``sim.object_rolling_friction``) and the settle: lying capsules stop, and the scene the
+    cell's first capture sees stays where it is. Without rolling resistance a capsule pushed once in the drop
+    rolls on (the control)."""
+    from sim_backend.backend import make_sim_backend
+    from sim_backend.world import STILL_SPEED
+
+    folder = tmp_path / "shafts"
+    folder.mkdir()
+    trimesh.creation.capsule(height=46.0, radius=12.0).export(folder / "capsule.stl")
+    (folder / "objects.toml").write_text("scale = 0.001\ndensity = 2700.0\n")
+    cfg = CellConfig().with_overrides(sim={"objects": 4, "seed": 0, "objects_dir": str(folder),
+                                           "object_rolling_friction": rolling})
+    be = make_sim_backend(cfg)
+    try:
+        w, pb = be.world, be.world.pb
+        bodies = [o.body for o in w.objects]
+        assert len(bodies) == 4
+        start = np.array([pb.getBasePositionAndOrientation(b, physicsClientId=w.client)[0] for b in bodies])
+        fastest = w.fastest(bodies)
+        w.step(int(2.0 / w.dt))
+        moved = np.linalg.norm(np.array([pb.getBasePositionAndOrientation(b, physicsClientId=w.client)[0]
+                                         for b in bodies]) - start, axis=1)
+        if at_rest:
+            assert fastest < STILL_SPEED and moved.max() < 0.002
+        else:
+            assert moved.max() > 0.01
+    finally:
+        be.world.close()

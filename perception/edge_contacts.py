@@ -240,7 +240,6 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
     pairs = cKDTree(c[:, :2]).query_pairs(wmax, output_type="ndarray")
     if len(pairs) == 0:
         return ContactSet.empty()
-    tilt = side_tilts(frame, pts, out, drop, px, SLOPE_REACH * k) if cfg.side_slope else np.zeros(n)
     # The tests below do not depend on which contact is the first (the two cones swap with the direction, the
     # samples between the contacts and the two pads are the same), except the baseline window, which is kept per
     # orientation: they run once per unordered pair, and both orientations are made at the end.
@@ -264,13 +263,21 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
     fw = (dz >= dz_lo) & (dz <= dz_hi)
     bw = (-dz >= dz_lo) & (-dz <= dz_hi)
     ok = (dist >= wmin) & (dist <= wmax) & (cp >= cos_a) & (cq >= cos_a) & (fw | bw)
-    # The sides' lean against the baseline's elevation (the same for both orderings of the pair).
-    elev = np.arcsin(np.clip(dz, -1.0, 1.0))
-    half = math.atan(cfg.friction)
-    ok &= (np.abs(elev + tilt[I]) <= half) & (np.abs(elev - tilt[J]) <= half)
-    I, J, d, dist, cp, cq, fw, bw = (a[ok] for a in (I, J, d, dist, cp, cq, fw, bw))
+    I, J, d, dist, cp, cq, fw, bw, dz = (a[ok] for a in (I, J, d, dist, cp, cq, fw, bw, dz))
     if I.size == 0:
         return ContactSet.empty()
+    if cfg.side_slope:
+        # The sides' lean against the baseline's elevation (the same for both orderings of the pair), measured
+        # for the rims still paired only.
+        used = np.unique(np.concatenate([I, J]))
+        tilt = np.zeros(n)
+        tilt[used] = side_tilts(frame, pts[used], out[used], drop[used], px[used], SLOPE_REACH * k)
+        elev = np.arcsin(np.clip(dz, -1.0, 1.0))
+        half = math.atan(cfg.friction)
+        lean = (np.abs(elev + tilt[I]) <= half) & (np.abs(elev - tilt[J]) <= half)
+        I, J, d, dist, cp, cq, fw, bw = (a[lean] for a in (I, J, d, dist, cp, cq, fw, bw))
+        if I.size == 0:
+            return ContactSet.empty()
     d /= dist[:, None]
     scene = np.asarray(scene_points, dtype=np.float64).reshape(-1, 3)
     off = gripper.finger_thickness / 2 + gripper.approach_clearance

@@ -15,7 +15,8 @@ parallel gripper close on exactly those sides. This rule infers them from the 2.
    surface crosses the height band ``SLOPE_BAND`` above and below the contact (each crossing interpolated
    between neighbouring pixels); the horizontal run between the two crossings over the band's height gives the
    side's lean from vertical, ``tilt`` (0 where the surface drops through the whole band between two pixels: a
-   vertical side, or one the camera does not see). The side's outward normal is ``(cos(tilt) o, sin(tilt))``.
+   vertical side, or one the camera does not see), averaged over the contacts within ``SLOPE_RADIUS``. The side's
+   outward normal is ``(cos(tilt) o, sin(tilt))``.
 2. **Antipodal couples** ``(p, q)``: ``d = (q - p) / |q - p|``; width in the gripper's stroke; ``d``'s
    horizontal part inside p's friction cone around ``-o_p`` and q's around ``o_q`` (half angle ``atan(mu)``),
    and in the vertical, ``d``'s elevation ``e`` within ``atan(mu)`` of both sides' normals
@@ -66,6 +67,8 @@ SLOPE_BAND = 0.006
 MIN_SLOPE_BAND = 0.004
 #: How far (in rim radii) the slope measurement looks outward from the rim pixel.
 SLOPE_REACH = 3
+#: A contact's side lean is the mean of the readings of the contacts within this distance (m).
+SLOPE_RADIUS = 0.006
 
 
 def contact_depth(drop: np.ndarray) -> np.ndarray:
@@ -204,6 +207,18 @@ def side_tilts(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, drop: np.ndar
     return np.nan_to_num(tilt, nan=0.0)
 
 
+def smooth_over_side(contacts: np.ndarray, values: np.ndarray, radius: float = SLOPE_RADIUS) -> np.ndarray:
+    """Each value replaced by the mean over the contacts within ``radius`` (m) of its own: the lean is a property
+    of a patch of the side, and one pixel's noise would otherwise let the least-leaning reading of a cone pass."""
+    if len(values) < 2:
+        return values
+    lists = cKDTree(contacts).query_ball_point(contacts, radius)
+    counts = np.fromiter((len(li) for li in lists), dtype=np.int64, count=len(lists))
+    flat = np.fromiter((j for li in lists for j in li), dtype=np.int64, count=int(counts.sum()))
+    starts = np.r_[0, np.cumsum(counts)[:-1]]
+    return np.add.reduceat(values[flat], starts) / counts
+
+
 def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray, bin: BinGeometry,
                        cfg: PerceptionConfig, gripper: GripperConfig, near: np.ndarray | None = None,
                        near_radius: float = 0.004, rim_px: int | None = None, pad_columns: bool = True,
@@ -271,7 +286,8 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
         # for the rims still paired only.
         used = np.unique(np.concatenate([I, J]))
         tilt = np.zeros(n)
-        tilt[used] = side_tilts(frame, pts[used], out[used], drop[used], px[used], SLOPE_REACH * k)
+        tilt[used] = smooth_over_side(c[used], side_tilts(frame, pts[used], out[used], drop[used], px[used],
+                                                          SLOPE_REACH * k))
         elev = np.arcsin(np.clip(dz, -1.0, 1.0))
         half = math.atan(cfg.friction)
         lean = (np.abs(elev + tilt[I]) <= half) & (np.abs(elev - tilt[J]) <= half)

@@ -4,6 +4,7 @@ restriction to rims near given points (what the learned planner passes: O-PointN
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from cell.config import (BinConfig, CameraConfig, GripperConfig, PerceptionConfig,
                          default_intrinsics)
@@ -167,3 +168,16 @@ def test_sides_leaning_out_of_the_friction_cone_make_no_couple_across_them():
     # Sides leaning 15 deg are inside the cone: gripped across.
     frame, tile, scene = _ridge(15.0)
     assert np.sum(np.abs(find_edge_contacts(frame, tile, scene, BIN, cfg, GRIP).baselines[:, 0]) > 0.9) > 10
+
+
+def test_a_sides_lean_is_the_mean_over_its_patch():
+    from perception.edge_contacts import smooth_over_side
+
+    # Two patches 5 cm apart: readings average within 6 mm only, so one low reading on a leaning patch is lifted
+    # to its patch's lean and the vertical patch stays vertical.
+    a = np.column_stack([np.linspace(0.0, 0.004, 5), np.zeros(5), np.zeros(5)])
+    pts = np.vstack([a, a + [0.05, 0.0, 0.0]])
+    vals = np.radians([30.0, 29.0, 18.0, 31.0, 30.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    out = np.degrees(smooth_over_side(pts, vals))
+    assert np.all(out[5:] == 0.0)
+    assert np.all(out[:5] > 25.0) and out[2] == pytest.approx(27.6)

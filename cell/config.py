@@ -35,7 +35,7 @@ class GripperConfig(_Section):
                        "onrobot_rg2, onrobot_rg6, robotiq_2f85, robotiq_2f140, digital_io (docs/real-grippers.md)")
     max_width: float = Field(0.110, gt=0.02, le=0.20, description="maximum opening between the pads, m")
     min_width: float = Field(0.0, ge=0.0, description="width when fully closed, m")
-    force: float = Field(20.0, gt=0.0, le=200.0, description="closing force, N")
+    force: float = Field(40.0, gt=0.0, le=200.0, description="closing force, N (40: an RG2's rated grip)")
     finger_length: float = Field(0.075, gt=0.01, le=0.25, description="pad centre below the palm, m")
     finger_width: float = Field(0.020, gt=0.002, le=0.06, description="pad size along the closing axis' normal, m")
     finger_thickness: float = Field(0.012, gt=0.002, le=0.04, description="pad size along the closing axis, m")
@@ -196,9 +196,11 @@ class PerceptionConfig(_Section):
                     "tilt from vertical), within the baseline_angle rule; 90: that rule alone. Steeper grasps held "
                     "far less often (the forearm met the bin's wall, objects slipped: docs/method.md)")
     side_slope: bool = Field(
-        True, description="rim couples (perception/edge_contacts.py): measure the slope of the side below each rim "
-                          "where the camera sees it (a cone, a chamfer, a wedge's face) and refuse couples whose "
-                          "sides lean out of the friction cone; false: every side is taken as vertical")
+        False, description="rim couples (perception/edge_contacts.py): measure the slope of the side below each "
+                           "rim where the camera sees it (a cone, a chamfer, a wedge's face) and refuse couples "
+                           "whose sides lean out of the friction cone; false: every side is taken as vertical. "
+                           "For parts with sloped sides (docs/own-objects.md): fewer grasps that slip, more rounds "
+                           "that end with no grasp")
     free_radius: float = Field(0.03, gt=0.0, le=0.1, description="free sphere around contacts (labels), m")
     score_threshold: float = Field(0.5, gt=0.0, lt=1.0, description="O-PointNet point score threshold")
     max_candidates: int = Field(400, ge=1, description="contact candidates kept per tile (speed bound)")

@@ -15,6 +15,7 @@ from perception.synthetic import Box, render_depth, top_down_pose
 
 BIN = BinConfig().geometry()
 CFG = PerceptionConfig()
+SLOPED = CFG.model_copy(update={"side_slope": True})
 GRIP = GripperConfig()
 # A 40 mm wide (x), 130 mm long (y: too long for the 110 mm stroke), 40 mm tall box at the bin's centre, seen
 # from 1 m above.
@@ -158,7 +159,7 @@ def test_the_lean_of_a_side_the_camera_sees_is_measured_and_a_vertical_side_read
 
 def test_sides_leaning_out_of_the_friction_cone_make_no_couple_across_them():
     # mu = 0.4: the friction angle is 21.8 deg. Across a ridge whose sides lean 25 deg a squeeze slips up and out.
-    cfg = CFG.model_copy(update={"friction": 0.4})
+    cfg = SLOPED.model_copy(update={"friction": 0.4})
     frame, tile, scene = _ridge(25.0)
     across = find_edge_contacts(frame, tile, scene, BIN, cfg, GRIP)
     assert len(across) == 0 or not np.any(np.abs(across.baselines[:, 0]) > 0.9)

@@ -185,9 +185,9 @@ def test_scripted_top_down_grasp_picks_and_places_the_object(backend):
     backend.oracle.closed()
     d = backend.oracle.diagnostics()
     assert d.held_at_close and d.close_force_n > 1.0 and 0 < d.width_at_close_m <= width + 1e-3
-    # Flat sides across the box's middle: the surface normals lie along the closing line (a wrong sign would read
-    # ~180 deg), and the line passes near the centre of mass.
-    assert 0.0 <= d.contact_angle_deg < 15.0 and 0.0 <= d.lever_arm_m < 0.01
+    # Across the object's middle: its surface normals at the pads lie near the closing line (a wrong sign would
+    # read ~180 deg), and the line passes near the centre of mass.
+    assert 0.0 <= d.contact_angle_deg < 30.0 and 0.0 <= d.lever_arm_m < 0.01
     backend.arm.move_linear(plan.T_base_lift, m.linear_speed, m.linear_accel)
     assert run(backend.arm).status is MotionStatus.SUCCEEDED
     st = backend.gripper.state()

@@ -28,9 +28,25 @@ def _spec(**kw) -> DatagenSpec:
 
 
 @pytest.fixture(scope="module")
-def made(tmp_path_factory):
+def parts_cell(tmp_path_factory) -> dict:
+    """The cell on the example parts: with the built-in objects every grasp of these small scenes holds, and the
+    label checks need both labels (a cone or a wedge slips now and then)."""
+    from cell.config import CellConfig
+    from sim_backend.example_parts import write_parts
+
+    folder = tmp_path_factory.mktemp("parts")
+    write_parts(folder)
+    return CellConfig().with_overrides(sim={"objects_dir": str(folder)}).model_dump(mode="json")
+
+
+def _made_spec(cell: dict, **kw) -> DatagenSpec:
+    return _spec(seed=5, cell=cell, **kw)
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory, parts_cell):
     out = tmp_path_factory.mktemp("outcomes")
-    manifest = run_datagen(_spec(), out, workers=1, progress=False)
+    manifest = run_datagen(_made_spec(parts_cell), out, workers=1, progress=False)
     return out, manifest, ds.open_dataset(out).arrays(*ds.OUTCOME_ARRAYS)
 
 
@@ -53,7 +69,7 @@ def test_labels_agree_with_the_outcome_and_the_grasp_records(made):
     _, manifest, a = made
     kinds = {k.value for k in OutcomeKind}
     assert set(a["outcome"]) <= kinds
-    assert a["held"].any() and not a["held"].all()  # this seed's scene gives both labels
+    assert a["held"].any() and not a["held"].all()  # this seed's scene of parts gives both labels
     np.testing.assert_array_equal(a["held"], a["outcome"] == OutcomeKind.PICKED.value)
     assert not np.any(a["held"] & ~a["executed"]) and not np.any(a["held"] & ~a["held_after_lift"])
     # Attempts that did not start were measured by nobody.
@@ -72,22 +88,22 @@ def test_labels_agree_with_the_outcome_and_the_grasp_records(made):
     assert manifest["complete"]
 
 
-def test_same_command_again_makes_nothing_new(made):
+def test_same_command_again_makes_nothing_new(made, parts_cell):
     out, manifest, _ = made
-    again = run_datagen(_spec(), out, workers=1, progress=False)
+    again = run_datagen(_made_spec(parts_cell), out, workers=1, progress=False)
     assert again["runs"][-1]["shards_made"] == 0
     assert again["shards"] == manifest["shards"]
 
 
-def test_another_planner_in_the_same_directory_is_refused(made):
+def test_another_planner_in_the_same_directory_is_refused(made, parts_cell):
     out, _, _ = made
     with pytest.raises(ConfigError, match="differs in: planner"):
-        run_datagen(_spec(planner="learned"), out, workers=1, progress=False)
+        run_datagen(_made_spec(parts_cell, planner="learned"), out, workers=1, progress=False)
 
 
-def test_the_same_seed_gives_identical_arrays(made):
+def test_the_same_seed_gives_identical_arrays(made, parts_cell):
     out, _, a = made
-    arrays, meta = make_shard(_spec(), 0)  # made again from scratch, in this process
+    arrays, meta = make_shard(_made_spec(parts_cell), 0)  # made again from scratch, in this process
     assert meta["fingerprint"] == json.loads((out / "manifest.json").read_text())["fingerprint"]
     for k in ds.OUTCOME_ARRAYS:
         np.testing.assert_array_equal(arrays[k], a[k], err_msg=k)

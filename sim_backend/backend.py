@@ -450,23 +450,22 @@ class SimOracleImpl(SimOracle):
                                   extent_m=extent, centre_offset_m=offset,
                                   top_above_pads_m=top_z - float(c[2]))
 
-    def _between_pads(self) -> tuple[int | None, float, float | None, float | None]:
-        """The object both pads touch, the summed normal force of their contacts on it, the larger of the pads'
-        angles (deg) between its surface normal and the closing line, and the lever of its weight about that line
-        (m) (``AttemptDiagnostics``)."""
+    def _between_pads(self) -> tuple[int | None, float, tuple]:
+        """The object both pads touch, the summed normal force of their contacts on it, and those contacts (left
+        pad's, right pad's; empty when none)."""
         pb, w = self.world.pb, self.world
         left, right = w.finger_joints
         for o in w.objects:
             cl = pb.getContactPoints(bodyA=w.robot, bodyB=o.body, linkIndexA=left, physicsClientId=w.client)
             cr = pb.getContactPoints(bodyA=w.robot, bodyB=o.body, linkIndexA=right, physicsClientId=w.client)
             if cl and cr:
-                force = float(sum(p[9] for p in cl) + sum(p[9] for p in cr))
-                angle, lever = self._grip_geometry(o.body, cl, cr)
-                return o.body, force, angle, lever
-        return None, 0.0, None, None
+                return o.body, float(sum(p[9] for p in cl) + sum(p[9] for p in cr)), (cl, cr)
+        return None, 0.0, ()
 
     def _grip_geometry(self, body: int, cl, cr) -> tuple[float | None, float | None]:
-        """Contact angle and lever arm of a grip (:meth:`_between_pads`) from the pads' contact points."""
+        """The larger of the pads' angles (deg) between the object's surface normal and the closing line, and the
+        lever of its weight about that line (m) (``AttemptDiagnostics``), from the pads' contacts of
+        :meth:`_between_pads`."""
         pb, w = self.world.pb, self.world
         # Contact rows: [5] position on the finger, [7] normal on the object (pointing to the finger), [9] force.
         pos = [np.array([p[5] for p in c]) for c in (cl, cr)]
@@ -489,7 +488,8 @@ class SimOracleImpl(SimOracle):
         return max(angles), abs(float(u[0] * r[1] - u[1] * r[0]))
 
     def closed(self) -> None:
-        body, force, angle, lever = self._between_pads()
+        body, force, contacts = self._between_pads()
+        angle, lever = self._grip_geometry(body, *contacts) if body is not None else (None, None)
         width = self.world.finger_width()
         self._diag = replace(self._diag, held_at_close=body is not None, close_force_n=force,
                              width_at_close_m=width, contact_angle_deg=angle, lever_arm_m=lever)

@@ -131,10 +131,17 @@ def cause(a: dict) -> str | None:
 def diagnose(rows: list[dict]) -> dict:
     """Cause counts (most frequent first) and success by each factor's bins."""
     counts: dict[str, int] = {}
+    models: dict[str, dict] = {}
     for a in rows:
         c = cause(a)
         if c is not None:
             counts[c] = counts.get(c, 0) + 1
+        if a["target"] is not None:  # per target model
+            m = models.setdefault(a["target"], {"attempts": 0, "successes": 0, "causes": {}})
+            m["attempts"] += 1
+            m["successes"] += bool(a["success"])
+            if c is not None:
+                m["causes"][c] = m["causes"].get(c, 0) + 1
     ranked = dict(sorted(counts.items(), key=lambda kv: (-kv[1], CAUSES.index(kv[0]))))
     factors = {}
     for col, label, edges in FACTORS:
@@ -152,16 +159,6 @@ def diagnose(rows: list[dict]) -> dict:
         if cause(a) == "arm blocked" and a.get("touched_before_close") is not None:
             for what in touched_kinds(a["touched_before_close"]):
                 blocked[what] = blocked.get(what, 0) + 1
-    models: dict[str, dict] = {}
-    for a in rows:
-        if a["target"] is None:
-            continue
-        m = models.setdefault(a["target"], {"attempts": 0, "successes": 0, "causes": {}})
-        m["attempts"] += 1
-        m["successes"] += bool(a["success"])
-        c = cause(a)
-        if c is not None:
-            m["causes"][c] = m["causes"].get(c, 0) + 1
     for m in models.values():
         m["success_rate"] = metrics.success_rate(m["successes"], m["attempts"])
         m["top_cause"] = max(m["causes"].items(), key=lambda kv: (kv[1], -CAUSES.index(kv[0])))[0] \

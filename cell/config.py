@@ -348,6 +348,11 @@ class SimConfig(_Section):
                     "lying shaft or a ball pushed once rolls until a wall stops it; 1 mm is a hard part on a "
                     "plastic bin floor. 0: none")
 
+    coupled_fingers: bool = Field(
+        True, description="the two fingers move as one, as a parallel gripper's linkage makes them (a gear "
+                          "constraint between the finger joints): a held part cannot slide along the closing "
+                          "line with both fingers. false: each finger is force-controlled on its own")
+
     @field_validator("drop_physics_hz")
     @classmethod
     def _drop_rate(cls, v):

@@ -31,6 +31,9 @@ DEFAULT_MOTOR_GAIN = 0.1
 SETTLE_MAX_S = 5.0
 #: ... and counts as at rest when no point of an object within 5 cm of its centre moves faster (m/s).
 STILL_SPEED = 0.003
+#: The most force (N) the fingers' coupling (``sim.coupled_fingers``) applies to keep them level: a linkage is
+#: far stiffer than the grip, so this only bounds the solver.
+FINGER_COUPLING_N = 500.0
 
 
 
@@ -145,6 +148,12 @@ class SimWorld:
             pb.changeDynamics(self.robot, j, lateralFriction=1.0, spinningFriction=0.002,
                               jointLowerLimit=0.0, jointUpperLimit=self.cfg.gripper.max_width / 2,
                               physicsClientId=c)
+        if self.cfg.sim.coupled_fingers:
+            # A parallel gripper's linkage: both fingers always open by the same amount (joint values equal).
+            left, right = self.finger_joints
+            gear = pb.createConstraint(self.robot, left, self.robot, right, pb.JOINT_GEAR, [1, 0, 0],
+                                       [0, 0, 0], [0, 0, 0], physicsClientId=c)
+            pb.changeConstraint(gear, gearRatio=-1, erp=0.2, maxForce=FINGER_COUPLING_N, physicsClientId=c)
 
     def _draw_model(self, rng: np.random.Generator) -> tuple[str, int, str, tuple[float, float]]:
         """(urdf path, random_urdfs index or -1, name, scale range) of one model of the configured split."""

@@ -290,3 +290,51 @@ def test_a_held_object_is_pressed_with_the_configured_force_at_any_closing_speed
         assert pads == [pytest.approx(force, rel=0.15)] * 2
     finally:
         be.world.close()
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("coupled", [True, False])
+def test_a_held_object_does_not_slide_along_the_closing_line(coupled):
+    """The fingers move as one (``sim.coupled_fingers``, a parallel gripper's linkage): a held object pushed
+    along the closing line, as a transport's acceleration pushes it, stays between the pads' middle. With each
+    finger force-controlled on its own (the control), the object and both fingers slide together."""
+    cfg = CellConfig().with_overrides(sim={"objects": 1, "seed": 3, "coupled_fingers": coupled},
+                                      camera={"depth_noise": False})
+    be = make_sim_backend(cfg)
+    try:
+        w, m, pb = be.world, cfg.motion, be.world.pb
+        g, plan, _, _ = _aabb_grasp(be)
+        be.gripper.open()
+        run(be.gripper)
+        for move in (lambda: be.arm.move_joints(plan.q_pregrasp, m.joint_speed, m.joint_accel),
+                     lambda: be.arm.move_linear(plan.T_base_grasp, m.approach_speed, m.linear_accel)):
+            move()
+            assert run(be.arm).status is MotionStatus.SUCCEEDED
+        be.gripper.close()
+        run(be.gripper)
+        be.arm.move_linear(plan.T_base_lift, m.linear_speed, m.linear_accel)
+        assert run(be.arm).status is MotionStatus.SUCCEEDED
+        body = w.objects[0].body
+
+        def along_closing_line() -> float:  # the object's centre from the tool's, along the closing line
+            pads = [np.asarray(pb.getLinkState(w.robot, j, physicsClientId=w.client)[4]) for j in w.finger_joints]
+            u = (pads[1] - pads[0]) / np.linalg.norm(pads[1] - pads[0])
+            tool = np.asarray(pb.getLinkState(w.robot, w.tool_link, physicsClientId=w.client)[4])
+            return float((w.body_position(body) - tool) @ u)
+
+        before = along_closing_line()
+        # 0.3 s of a push along the line as large as the object's weight (a 1 g acceleration of the transport).
+        mass = pb.getDynamicsInfo(body, -1, physicsClientId=w.client)[0]
+        u = np.asarray(g.baseline, dtype=float)
+        for _ in range(int(0.3 / w.dt)):
+            pb.applyExternalForce(body, -1, (9.81 * mass * u).tolist(), w.body_position(body).tolist(),
+                                  pb.WORLD_FRAME, physicsClientId=w.client)
+            w.step(1)
+        shift = abs(along_closing_line() - before)
+        assert be.gripper.state().object_detected
+        if coupled:
+            assert shift < 0.002
+        else:
+            assert shift > 0.005
+    finally:
+        be.world.close()

@@ -41,7 +41,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from cell.config import CellConfig
+from cell.config import CellConfig, PerceptionConfig
 from cell.errors import InputError
 from cell.types import BinGeometry, ContactStage, Grasp, PGAStage, PGATile, PlanResult, RGBDFrame
 from planning.grasps import flattest_baseline, grasp_key, reconstruct, tilted_about_baseline
@@ -379,15 +379,17 @@ class LearnedPlanner:
         return [], searched
 
     def _rim_couples(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage, tiles, rim_px: int,
-                     seen: set[tuple[int, ...]], **rule) -> list[Grasp]:
+                     seen: set[tuple[int, ...]], perception: PerceptionConfig | None = None, **rule) -> list[Grasp]:
         """The geometric rule's rim couples of ``tiles`` (without O-PointNet) as grasps, each once: ``seen``
         holds the keys (:func:`planning.grasps.grasp_key`) of those already found and is added to. ``rule``:
-        options of :func:`perception.edge_contacts.find_edge_contacts` (``max_width``, ``pad_columns``)."""
+        options of :func:`perception.edge_contacts.find_edge_contacts` (``max_width``, ``pad_columns``);
+        ``perception``: the rule's settings, when not the cell's."""
         from perception.edge_contacts import find_edge_contacts
 
+        pc = perception if perception is not None else self.cfg.perception
         found: list[Grasp] = []
         for tile in tiles:
-            cs = find_edge_contacts(frame, tile, pgas.bin_points, bin, self.cfg.perception, self.cfg.gripper,
+            cs = find_edge_contacts(frame, tile, pgas.bin_points, bin, pc, self.cfg.gripper,
                                     rim_px=rim_px, **rule)
             for g in reconstruct(cs.points, cs.baselines, cs.widths, cs.scores, tile_index=tile.index):
                 key = grasp_key(g)
@@ -401,15 +403,19 @@ class LearnedPlanner:
         """The relaxed limits, after every other search (``perception.fallback_relaxed``): the rim couples of
         every tile once more, with the room for the fingers left to the swept-gripper check alone (no pad-column
         pre-check, :func:`perception.edge_contacts.find_edge_contacts`) and up to the gripper's whole stroke
-        (not only ``perception.max_grasp_width``), then the same couples with the approach
-        tilted about their baseline (:data:`RELAXED_TILTS_DEG`, :func:`planning.grasps.tilted_about_baseline`).
+        (not only ``perception.max_grasp_width``) and without the side-slope test (``perception.side_slope``: a
+        grasp on a leaning side may still hold, where the alternative is none), then the same couples with the
+        approach tilted about their baseline (:data:`RELAXED_TILTS_DEG`, :func:`planning.grasps.tilted_about_baseline`).
         Stops at the first of these that gives a clear grasp. Returns (the grasps, the searches made)."""
         from perception.edge_contacts import rim_radius_px
         from planning.selection import filter_approach_region
 
+        pc = self.cfg.perception
         order = sorted(pgas.tiles, key=lambda t: (-t.score, t.index))
-        found = self._rim_couples(frame, bin, pgas, order, rim_radius_px(frame), set(), pad_columns=False)
-        steps = [f"rim couples of the whole stroke checked by the swept gripper alone in {len(pgas.tiles)} tiles"]
+        found = self._rim_couples(frame, bin, pgas, order, rim_radius_px(frame), set(),
+                                  perception=pc.model_copy(update={"side_slope": False}), pad_columns=False)
+        steps = [f"rim couples of the whole stroke checked by the swept gripper alone in {len(pgas.tiles)} tiles"
+                 + (", sides' lean not tested" if pc.side_slope else "")]
         if self._any_clear(found, pgas, bin, repeats):
             return found, steps
         inside = filter_approach_region(found, bin)

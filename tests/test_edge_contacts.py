@@ -182,3 +182,24 @@ def test_a_sides_lean_is_the_mean_over_its_patch():
     out = np.degrees(smooth_over_side(pts, vals))
     assert np.all(out[5:] == 0.0)
     assert np.all(out[:5] > 25.0) and out[2] == pytest.approx(27.6)
+
+
+def test_the_relaxed_last_search_takes_a_leaning_side_rather_than_none():
+    """With the side-slope test on, the learned planner's last search before "no grasp" (the relaxed limits) drops
+    it: across a ridge whose sides lean out of the friction cone the rim search finds nothing, the relaxed one
+    grips across it, and says so."""
+    from cell.config import CellConfig
+    from cell.types import PGAStage
+    from planning.learned import LearnedPlanner
+
+    frame, tile, scene = _ridge(25.0)
+    cfg = CellConfig().with_overrides(perception={"side_slope": True, "friction": 0.4})
+    planner = LearnedPlanner(cfg)
+    pgas = PGAStage(tiles=(tile,), selected=(tile,), bin_points=scene)
+    found, _ = planner._rims_everywhere(frame, BIN, pgas)
+    assert not any(abs(g.baseline[0]) > 0.9 for g in found)
+    relaxed, steps = planner._relaxed_everywhere(frame, BIN, pgas)
+    assert steps[0].endswith("sides' lean not tested")
+    assert sum(abs(g.baseline[0]) > 0.9 for g in relaxed) > 10
+    # The cell's own setting is left as it was.
+    assert planner.cfg.perception.side_slope

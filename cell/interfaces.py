@@ -193,9 +193,10 @@ class SimOracle(abc.ABC):
 
     @abc.abstractmethod
     def begin_attempt(self, target_point: np.ndarray | None = None, grasp: object | None = None) -> None:
-        """Start recording contacts of the gripper and arm with anything but the target: the object seen
-        at ``target_point`` (the grasp's contact point). ``grasp`` (a :class:`cell.types.Grasp`), when given,
-        is measured against the true scene for :meth:`diagnostics`."""
+        """Start recording contacts of the gripper and arm with anything but the target: the object ``grasp``
+        (a :class:`cell.types.Grasp`) closes across, else the object seen at ``target_point`` (the grasp's
+        contact point), else the one the pads close on. ``grasp``, when given, is measured against the true scene
+        for :meth:`diagnostics`."""
 
     @abc.abstractmethod
     def mark_closing(self) -> None:

@@ -365,8 +365,7 @@ class SimOracleImpl(SimOracle):
         self.world = world
         self._recording = False
         self._target: int | None = None
-        self._hits: set[str] = set()
-        self._touched: set[str] | None = None   # None until an attempt begins
+        self._touches: set[tuple[int, int]] | None = None   # (body, robot link) touched; None until an attempt
         self._diag = AttemptDiagnostics()
         self.placed_total = 0
         world.step_hooks.hooks.append(self._on_step)
@@ -379,26 +378,37 @@ class SimOracleImpl(SimOracle):
         return int(self.placed_total + here)
 
     def begin_attempt(self, target_point: np.ndarray | None = None, grasp=None) -> None:
-        self._hits = set()
-        self._touched = set()
+        self._touches = set()
         self._target = None
         self._diag = AttemptDiagnostics()
-        if target_point is not None:
+        if grasp is not None:
+            self._target = self._across(grasp)
+        if self._target is None and target_point is not None:
             pb = self.world.pb
             cam = self.world.T_base_camera[:3, 3]
             p = np.asarray(target_point, dtype=float)
             end = p + 0.02 * (p - cam) / max(np.linalg.norm(p - cam), 1e-9)
             hit = pb.rayTest(cam.tolist(), end.tolist(), physicsClientId=self.world.client)[0]
-            if hit[0] >= 0 and hit[0] != self.world.robot:
-                self._target = hit[0]
-            elif hit[0] == self.world.robot:  # the arm hides the point: the object nearest to it
-                self._target = self._nearest_object(p)
+            self._target = hit[0] if self._object(hit[0]) is not None else self._nearest_object(p)
         self._recording = True
         if grasp is not None:
-            # Diagnostics name the object nearest (within 1 cm) when the camera's ray to the point meets none.
-            body = self._target if self._object(self._target) is not None else \
-                self._nearest_object(np.asarray(grasp.contact))
-            self._diag = self._measure_grasp(grasp, body)
+            self._diag = self._measure_grasp(grasp, self._target)
+
+    def _closing_line_hits(self, grasp) -> tuple:
+        """pybullet's ray hits along ``grasp``'s closing line, from just outside each open pad to its centre."""
+        c = np.asarray(grasp.center, dtype=float)
+        b = np.asarray(grasp.baseline, dtype=float)
+        reach = grasp.width / 2 + 0.02
+        return tuple(self.world.pb.rayTestBatch([(c - reach * b).tolist(), (c + reach * b).tolist()],
+                                                [c.tolist(), c.tolist()], physicsClientId=self.world.client))
+
+    def _across(self, grasp) -> int | None:
+        """The object ``grasp`` closes across: the one both rays along its closing line meet first (None when
+        they meet different bodies, or none). A grasp's contacts lie on the sides of its object, where the camera's
+        ray to a contact often passes beside the object to the floor or meets a neighbour."""
+        bodies = {h[0] for h in self._closing_line_hits(grasp)}
+        body = bodies.pop() if len(bodies) == 1 else None
+        return body if self._object(body) is not None else None
 
     def _nearest_object(self, p: np.ndarray, within: float = 0.01) -> int | None:
         """The object whose surface a short ray from ``p`` (or toward it) meets first, within ``within`` m along
@@ -430,12 +440,9 @@ class SimOracleImpl(SimOracle):
             return AttemptDiagnostics()
         dyn = pb.getDynamicsInfo(obj.body, -1, physicsClientId=w.client)
         c = np.asarray(grasp.center, dtype=float)
-        b = np.asarray(grasp.baseline, dtype=float)
-        reach = grasp.width / 2 + 0.02
         # Rays along the closing line from just outside the open pads inward: where they first meet the target
         # (None when something else is in the way).
-        hits = pb.rayTestBatch([(c - reach * b).tolist(), (c + reach * b).tolist()], [c.tolist(), c.tolist()],
-                               physicsClientId=w.client)
+        hits = self._closing_line_hits(grasp)
         extent = offset = None
         if all(h[0] == obj.body for h in hits):
             near, far = (float(np.linalg.norm(np.asarray(h[3]) - c)) for h in hits)
@@ -489,15 +496,18 @@ class SimOracleImpl(SimOracle):
 
     def closed(self) -> None:
         body, force, contacts = self._between_pads()
+        if self._target is None:  # no object lay across the grasp: what the pads close on is its target
+            self._target = body
         angle, lever = self._grip_geometry(body, *contacts) if body is not None else (None, None)
         width = self.world.finger_width()
         self._diag = replace(self._diag, held_at_close=body is not None, close_force_n=force,
                              width_at_close_m=width, contact_angle_deg=angle, lever_arm_m=lever)
 
     def diagnostics(self) -> AttemptDiagnostics:
-        if self._touched is None:
+        if self._touches is None:
             return self._diag
-        return replace(self._diag, touched_before_close="; ".join(sorted(self._touched)))
+        touched = (f"target {t}" if b == self._target else t for b, t in self._touch_names())
+        return replace(self._diag, touched_before_close="; ".join(sorted(touched)))
 
     def _names(self) -> dict[int, str]:
         names = {b: "bin" for b in self.world.bin_bodies}
@@ -506,27 +516,23 @@ class SimOracleImpl(SimOracle):
         names.update({o.body: o.name for o in self.world.objects})
         return names
 
+    def _touch_names(self) -> list[tuple[int, str]]:
+        """(body, "name:link") of everything the robot touched while recording, each once."""
+        names, links = self._names(), self.world.link_names
+        return sorted({(b, f"{names.get(b, f'body{b}')}:{links.get(link, link)}") for b, link in self._touches})
+
     def _on_step(self) -> None:
         if not self._recording:
             return
         pts = self.world.pb.getContactPoints(bodyA=self.world.robot, physicsClientId=self.world.client)
-        if not pts:
-            return
-        names = self._names()
-        links = self.world.link_names
-        for c in pts:
-            other = c[2]
-            if other == self.world.robot:
-                continue
-            touched = f"{names.get(other, f'body{other}')}:{links.get(c[3], c[3])}"
-            self._touched.add(touched if other != self._target else f"target {touched}")
-            if other != self._target:
-                self._hits.add(touched)
+        robot = self.world.robot
+        self._touches.update((c[2], c[3]) for c in pts if c[2] != robot)
 
     def attempt_truth(self) -> AttemptTruth:
         held = self._between_pads()[0]
         self._diag = replace(self._diag, held_after_lift=held is not None)
-        return AttemptTruth(held_object=held, collision=bool(self._hits), collision_with=tuple(sorted(self._hits)))
+        hits = tuple(sorted({t for b, t in self._touch_names() if b != self._target}))
+        return AttemptTruth(held_object=held, collision=bool(hits), collision_with=hits)
 
     def sim_time_s(self) -> float:
         return self.world.sim_time

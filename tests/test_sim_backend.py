@@ -338,3 +338,42 @@ def test_a_held_object_does_not_slide_along_the_closing_line(coupled):
             assert shift > 0.005
     finally:
         be.world.close()
+
+
+@pytest.mark.sim
+def test_the_target_is_the_object_the_grasp_closes_across():
+    """The oracle's target is the object on the grasp's closing line, whatever the camera's ray to the contact
+    point meets (a side contact's ray often passes to the floor): touching it is no collision. Here the point
+    given is on the bin's floor, far from the object."""
+    cfg = CellConfig().with_overrides(sim={"objects": 1, "seed": 3}, camera={"depth_noise": False})
+    be = make_sim_backend(cfg)
+    try:
+        w, m = be.world, cfg.motion
+        obj = w.objects[0]
+        g, plan, lo, hi = _aabb_grasp(be)
+        floor = np.array([cfg.bin.center[0] - 0.15, cfg.bin.center[1] - 0.1, cfg.bin.center[2]])
+        be.oracle.begin_attempt(floor, grasp=g)
+        assert be.oracle.diagnostics().target == obj.name
+        be.gripper.open()
+        run(be.gripper)
+        for move in (lambda: be.arm.move_joints(plan.q_pregrasp, m.joint_speed, m.joint_accel),
+                     lambda: be.arm.move_linear(plan.T_base_grasp, m.approach_speed, m.linear_accel)):
+            move()
+            assert run(be.arm).status is MotionStatus.SUCCEEDED
+        be.oracle.mark_closing()
+        be.gripper.close()
+        run(be.gripper)
+        be.oracle.closed()
+        be.arm.move_linear(plan.T_base_lift, m.linear_speed, m.linear_accel)
+        run(be.arm)
+        truth = be.oracle.attempt_truth()
+        assert truth.held_object == obj.body and not truth.collision
+        # Without a grasp, a target point on the floor makes nothing the target until the pads close on an
+        # object: then that object is, and its touches before the close are no collision.
+        be.oracle.begin_attempt(floor)
+        w.step(int(0.2 / w.dt))      # the held object rests in the closed pads
+        be.oracle.closed()
+        truth = be.oracle.attempt_truth()
+        assert truth.held_object == obj.body and not truth.collision
+    finally:
+        be.world.close()

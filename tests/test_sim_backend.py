@@ -150,6 +150,23 @@ def _aabb_grasp(backend):
     return g, plan_pick(g, np.array(m.home_joints), m, cfg.gripper, cfg.bin.geometry()), lo, hi
 
 
+def _pick_up(be, plan):
+    """Open, go to the pre-grasp and down to the grasp, close (telling the oracle), lift: each motion succeeds."""
+    m = be.world.cfg.motion
+    be.gripper.open()
+    run(be.gripper)
+    for move in (lambda: be.arm.move_joints(plan.q_pregrasp, m.joint_speed, m.joint_accel),
+                 lambda: be.arm.move_linear(plan.T_base_grasp, m.approach_speed, m.linear_accel)):
+        move()
+        assert run(be.arm).status is MotionStatus.SUCCEEDED
+    be.oracle.mark_closing()
+    be.gripper.close()
+    run(be.gripper)
+    be.oracle.closed()
+    be.arm.move_linear(plan.T_base_lift, m.linear_speed, m.linear_accel)
+    assert run(be.arm).status is MotionStatus.SUCCEEDED
+
+
 def test_scripted_top_down_grasp_picks_and_places_the_object(backend):
     """Interfaces end to end without the planner: a grasp across the object's narrow side from its AABB."""
     w, cfg, m = backend.world, backend.world.cfg, backend.world.cfg.motion
@@ -271,18 +288,9 @@ def test_a_held_object_is_pressed_with_the_configured_force_at_any_closing_speed
                                       gripper={"speed": speed, "force": force})
     be = make_sim_backend(cfg)
     try:
-        w, m = be.world, cfg.motion
+        w = be.world
         g, plan, _, _ = _aabb_grasp(be)
-        be.gripper.open()
-        run(be.gripper)
-        for move in (lambda: be.arm.move_joints(plan.q_pregrasp, m.joint_speed, m.joint_accel),
-                     lambda: be.arm.move_linear(plan.T_base_grasp, m.approach_speed, m.linear_accel)):
-            move()
-            assert run(be.arm).status is MotionStatus.SUCCEEDED
-        be.gripper.close()
-        run(be.gripper)
-        be.arm.move_linear(plan.T_base_lift, m.linear_speed, m.linear_accel)
-        assert run(be.arm).status is MotionStatus.SUCCEEDED
+        _pick_up(be, plan)
         body = w.objects[0].body
         pads = [sum(c[9] for c in w.pb.getContactPoints(bodyA=w.robot, bodyB=body, linkIndexA=j,
                                                          physicsClientId=w.client)) for j in w.finger_joints]
@@ -302,18 +310,9 @@ def test_a_held_object_does_not_slide_along_the_closing_line(coupled):
                                       camera={"depth_noise": False})
     be = make_sim_backend(cfg)
     try:
-        w, m, pb = be.world, cfg.motion, be.world.pb
+        w, pb = be.world, be.world.pb
         g, plan, _, _ = _aabb_grasp(be)
-        be.gripper.open()
-        run(be.gripper)
-        for move in (lambda: be.arm.move_joints(plan.q_pregrasp, m.joint_speed, m.joint_accel),
-                     lambda: be.arm.move_linear(plan.T_base_grasp, m.approach_speed, m.linear_accel)):
-            move()
-            assert run(be.arm).status is MotionStatus.SUCCEEDED
-        be.gripper.close()
-        run(be.gripper)
-        be.arm.move_linear(plan.T_base_lift, m.linear_speed, m.linear_accel)
-        assert run(be.arm).status is MotionStatus.SUCCEEDED
+        _pick_up(be, plan)
         body = w.objects[0].body
 
         def along_closing_line() -> float:  # the object's centre from the tool's, along the closing line
@@ -348,24 +347,13 @@ def test_the_target_is_the_object_the_grasp_closes_across():
     cfg = CellConfig().with_overrides(sim={"objects": 1, "seed": 3}, camera={"depth_noise": False})
     be = make_sim_backend(cfg)
     try:
-        w, m = be.world, cfg.motion
+        w = be.world
         obj = w.objects[0]
         g, plan, lo, hi = _aabb_grasp(be)
         floor = np.array([cfg.bin.center[0] - 0.15, cfg.bin.center[1] - 0.1, cfg.bin.center[2]])
         be.oracle.begin_attempt(floor, grasp=g)
         assert be.oracle.diagnostics().target == obj.name
-        be.gripper.open()
-        run(be.gripper)
-        for move in (lambda: be.arm.move_joints(plan.q_pregrasp, m.joint_speed, m.joint_accel),
-                     lambda: be.arm.move_linear(plan.T_base_grasp, m.approach_speed, m.linear_accel)):
-            move()
-            assert run(be.arm).status is MotionStatus.SUCCEEDED
-        be.oracle.mark_closing()
-        be.gripper.close()
-        run(be.gripper)
-        be.oracle.closed()
-        be.arm.move_linear(plan.T_base_lift, m.linear_speed, m.linear_accel)
-        run(be.arm)
+        _pick_up(be, plan)
         truth = be.oracle.attempt_truth()
         assert truth.held_object == obj.body and not truth.collision
         # Without a grasp, a target point on the floor makes nothing the target until the pads close on an

@@ -381,8 +381,9 @@ class SimOracleImpl(SimOracle):
         self._touches = set()
         self._target = None
         self._diag = AttemptDiagnostics()
+        hits = self._closing_line_hits(grasp) if grasp is not None else ()
         if grasp is not None:
-            self._target = self._across(grasp)
+            self._target = self._across(hits)
         if self._target is None and target_point is not None:
             pb = self.world.pb
             cam = self.world.T_base_camera[:3, 3]
@@ -392,7 +393,7 @@ class SimOracleImpl(SimOracle):
             self._target = hit[0] if self._object(hit[0]) is not None else self._nearest_object(p)
         self._recording = True
         if grasp is not None:
-            self._diag = self._measure_grasp(grasp, self._target)
+            self._diag = self._measure_grasp(grasp, self._target, hits)
 
     def _closing_line_hits(self, grasp) -> tuple:
         """pybullet's ray hits along ``grasp``'s closing line, from just outside each open pad to its centre."""
@@ -402,11 +403,11 @@ class SimOracleImpl(SimOracle):
         return tuple(self.world.pb.rayTestBatch([(c - reach * b).tolist(), (c + reach * b).tolist()],
                                                 [c.tolist(), c.tolist()], physicsClientId=self.world.client))
 
-    def _across(self, grasp) -> int | None:
-        """The object ``grasp`` closes across: the one both rays along its closing line meet first (None when
-        they meet different bodies, or none). A grasp's contacts lie on the sides of its object, where the camera's
-        ray to a contact often passes beside the object to the floor or meets a neighbour."""
-        bodies = {h[0] for h in self._closing_line_hits(grasp)}
+    def _across(self, hits) -> int | None:
+        """The object a grasp closes across: the one both rays along its closing line (``hits``,
+        :meth:`_closing_line_hits`) meet first (None when they meet different bodies, or none). A grasp's contacts
+        lie on the sides of its object, where the camera's ray to a contact can pass beside it to the floor."""
+        bodies = {h[0] for h in hits}
         body = bodies.pop() if len(bodies) == 1 else None
         return body if self._object(body) is not None else None
 
@@ -432,17 +433,17 @@ class SimOracleImpl(SimOracle):
     def _object(self, body: int | None):
         return next((o for o in self.world.objects if o.body == body), None)
 
-    def _measure_grasp(self, grasp, body: int | None) -> AttemptDiagnostics:
-        """The target object ``body`` and the grasp measured against the true scene before any motion."""
+    def _measure_grasp(self, grasp, body: int | None, hits) -> AttemptDiagnostics:
+        """The target object ``body`` and the grasp measured against the true scene before any motion; ``hits``:
+        the grasp's :meth:`_closing_line_hits`."""
         pb, w = self.world.pb, self.world
         obj = self._object(body)
         if obj is None:
             return AttemptDiagnostics()
         dyn = pb.getDynamicsInfo(obj.body, -1, physicsClientId=w.client)
         c = np.asarray(grasp.center, dtype=float)
-        # Rays along the closing line from just outside the open pads inward: where they first meet the target
+        # The rays along the closing line from just outside the open pads inward: where they first meet the target
         # (None when something else is in the way).
-        hits = self._closing_line_hits(grasp)
         extent = offset = None
         if all(h[0] == obj.body for h in hits):
             near, far = (float(np.linalg.norm(np.asarray(h[3]) - c)) for h in hits)

@@ -9,20 +9,26 @@ drop those parts instead of the built-in object set, with the same gripper-fit r
 An optional ``objects.toml`` in the folder sets, for all files and per file (keys as below)::
 
     scale = 0.001          # one number or [low, high]: meshes in mm -> 0.001 (default 1.0: metres)
-    density = 1200.0       # kg/m^3 (mass = density x convex-hull volume); default: sim.object_density
+    density = 1200.0       # kg/m^3 (mass = density x the part's volume); default: sim.object_density
     friction = 0.5         # coefficient; default: drawn from sim.object_friction
     [files."bracket.stl"]
     scale = [0.0009, 0.0011]
 
-A mesh is simulated as its convex hull (pybullet's rule for moving meshes); a concave part is better given as a
-URDF whose collision geometry is a convex decomposition (e.g. pybullet's ``vhacd``). Files that do not load or
-do not fit the gripper are refused with the reason; a folder with no usable part is an error that lists them.
+pybullet collides a moving mesh as its convex hull, so a concave mesh (an L-bracket, a flanged bushing, a tube)
+would be simulated filled in while the camera renders it as it is: the fingers would close on faces the camera
+cannot see. A mesh that is not convex therefore collides as its convex decomposition (pybullet's V-HACD,
+:func:`collision_pieces`, cached on disk by the file's content), and its mass is its density times its own volume
+(the pieces' volume where the mesh is not watertight). A URDF keeps the collision geometry it gives. Files that
+do not load or do not fit the gripper are refused with the reason; a folder with no usable part is an error that
+lists them.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
 import math
+import os
 import re
 import tempfile
 from dataclasses import dataclass
@@ -45,7 +51,7 @@ class UserObject:
     urdf: str
     scale: tuple[float, float]
     extents_m: tuple[float, float, float]   # sorted oriented extents at scale 1
-    volume_m3: float                        # convex hull at scale 1
+    volume_m3: float                        # the solid's volume at scale 1 (module doc)
     density: float | None = None
     friction: float | None = None
 
@@ -105,14 +111,91 @@ def _load_mesh(path: Path):
     return mesh
 
 
-def _mesh_urdf(mesh_path: Path, out_dir: Path, name: str) -> Path:
-    """A one-link URDF with the mesh as visual and collision geometry (inertia from pybullet's mass later)."""
+#: V-HACD's voxel resolution for a concave mesh's decomposition (pybullet's default is 100 000: a tube's 24 mm
+#: bore came out a third filled).
+VHACD_RESOLUTION = 400_000
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(root) / "binpick" / "collision"
+
+
+def collision_pieces(mesh_path: Path) -> Path:
+    """An OBJ of convex pieces (one ``o`` group each, which pybullet collides as a compound) approximating the
+    concave mesh in ``mesh_path``: pybullet's V-HACD at :data:`VHACD_RESOLUTION`, made once per file content and
+    kept in ``$XDG_CACHE_HOME/binpick/collision`` (``~/.cache`` without it)."""
+    import pybullet
+    import trimesh
+
+    data = mesh_path.read_bytes()
+    key = hashlib.sha256(data + mesh_path.suffix.lower().encode() + str(VHACD_RESOLUTION).encode()).hexdigest()[:20]
+    cache = _cache_dir()
+    out = cache / f"{key}.obj"
+    if out.is_file():
+        return out
+    cache.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="binpick-vhacd-") as tmp:
+        src, dst, log = Path(tmp) / "in.obj", Path(tmp) / "out.obj", Path(tmp) / "vhacd.log"
+        trimesh.load(mesh_path, force="mesh").export(src)
+        # V-HACD reports its progress on the process's stdout: keep it off the user's terminal.
+        saved = os.dup(1)
+        try:
+            with open(os.devnull, "w") as null:
+                os.dup2(null.fileno(), 1)
+                pybullet.vhacd(str(src), str(dst), str(log), resolution=VHACD_RESOLUTION)
+        finally:
+            os.dup2(saved, 1)
+            os.close(saved)
+        if not dst.is_file() or "\no " not in "\n" + dst.read_text():
+            raise ValueError("the convex decomposition of the concave mesh failed")
+        part = cache / f"{key}.{os.getpid()}.tmp"
+        part.write_bytes(dst.read_bytes())
+        part.replace(out)   # atomic: workers that decompose the same file at once do not read a half-written one
+    return out
+
+
+def _pieces_volume(obj: Path) -> float:
+    """The summed volume of the convex pieces of an OBJ written by :func:`collision_pieces` (its units)."""
+    import trimesh
+
+    vol, verts = 0.0, []
+    for line in [*obj.read_text().splitlines(), "o end"]:
+        if line.startswith("o ") and len(verts) >= 4:
+            vol += float(trimesh.Trimesh(np.array(verts)).convex_hull.volume)
+        if line.startswith("o "):
+            verts = []
+        elif line.startswith("v "):
+            verts.append([float(v) for v in line.split()[1:4]])
+    return vol
+
+
+#: A watertight mesh whose volume is below this fraction of its convex hull's is concave.
+CONVEX_VOLUME_RATIO = 0.98
+
+
+def _solid_volume(mesh) -> float | None:
+    """The volume enclosed by ``mesh`` (its units), or None when it is not watertight (then it says nothing)."""
+    import trimesh
+
+    m = mesh.copy()
+    trimesh.repair.fix_normals(m)   # a consistent winding, so that the volume is the solid's
+    return abs(float(m.volume)) if m.is_watertight and abs(float(m.volume)) > 0 else None
+
+
+def _mesh_urdf(mesh_path: Path, out_dir: Path, name: str, collision: Path | None = None) -> Path:
+    """A one-link URDF with the mesh as visual geometry and ``collision`` (the mesh itself when None) as collision
+    geometry (inertia from pybullet's mass later)."""
     urdf = out_dir / f"{name}.urdf"
-    geo = f'<geometry><mesh filename="{mesh_path.resolve()}" scale="1 1 1"/></geometry>'
+
+    def geo(path: Path) -> str:
+        return f'<geometry><mesh filename="{path.resolve()}" scale="1 1 1"/></geometry>'
+
     urdf.write_text(
         f'<?xml version="1.0"?>\n<robot name="{name}"><link name="base">'
         '<inertial><mass value="0.1"/><inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/>'
-        f'</inertial><visual>{geo}</visual><collision>{geo}</collision></link></robot>\n')
+        f'</inertial><visual>{geo(mesh_path)}</visual><collision>{geo(collision or mesh_path)}</collision>'
+        '</link></robot>\n')
     return urdf
 
 
@@ -139,21 +222,32 @@ def load_objects_dir(folder: str, max_width: float) -> UserObjectSet:
         friction = _positive(opts.get("friction"), "friction", where)
         name = re.sub(r"[^A-Za-z0-9_-]", "_", path.stem)
         try:
+            import trimesh
+
             if path.suffix.lower() == ".urdf":
                 mesh, mscale = _urdf_collision_mesh(path)
                 vertices = np.asarray(mesh.vertices) * mscale
-                urdf = path.resolve()
             else:
                 mesh = _load_mesh(path)
                 vertices = np.asarray(mesh.vertices)
-                urdf = _mesh_urdf(path, out_dir, name)
             if not np.all(np.isfinite(vertices)):
                 raise ValueError("non-finite vertices")
-            import trimesh
-
             hull = trimesh.Trimesh(vertices, process=False).convex_hull
             ext = np.sort(np.asarray(hull.bounding_box_oriented.primitive.extents, dtype=float))
             volume = float(hull.volume)
+            pieces = None
+            if path.suffix.lower() == ".urdf":
+                urdf = path.resolve()
+            else:
+                # Concave: a watertight mesh filling less than CONVEX_VOLUME_RATIO of its hull, or one that is not
+                # watertight (its decomposition then comes out close to its hull where it is convex after all).
+                solid = _solid_volume(mesh)
+                if solid is not None and solid >= CONVEX_VOLUME_RATIO * volume:
+                    urdf = _mesh_urdf(path, out_dir, name)
+                else:
+                    pieces = collision_pieces(path)
+                    urdf = _mesh_urdf(path, out_dir, name, collision=pieces)
+                volume = solid if solid is not None else (volume if pieces is None else _pieces_volume(pieces))
         except Exception as err:  # noqa: BLE001 - any unreadable file is refused with its reason, not a crash
             refused.append(f"{path.name}: does not load ({type(err).__name__}: {err})")
             continue

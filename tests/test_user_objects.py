@@ -132,3 +132,47 @@ def test_lying_shafts_come_to_rest_before_the_cell_starts(tmp_path, rolling, at_
             assert moved.max() > 0.01
     finally:
         be.world.close()
+
+
+@pytest.mark.sim
+def test_a_concave_part_collides_as_its_shape_not_its_convex_hull(tmp_path, monkeypatch):
+    """A U-channel: a ball dropped over its slot comes to rest on the slot's floor. As the convex hull that pybullet
+    makes of a moving mesh, the slot would be filled in and the ball would stay on top of the walls."""
+    import pybullet as pb
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    folder = tmp_path / "parts"
+    folder.mkdir()
+    base = trimesh.creation.box((60, 40, 10))
+    base.apply_translation((0, 0, 5))
+    walls = []
+    for x in (-25, 25):
+        w = trimesh.creation.box((10, 40, 30))
+        w.apply_translation((x, 0, 25))
+        walls.append(w)
+    trimesh.util.concatenate([base, *walls]).export(folder / "channel.stl")
+    trimesh.creation.box((40, 50, 60)).export(folder / "block.stl")
+    (folder / "objects.toml").write_text("scale = 0.001\n")
+    s = load_objects_dir(str(folder), 0.11)
+    parts = {o.name: o for o in s.objects}
+    channel, block = parts["channel"], parts["block"]
+    # The solid's volume (48 000 mm^3; the pieces' where the concatenated boxes are not watertight), not the hull's
+    # 96 000: the mass is the part's.
+    assert channel.volume_m3 == pytest.approx(60 * 40 * 10 + 2 * 10 * 40 * 30, rel=0.1)
+    assert "binpick/collision" in Path(channel.urdf).read_text()
+    assert "binpick/collision" not in Path(block.urdf).read_text()          # a convex mesh collides as itself
+    assert list((tmp_path / "cache" / "binpick" / "collision").glob("*.obj"))
+
+    c = pb.connect(pb.DIRECT)
+    try:
+        pb.setGravity(0, 0, -9.81, physicsClientId=c)
+        pb.setTimeStep(1 / 480, physicsClientId=c)
+        pb.loadURDF(channel.urdf, [0, 0, 0], useFixedBase=True, globalScaling=0.001, physicsClientId=c)
+        ball = pb.createMultiBody(0.01, pb.createCollisionShape(pb.GEOM_SPHERE, radius=0.008, physicsClientId=c),
+                                  basePosition=[0, 0, 0.06], physicsClientId=c)
+        for _ in range(480):
+            pb.stepSimulation(physicsClientId=c)
+        z = pb.getBasePositionAndOrientation(ball, physicsClientId=c)[0][2]
+    finally:
+        pb.disconnect(c)
+    assert z == pytest.approx(0.010 + 0.008, abs=0.004)   # on the slot's floor (the hull's top is at 0.048)

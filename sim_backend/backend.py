@@ -374,7 +374,12 @@ class SimOracleImpl(SimOracle):
         return int(sum(bool(self.world.in_bin(o.body, self.world.cfg.bin)) for o in self.world.objects))
 
     def objects_placed(self) -> int:
-        here = sum(bool(self.world.in_bin(o.body, self.world.cfg.place_bin, column=True)) for o in self.world.objects)
+        """Objects in the place bin or falling into it; not one that still touches the gripper or the arm (held
+        over it, or caught on a finger after the release: it is carried away with the next move)."""
+        w = self.world
+        here = sum(bool(w.in_bin(o.body, w.cfg.place_bin, column=True))
+                   and not w.pb.getContactPoints(bodyA=w.robot, bodyB=o.body, physicsClientId=w.client)
+                   for o in w.objects)
         return int(self.placed_total + here)
 
     def begin_attempt(self, target_point: np.ndarray | None = None, grasp=None) -> None:

@@ -214,8 +214,11 @@ def test_scripted_top_down_grasp_picks_and_places_the_object(backend):
     assert w.body_position(obj.body)[2] > cfg.bin.center[2] + cfg.bin.wall_height  # lifted out
     backend.arm.move_joints(np.array(m.place_joints), m.joint_speed, m.joint_accel)
     run(backend.arm)
+    # Over the place bin but still between the pads: not placed (nor would a part caught on a finger be).
+    assert w.in_bin(obj.body, cfg.place_bin, column=True) and backend.oracle.objects_placed() == 0
     backend.gripper.open()
     run(backend.gripper)
+    assert backend.oracle.objects_placed() == 1   # falling into it, as the cycle counts right after the release
     w.step(120)
     assert backend.oracle.objects_placed() == 1
     assert backend.oracle.objects_in_bin() == 0

@@ -11,6 +11,7 @@ in this order:
 | arm blocked | a move stopped short of its target (it ran into something) |
 | collision before closing | the gripper or arm touched the bin or another object before closing |
 | dropped in transport | held after the lift, gone before the release over the place bin |
+| not delivered at the release | released, but not in the place bin free of the gripper (caught on a finger) |
 | no object at the contact | the grasp's contact point is on no object (floor, wall, or a bad point) |
 | closed beside the object | when the close ended, not both pads touched an object |
 | held, reported empty | held between both pads after the lift, but the gripper's width said nothing |
@@ -38,7 +39,8 @@ import numpy as np
 from cell import metrics
 
 CAUSES = ("planner failed", "unreachable", "arm blocked", "collision before closing", "dropped in transport",
-          "no object at the contact", "closed beside the object", "held, reported empty", "lost in the lift", "other")
+          "not delivered at the release", "no object at the contact", "closed beside the object",
+          "held, reported empty", "lost in the lift", "other")
 
 #: (column, label, bin edges) of the success-rate tables.
 FACTORS = (
@@ -116,7 +118,7 @@ def cause(a: dict) -> str | None:
     if outcome == "collision" or a["collision"]:
         return "collision before closing"
     if outcome == "dropped":
-        return "dropped in transport"
+        return "not delivered at the release" if reason.startswith("released, but") else "dropped in transport"
     if a["target"] is None and a["held_at_close"] is not None:
         return "no object at the contact"
     if a["held_at_close"] is False:

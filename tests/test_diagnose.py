@@ -28,6 +28,7 @@ def _row(**kw) -> dict:
     (dict(outcome="collision", reason="Approach: joint 2 still 0.1 rad ... arm blocked"), "arm blocked"),
     (dict(outcome="collision", collision=True, reason="touched bin"), "collision before closing"),
     (dict(outcome="dropped", reason="nothing held before release"), "dropped in transport"),
+    (dict(outcome="dropped", reason="released, but nothing arrived in the place bin"), "not delivered at the release"),
     (dict(target=None, held_at_close=False), "no object at the contact"),
     (dict(held_at_close=False), "closed beside the object"),
     (dict(held_after_lift=True), "held, reported empty"),

@@ -117,6 +117,10 @@ VHACD_RESOLUTION = 400_000
 
 
 def _cache_dir() -> Path:
+    """Where the decompositions are kept: ``$BINPICK_CACHE_DIR/collision``, else ``$XDG_CACHE_HOME``'s (or
+    ``~/.cache``'s) ``binpick/collision``."""
+    if os.environ.get("BINPICK_CACHE_DIR"):
+        return Path(os.environ["BINPICK_CACHE_DIR"]) / "collision"
     root = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(root) / "binpick" / "collision"
 
@@ -124,7 +128,7 @@ def _cache_dir() -> Path:
 def collision_pieces(mesh_path: Path) -> Path:
     """An OBJ of convex pieces (one ``o`` group each, which pybullet collides as a compound) approximating the
     concave mesh in ``mesh_path``: pybullet's V-HACD at :data:`VHACD_RESOLUTION`, made once per file content and
-    kept in ``$XDG_CACHE_HOME/binpick/collision`` (``~/.cache`` without it)."""
+    kept in :func:`_cache_dir`."""
     import pybullet
     import trimesh
 

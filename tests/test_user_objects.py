@@ -140,7 +140,7 @@ def test_a_concave_part_collides_as_its_shape_not_its_convex_hull(tmp_path, monk
     makes of a moving mesh, the slot would be filled in and the ball would stay on top of the walls."""
     import pybullet as pb
 
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    monkeypatch.setenv("BINPICK_CACHE_DIR", str(tmp_path / "cache"))
     folder = tmp_path / "parts"
     folder.mkdir()
     base = trimesh.creation.box((60, 40, 10))
@@ -159,9 +159,10 @@ def test_a_concave_part_collides_as_its_shape_not_its_convex_hull(tmp_path, monk
     # The solid's volume (48 000 mm^3; the pieces' where the concatenated boxes are not watertight), not the hull's
     # 96 000: the mass is the part's.
     assert channel.volume_m3 == pytest.approx(60 * 40 * 10 + 2 * 10 * 40 * 30, rel=0.1)
-    assert "binpick/collision" in Path(channel.urdf).read_text()
-    assert "binpick/collision" not in Path(block.urdf).read_text()          # a convex mesh collides as itself
-    assert list((tmp_path / "cache" / "binpick" / "collision").glob("*.obj"))
+    pieces = str(tmp_path / "cache" / "collision")
+    assert pieces in Path(channel.urdf).read_text()
+    assert pieces not in Path(block.urdf).read_text()          # a convex mesh collides as itself
+    assert list((tmp_path / "cache" / "collision").glob("*.obj"))
 
     c = pb.connect(pb.DIRECT)
     try:

@@ -30,6 +30,7 @@ import hashlib
 import math
 import os
 import re
+import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -139,6 +140,8 @@ def collision_pieces(mesh_path: Path) -> Path:
     if out.is_file():
         return out
     cache.mkdir(parents=True, exist_ok=True)
+    print(f"{mesh_path.name}: concave, decomposing it into convex pieces for the simulator's collisions (once: "
+          f"kept in {cache})", file=sys.stderr)
     with tempfile.TemporaryDirectory(prefix="binpick-vhacd-") as tmp:
         src, dst, log = Path(tmp) / "in.obj", Path(tmp) / "out.obj", Path(tmp) / "vhacd.log"
         trimesh.load(mesh_path, force="mesh").export(src)

@@ -48,8 +48,9 @@ def completion(removed: int, placed: int | None) -> float | None:
 
     The benchmark counts removed as the objects the simulator found delivered to the place bin
     (``SimOracle.objects_placed``: in it or falling into it, and touching neither the gripper nor the arm, so a
-    part caught on a finger after the release is not delivered). The run summary counts its picked cycles (each confirmed by the simulator's
-    place bin in sim), so an object that fell out of the bin some other way is not removed for either.
+    part caught on a finger after the release is not delivered). The run summary counts its picked cycles (each
+    confirmed by the simulator's place bin in sim), so an object that fell out of the bin some other way is not
+    removed for either.
     """
     return removed / placed if placed else None
 

@@ -386,8 +386,8 @@ class SimOracleImpl(SimOracle):
         self._touches = set()
         self._target = None
         self._diag = AttemptDiagnostics()
-        hits = self._closing_line_hits(grasp) if grasp is not None else ()
         if grasp is not None:
+            hits = self._closing_line_hits(grasp)
             self._target = self._across(hits)
         if self._target is None and target_point is not None:
             pb = self.world.pb

@@ -154,10 +154,11 @@ def collision_pieces(mesh_path: Path) -> Path:
         finally:
             os.dup2(saved, 1)
             os.close(saved)
-        if not dst.is_file() or "\no " not in "\n" + dst.read_text():
+        text = dst.read_text() if dst.is_file() else ""
+        if "\no " not in "\n" + text:
             raise ValueError("the convex decomposition of the concave mesh failed")
         part = cache / f"{key}.{os.getpid()}.tmp"
-        part.write_bytes(dst.read_bytes())
+        part.write_text(text)
         part.replace(out)   # atomic: workers that decompose the same file at once do not read a half-written one
     return out
 
@@ -187,7 +188,8 @@ def _solid_volume(mesh) -> float | None:
 
     m = mesh.copy()
     trimesh.repair.fix_normals(m)   # a consistent winding, so that the volume is the solid's
-    return abs(float(m.volume)) if m.is_watertight and abs(float(m.volume)) > 0 else None
+    vol = abs(float(m.volume))
+    return vol if m.is_watertight and vol > 0 else None
 
 
 def _mesh_urdf(mesh_path: Path, out_dir: Path, name: str, collision: Path | None = None) -> Path:
@@ -242,7 +244,6 @@ def load_objects_dir(folder: str, max_width: float) -> UserObjectSet:
             hull = trimesh.Trimesh(vertices, process=False).convex_hull
             ext = np.sort(np.asarray(hull.bounding_box_oriented.primitive.extents, dtype=float))
             volume = float(hull.volume)
-            pieces = None
             if path.suffix.lower() == ".urdf":
                 urdf = path.resolve()
             else:
@@ -254,7 +255,7 @@ def load_objects_dir(folder: str, max_width: float) -> UserObjectSet:
                 else:
                     pieces = collision_pieces(path)
                     urdf = _mesh_urdf(path, out_dir, name, collision=pieces)
-                volume = solid if solid is not None else (volume if pieces is None else _pieces_volume(pieces))
+                volume = solid if solid is not None else _pieces_volume(pieces)
         except Exception as err:  # noqa: BLE001 - any unreadable file is refused with its reason, not a crash
             refused.append(f"{path.name}: does not load ({type(err).__name__}: {err})")
             continue

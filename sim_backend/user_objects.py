@@ -163,46 +163,57 @@ def collision_pieces(mesh_path: Path) -> Path:
     return out
 
 
-def _pieces_volume(obj: Path) -> float:
-    """The summed volume of the convex pieces of an OBJ written by :func:`collision_pieces` (its units)."""
+def _pieces_mass(obj: Path) -> tuple[float, np.ndarray]:
+    """The summed volume and the centre of mass (uniform density) of the convex pieces of an OBJ written by
+    :func:`collision_pieces` (its units)."""
     import trimesh
 
-    vol, verts = 0.0, []
+    vols, centres, verts = [], [], []
     for line in [*obj.read_text().splitlines(), "o end"]:
         if line.startswith("o ") and len(verts) >= 4:
-            vol += float(trimesh.Trimesh(np.array(verts)).convex_hull.volume)
+            hull = trimesh.Trimesh(np.array(verts)).convex_hull
+            vols.append(float(hull.volume))
+            centres.append(np.asarray(hull.center_mass, dtype=float))
         if line.startswith("o "):
             verts = []
         elif line.startswith("v "):
             verts.append([float(v) for v in line.split()[1:4]])
-    return vol
+    vol = float(np.sum(vols))
+    return vol, np.average(np.array(centres), axis=0, weights=vols)
 
 
 #: A watertight mesh whose volume is below this fraction of its convex hull's is concave.
 CONVEX_VOLUME_RATIO = 0.98
 
 
-def _solid_volume(mesh) -> float | None:
-    """The volume enclosed by ``mesh`` (its units), or None when it is not watertight (then it says nothing)."""
+def _solid_mass(mesh) -> tuple[float, np.ndarray] | None:
+    """The volume enclosed by ``mesh`` and its centre of mass at uniform density (its units), or None when it is
+    not watertight (then it says nothing)."""
     import trimesh
 
     m = mesh.copy()
     trimesh.repair.fix_normals(m)   # a consistent winding, so that the volume is the solid's
     vol = abs(float(m.volume))
-    return vol if m.is_watertight and vol > 0 else None
+    return (vol, np.asarray(m.center_mass, dtype=float)) if m.is_watertight and vol > 0 else None
 
 
-def _mesh_urdf(mesh_path: Path, out_dir: Path, name: str, collision: Path | None = None) -> Path:
-    """A one-link URDF with the mesh as visual geometry and ``collision`` (the mesh itself when None) as collision
-    geometry (inertia from pybullet's mass later)."""
+def _mesh_urdf(mesh_path: Path, out_dir: Path, name: str, centre_of_mass: np.ndarray,
+               collision: Path | None = None) -> Path:
+    """A one-link URDF with the mesh as visual geometry, ``collision`` (the mesh itself when None) as collision
+    geometry and its inertial frame at ``centre_of_mass`` (mesh units; pybullet scales it with the body). A CAD
+    file's origin is wherever its author put it (a corner, a datum of the assembly), and pybullet puts the centre
+    of mass at the inertial frame: left at the origin, a wedge modelled from its corner balances on that corner.
+    The inertia pybullet computes from the collision shape and the mass set later."""
     urdf = out_dir / f"{name}.urdf"
 
     def geo(path: Path) -> str:
         return f'<geometry><mesh filename="{path.resolve()}" scale="1 1 1"/></geometry>'
 
+    com = " ".join(f"{float(v):.9g}" for v in centre_of_mass)
     urdf.write_text(
         f'<?xml version="1.0"?>\n<robot name="{name}"><link name="base">'
-        '<inertial><mass value="0.1"/><inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/>'
+        f'<inertial><origin rpy="0 0 0" xyz="{com}"/><mass value="0.1"/>'
+        '<inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/>'
         f'</inertial><visual>{geo(mesh_path)}</visual><collision>{geo(collision or mesh_path)}</collision>'
         '</link></robot>\n')
     return urdf
@@ -249,13 +260,14 @@ def load_objects_dir(folder: str, max_width: float) -> UserObjectSet:
             else:
                 # Concave: a watertight mesh filling less than CONVEX_VOLUME_RATIO of its hull, or one that is not
                 # watertight (its decomposition then comes out close to its hull where it is convex after all).
-                solid = _solid_volume(mesh)
-                if solid is not None and solid >= CONVEX_VOLUME_RATIO * volume:
-                    urdf = _mesh_urdf(path, out_dir, name)
+                solid = _solid_mass(mesh)
+                if solid is not None and solid[0] >= CONVEX_VOLUME_RATIO * volume:
+                    volume, com = solid
+                    urdf = _mesh_urdf(path, out_dir, name, com)
                 else:
                     pieces = collision_pieces(path)
-                    urdf = _mesh_urdf(path, out_dir, name, collision=pieces)
-                volume = solid if solid is not None else _pieces_volume(pieces)
+                    volume, com = solid if solid is not None else _pieces_mass(pieces)
+                    urdf = _mesh_urdf(path, out_dir, name, com, collision=pieces)
         except Exception as err:  # noqa: BLE001 - any unreadable file is refused with its reason, not a crash
             refused.append(f"{path.name}: does not load ({type(err).__name__}: {err})")
             continue

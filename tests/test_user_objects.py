@@ -177,3 +177,43 @@ def test_a_concave_part_collides_as_its_shape_not_its_convex_hull(tmp_path, monk
     finally:
         pb.disconnect(c)
     assert z == pytest.approx(0.010 + 0.008, abs=0.004)   # on the slot's floor (the hull's top is at 0.048)
+
+
+@pytest.mark.sim
+def test_a_part_whose_cad_origin_is_off_the_part_rests_on_its_own_centre_of_mass(tmp_path):
+    """A CAD file's origin is wherever its author put it. A 60 x 40 x 20 mm block modelled 80 mm away from its
+    origin, set flat on the floor, stays flat: its centre of mass is the solid's centre. At the file's origin, as
+    pybullet puts it unless told, it would lie outside the block's footprint and the block would tip over."""
+    import pybullet as pb
+
+    folder = tmp_path / "parts"
+    folder.mkdir()
+    block = trimesh.creation.box((60, 40, 20))
+    block.apply_translation((80, 0, 10))
+    block.export(folder / "offset_block.stl")
+    # A wedge modelled from its corner, as CAD often is: its centre of mass is the triangle's centroid.
+    wedge = trimesh.Trimesh(vertices=[[0, 0, 0], [70, 0, 0], [0, 0, 35], [0, 40, 0], [70, 40, 0], [0, 40, 35]],
+                            faces=[[0, 2, 1], [3, 4, 5], [0, 1, 4], [0, 4, 3], [0, 3, 5], [0, 5, 2], [1, 2, 5],
+                                   [1, 5, 4]])
+    wedge.export(folder / "wedge.stl")
+    (folder / "objects.toml").write_text("scale = 0.001\ndensity = 2700.0\n")
+    parts = {o.name: o for o in load_objects_dir(str(folder), 0.11).objects}
+
+    c = pb.connect(pb.DIRECT)
+    try:
+        pb.setGravity(0, 0, -9.81, physicsClientId=c)
+        pb.setTimeStep(1 / 480, physicsClientId=c)
+        pb.createMultiBody(0, pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=c), physicsClientId=c)
+        w = pb.loadURDF(parts["wedge"].urdf, [0.3, 0, 0], globalScaling=0.001, physicsClientId=c)
+        inertial = np.asarray(pb.getDynamicsInfo(w, -1, physicsClientId=c)[3])
+        assert inertial == pytest.approx([70 / 3 * 1e-3, 20e-3, 35 / 3 * 1e-3], abs=1e-4)
+        b = pb.loadURDF(parts["offset_block"].urdf, [0, 0, 0.001], globalScaling=0.001, physicsClientId=c)
+        pb.changeDynamics(b, -1, mass=2700.0 * 0.06 * 0.04 * 0.02, physicsClientId=c)
+        for _ in range(480):
+            pb.stepSimulation(physicsClientId=c)
+        pos, orn = pb.getBasePositionAndOrientation(b, physicsClientId=c)
+        tilt = np.degrees(np.arccos(np.clip(abs(pb.getMatrixFromQuaternion(orn)[8]), -1, 1)))
+        assert tilt < 1.0
+        assert pos[0] == pytest.approx(0.08, abs=0.002) and pos[2] == pytest.approx(0.01, abs=0.002)
+    finally:
+        pb.disconnect(c)

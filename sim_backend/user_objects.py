@@ -18,7 +18,9 @@ pybullet collides a moving mesh as its convex hull, so a concave mesh (an L-brac
 would be simulated filled in while the camera renders it as it is: the fingers would close on faces the camera
 cannot see. A mesh that is not convex therefore collides as its convex decomposition (pybullet's V-HACD,
 :func:`collision_pieces`, cached on disk by the file's content), and its mass is its density times its own volume
-(the pieces' volume where the mesh is not watertight). A URDF keeps the collision geometry it gives. Files that
+(the pieces' volume where the mesh is not watertight). Every mesh's centre of mass is its solid's (the pieces'),
+wherever the file's origin lies (:func:`_mesh_urdf`). A URDF keeps the collision geometry and the inertial frame
+it gives. Files that
 do not load or do not fit the gripper are refused with the reason; a folder with no usable part is an error that
 lists them.
 """

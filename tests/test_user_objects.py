@@ -89,13 +89,16 @@ def test_cell_run_and_bench_take_objects_dir(tmp_path):
     assert not (tmp_path / "res").exists()  # refused before any result folder was made
 
 
-def test_the_example_parts_all_load_and_fit_the_gripper(tmp_path):
-    from sim_backend.example_parts import write_parts
+@pytest.mark.parametrize("kind", ["example", "validation"])
+def test_the_example_parts_all_load_and_fit_the_gripper(tmp_path, kind):
+    from sim_backend.example_parts import SETS, write_parts
 
-    files = write_parts(tmp_path / "parts")
+    files = write_parts(tmp_path / "parts", kind)
     s = load_objects_dir(str(tmp_path / "parts"), CellConfig().gripper.max_width)
     assert s.refused == ()
     assert sorted(o.name for o in s.objects) == sorted(f.stem for f in files) and len(files) == 11
+    if kind == "validation":   # settings are chosen on other parts than the ones they are measured on
+        assert not {f.stem for f in files} & set(SETS["example"]())
     for o in s.objects:   # millimetre CAD, scaled to metres by their objects.toml
         assert o.scale == (0.0009, 0.0011) and o.density == 2700.0
         assert 20 <= min(o.extents_m) * 0.0009 * 1000 and max(o.extents_m) * 0.0011 * 1000 <= 160

@@ -41,10 +41,8 @@ def _parts() -> dict:
                                         moved(box((6, 40, 45)), (-27, 0, 22.5))])
     bushing = trimesh.util.concatenate([moved(cylinder(radius=28, height=8), (0, 0, 4)),
                                         moved(cylinder(radius=13, height=32), (0, 0, 24))])
-    wedge = trimesh.Trimesh(vertices=np.array([[0, 0, 0], [70, 0, 0], [0, 0, 35], [0, 40, 0], [70, 40, 0],
-                                               [0, 40, 35]], dtype=float),
-                            faces=[[0, 2, 1], [3, 4, 5], [0, 1, 4], [0, 4, 3], [0, 3, 5], [0, 5, 2],
-                                   [1, 2, 5], [1, 5, 4]])
+    wedge = trimesh.Trimesh(np.array([[0, 0, 0], [70, 0, 0], [0, 0, 35], [0, 40, 0], [70, 40, 0], [0, 40, 35]],
+                                     dtype=float)).convex_hull
     return {
         "shaft_24x90": cylinder(radius=12, height=90, sections=48),
         "shaft_capsule_24x70": capsule(radius=12, height=46),

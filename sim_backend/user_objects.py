@@ -19,8 +19,8 @@ would be simulated filled in while the camera renders it as it is: the fingers w
 cannot see. A mesh that is not convex therefore collides as its convex decomposition (pybullet's V-HACD,
 :func:`collision_pieces`, cached on disk by the file's content), and its mass is its density times its own volume
 (the pieces' volume where the mesh is not watertight). Every mesh's centre of mass is its solid's (the pieces'),
-wherever the file's origin lies (:func:`_mesh_urdf`). A URDF keeps the collision geometry and the inertial frame
-it gives. Files that
+wherever the file's origin lies (:func:`_mesh_urdf`), and a mesh wound inside out is rendered from a copy wound
+outward (:func:`_wound_outward`). A URDF keeps the collision geometry and the inertial frame it gives. Files that
 do not load or do not fit the gripper are refused with the reason; a folder with no usable part is an error that
 lists them.
 """
@@ -199,6 +199,25 @@ def _solid_mass(mesh) -> tuple[float, np.ndarray] | None:
     return (vol, np.asarray(m.center_mass, dtype=float)) if m.is_watertight and vol > 0 else None
 
 
+def _wound_outward(mesh_path: Path, mesh, out_dir: Path, name: str) -> Path:
+    """The file the simulator loads for the mesh of ``mesh_path``: that file, or, where its triangles are not all
+    wound to face outward (an STL exported inside out, or with faces flipped), a copy in ``out_dir`` that is.
+    pybullet's renderer draws a triangle only from the side its winding makes the front, so a part wound inside
+    out shows the camera its far faces from within (a wedge lying on its base looked like its own floor), while
+    its collision shape, made from the vertices alone, is right: the depth image and the physics disagree."""
+    import trimesh
+
+    fixed = mesh.copy()
+    trimesh.repair.fix_normals(fixed)
+    if np.array_equal(np.asarray(fixed.faces), np.asarray(mesh.faces)):
+        return mesh_path
+    out = out_dir / f"{name}.stl"
+    fixed.export(out)
+    print(f"{mesh_path.name}: some of its triangles face inward (wound inside out); the simulator renders a copy "
+          f"wound outward (export the part with outward normals to silence this)", file=sys.stderr)
+    return out
+
+
 def _mesh_urdf(mesh_path: Path, out_dir: Path, name: str, centre_of_mass: np.ndarray,
                collision: Path | None = None) -> Path:
     """A one-link URDF with the mesh as visual geometry, ``collision`` (the mesh itself when None) as collision
@@ -262,14 +281,15 @@ def load_objects_dir(folder: str, max_width: float) -> UserObjectSet:
             else:
                 # Concave: a watertight mesh filling less than CONVEX_VOLUME_RATIO of its hull, or one that is not
                 # watertight (its decomposition then comes out close to its hull where it is convex after all).
+                sim_mesh = _wound_outward(path, mesh, out_dir, name)
                 solid = _solid_mass(mesh)
                 if solid is not None and solid[0] >= CONVEX_VOLUME_RATIO * volume:
                     volume, com = solid
-                    urdf = _mesh_urdf(path, out_dir, name, com)
+                    urdf = _mesh_urdf(sim_mesh, out_dir, name, com)
                 else:
-                    pieces = collision_pieces(path)
+                    pieces = collision_pieces(sim_mesh)
                     volume, com = solid if solid is not None else _pieces_mass(pieces)
-                    urdf = _mesh_urdf(path, out_dir, name, com, collision=pieces)
+                    urdf = _mesh_urdf(sim_mesh, out_dir, name, com, collision=pieces)
         except Exception as err:  # noqa: BLE001 - any unreadable file is refused with its reason, not a crash
             refused.append(f"{path.name}: does not load ({type(err).__name__}: {err})")
             continue

@@ -195,9 +195,7 @@ def test_a_part_whose_cad_origin_is_off_the_part_rests_on_its_own_centre_of_mass
     block.apply_translation((80, 0, 10))
     block.export(folder / "offset_block.stl")
     # A wedge modelled from its corner, as CAD often is: its centre of mass is the triangle's centroid.
-    wedge = trimesh.Trimesh(vertices=[[0, 0, 0], [70, 0, 0], [0, 0, 35], [0, 40, 0], [70, 40, 0], [0, 40, 35]],
-                            faces=[[0, 2, 1], [3, 4, 5], [0, 1, 4], [0, 4, 3], [0, 3, 5], [0, 5, 2], [1, 2, 5],
-                                   [1, 5, 4]])
+    wedge = trimesh.Trimesh([[0, 0, 0], [70, 0, 0], [0, 0, 35], [0, 40, 0], [70, 40, 0], [0, 40, 35]]).convex_hull
     wedge.export(folder / "wedge.stl")
     (folder / "objects.toml").write_text("scale = 0.001\ndensity = 2700.0\n")
     parts = {o.name: o for o in load_objects_dir(str(folder), 0.11).objects}
@@ -218,5 +216,37 @@ def test_a_part_whose_cad_origin_is_off_the_part_rests_on_its_own_centre_of_mass
         tilt = np.degrees(np.arccos(np.clip(abs(pb.getMatrixFromQuaternion(orn)[8]), -1, 1)))
         assert tilt < 1.0
         assert pos[0] == pytest.approx(0.08, abs=0.002) and pos[2] == pytest.approx(0.01, abs=0.002)
+    finally:
+        pb.disconnect(c)
+
+
+@pytest.mark.sim
+def test_a_mesh_wound_inside_out_is_rendered_as_the_solid_it_collides_as(tmp_path, capsys):
+    """pybullet draws a triangle only from its front: a block exported inside out would show the camera its floor
+    from within, 60 mm below the top that the fingers meet. The loader renders a copy wound outward and says so."""
+    import pybullet as pb
+
+    folder = tmp_path / "parts"
+    folder.mkdir()
+    block = trimesh.creation.box((40, 50, 60))
+    block.invert()
+    assert block.volume < 0
+    block.export(folder / "inside_out.stl")
+    (folder / "objects.toml").write_text("scale = 0.001\n")
+    part = load_objects_dir(str(folder), 0.11).objects[0]
+    assert "inside_out.stl: some of its triangles face inward" in capsys.readouterr().err
+
+    c = pb.connect(pb.DIRECT)
+    try:
+        pb.loadURDF(part.urdf, [0, 0, 0.03], useFixedBase=True, globalScaling=0.001, physicsClientId=c)
+        near, far = 0.1, 1.0
+        view = pb.computeViewMatrix([0, 0, 0.5], [0, 0, 0], [0, 1, 0], physicsClientId=c)
+        proj = pb.computeProjectionMatrixFOV(10, 1.0, near, far, physicsClientId=c)
+        zbuf = np.asarray(pb.getCameraImage(32, 32, view, proj, renderer=pb.ER_TINY_RENDERER,
+                                            physicsClientId=c)[3]).reshape(32, 32)
+        depth = far * near / (far - (far - near) * zbuf[16, 16])
+        ray = pb.rayTest([0, 0, 0.5], [0, 0, 0], physicsClientId=c)[0]
+        assert ray[3][2] == pytest.approx(0.06, abs=2e-3)           # the collision shape's top (its margin)
+        assert 0.5 - depth == pytest.approx(0.06, abs=2e-3)         # the camera sees the same top
     finally:
         pb.disconnect(c)

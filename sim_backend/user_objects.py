@@ -220,20 +220,24 @@ def _wound_outward(mesh_path: Path, mesh, out_dir: Path, name: str) -> Path:
 
 def _mesh_urdf(mesh_path: Path, out_dir: Path, name: str, centre_of_mass: np.ndarray,
                collision: Path | None = None) -> Path:
-    """A one-link URDF with the mesh as visual geometry, ``collision`` (the mesh itself when None) as collision
-    geometry and its inertial frame at ``centre_of_mass`` (mesh units; pybullet scales it with the body). A CAD
-    file's origin is wherever its author put it (a corner, a datum of the assembly), and pybullet puts the centre
-    of mass at the inertial frame: left at the origin, a wedge modelled from its corner balances on that corner.
-    The inertia pybullet computes from the collision shape and the mass set later."""
+    """A one-link URDF with the mesh as visual geometry and ``collision`` (the mesh itself when None) as collision
+    geometry, both placed so that the link's frame is the part's ``centre_of_mass`` (mesh units; pybullet scales
+    the offsets with the body). A CAD file's origin is wherever its author put it (a corner, a datum of the
+    assembly), and pybullet puts the centre of mass at the link's inertial frame: left at the file's origin, a
+    wedge modelled from its corner balances on that corner. An inertial frame offset from the link would give
+    the same physics, but pybullet's ray test then misses much of the body (two thirds of a pyramid modelled from
+    its corner), and the benchmark's oracle finds an attempt's target and its extent by rays; so the link itself
+    is put at the centre. The inertia pybullet computes from the collision shape and the mass set later."""
     urdf = out_dir / f"{name}.urdf"
+    back = " ".join(f"{-float(v):.9g}" for v in centre_of_mass)
 
     def geo(path: Path) -> str:
-        return f'<geometry><mesh filename="{path.resolve()}" scale="1 1 1"/></geometry>'
+        return (f'<origin rpy="0 0 0" xyz="{back}"/>'
+                f'<geometry><mesh filename="{path.resolve()}" scale="1 1 1"/></geometry>')
 
-    com = " ".join(f"{float(v):.9g}" for v in centre_of_mass)
     urdf.write_text(
         f'<?xml version="1.0"?>\n<robot name="{name}"><link name="base">'
-        f'<inertial><origin rpy="0 0 0" xyz="{com}"/><mass value="0.1"/>'
+        '<inertial><origin rpy="0 0 0" xyz="0 0 0"/><mass value="0.1"/>'
         '<inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/>'
         f'</inertial><visual>{geo(mesh_path)}</visual><collision>{geo(collision or mesh_path)}</collision>'
         '</link></robot>\n')

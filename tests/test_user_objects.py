@@ -171,7 +171,11 @@ def test_a_concave_part_collides_as_its_shape_not_its_convex_hull(tmp_path, monk
     try:
         pb.setGravity(0, 0, -9.81, physicsClientId=c)
         pb.setTimeStep(1 / 480, physicsClientId=c)
-        pb.loadURDF(channel.urdf, [0, 0, 0], useFixedBase=True, globalScaling=0.001, physicsClientId=c)
+        # The link's frame is the part's centre of mass: put the file's origin at the world's.
+        body = pb.loadURDF(channel.urdf, [0, 0, 0], useFixedBase=True, globalScaling=0.001, physicsClientId=c)
+        origin = -np.asarray(pb.getVisualShapeData(body, physicsClientId=c)[0][5])
+        assert origin == pytest.approx([0, 0, 0.015], abs=0.002)     # the channel's centre of mass in its file
+        pb.resetBasePositionAndOrientation(body, origin.tolist(), [0, 0, 0, 1], physicsClientId=c)
         ball = pb.createMultiBody(0.01, pb.createCollisionShape(pb.GEOM_SPHERE, radius=0.008, physicsClientId=c),
                                   basePosition=[0, 0, 0.06], physicsClientId=c)
         for _ in range(480):
@@ -186,7 +190,9 @@ def test_a_concave_part_collides_as_its_shape_not_its_convex_hull(tmp_path, monk
 def test_a_part_whose_cad_origin_is_off_the_part_rests_on_its_own_centre_of_mass(tmp_path):
     """A CAD file's origin is wherever its author put it. A 60 x 40 x 20 mm block modelled 80 mm away from its
     origin, set flat on the floor, stays flat: its centre of mass is the solid's centre. At the file's origin, as
-    pybullet puts it unless told, it would lie outside the block's footprint and the block would tip over."""
+    pybullet puts it unless told, it would lie outside the block's footprint and the block would tip over. A
+    pyramid modelled from a base corner is found by every ray from above onto its base (the oracle's rays; with
+    the centre of mass given as an offset inertial frame, pybullet's ray test missed two thirds of it)."""
     import pybullet as pb
 
     folder = tmp_path / "parts"
@@ -194,9 +200,8 @@ def test_a_part_whose_cad_origin_is_off_the_part_rests_on_its_own_centre_of_mass
     block = trimesh.creation.box((60, 40, 20))
     block.apply_translation((80, 0, 10))
     block.export(folder / "offset_block.stl")
-    # A wedge modelled from its corner, as CAD often is: its centre of mass is the triangle's centroid.
-    wedge = trimesh.Trimesh([[0, 0, 0], [70, 0, 0], [0, 0, 35], [0, 40, 0], [70, 40, 0], [0, 40, 35]]).convex_hull
-    wedge.export(folder / "wedge.stl")
+    trimesh.Trimesh([[0, 0, 0], [45, 0, 0], [0, 45, 0], [45, 45, 0], [22.5, 22.5, 35]]).convex_hull.export(
+        folder / "pyramid.stl")
     (folder / "objects.toml").write_text("scale = 0.001\ndensity = 2700.0\n")
     parts = {o.name: o for o in load_objects_dir(str(folder), 0.11).objects}
 
@@ -205,17 +210,24 @@ def test_a_part_whose_cad_origin_is_off_the_part_rests_on_its_own_centre_of_mass
         pb.setGravity(0, 0, -9.81, physicsClientId=c)
         pb.setTimeStep(1 / 480, physicsClientId=c)
         pb.createMultiBody(0, pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=c), physicsClientId=c)
-        w = pb.loadURDF(parts["wedge"].urdf, [0.3, 0, 0], globalScaling=0.001, physicsClientId=c)
-        inertial = np.asarray(pb.getDynamicsInfo(w, -1, physicsClientId=c)[3])
-        assert inertial == pytest.approx([70 / 3 * 1e-3, 20e-3, 35 / 3 * 1e-3], abs=1e-4)
-        b = pb.loadURDF(parts["offset_block"].urdf, [0, 0, 0.001], globalScaling=0.001, physicsClientId=c)
+        # The link's frame is the centre of mass: the pyramid's is a quarter of its height above the base's centre.
+        at = np.array([0.3, 0.0, 0.035 / 4])
+        pyr = pb.loadURDF(parts["pyramid"].urdf, at.tolist(), useFixedBase=True, globalScaling=0.001,
+                          physicsClientId=c)
+        xy = [(x, y) for x in np.linspace(-0.02, 0.02, 9) for y in np.linspace(-0.02, 0.02, 9)]
+        hits = pb.rayTestBatch([[at[0] + x, y, 0.5] for x, y in xy], [[at[0] + x, y, -0.1] for x, y in xy],
+                               physicsClientId=c)
+        assert all(h[0] == pyr for h in hits)
+        expected = [0.035 * (1 - max(abs(x), abs(y)) / 0.0225) for x, y in xy]
+        assert np.median(np.abs([h[3][2] for h in hits] - np.array(expected))) < 0.002
+        b = pb.loadURDF(parts["offset_block"].urdf, [0, 0, 0.0105], globalScaling=0.001, physicsClientId=c)
         pb.changeDynamics(b, -1, mass=2700.0 * 0.06 * 0.04 * 0.02, physicsClientId=c)
         for _ in range(480):
             pb.stepSimulation(physicsClientId=c)
         pos, orn = pb.getBasePositionAndOrientation(b, physicsClientId=c)
         tilt = np.degrees(np.arccos(np.clip(abs(pb.getMatrixFromQuaternion(orn)[8]), -1, 1)))
         assert tilt < 1.0
-        assert pos[0] == pytest.approx(0.08, abs=0.002) and pos[2] == pytest.approx(0.01, abs=0.002)
+        assert pos[0] == pytest.approx(0.0, abs=0.002) and pos[2] == pytest.approx(0.01, abs=0.002)
     finally:
         pb.disconnect(c)
 
@@ -250,3 +262,37 @@ def test_a_mesh_wound_inside_out_is_rendered_as_the_solid_it_collides_as(tmp_pat
         assert 0.5 - depth == pytest.approx(0.06, abs=2e-3)         # the camera sees the same top
     finally:
         pb.disconnect(c)
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("kind", ["example", "validation"])
+def test_every_example_part_is_rendered_where_it_collides(tmp_path, kind):
+    """What the cell's camera sees of each part is its collision shape: along the camera's ray through each pixel
+    of the part, the rendered depth and pybullet's ray hit on the collision shape agree to 2 mm at the median. A
+    part wound inside out showed the camera its far faces, 15-25 mm away."""
+    from perception.cloud import depth_to_grid
+    from sim_backend.example_parts import write_parts
+    from sim_backend.world import SimWorld
+
+    write_parts(tmp_path / "parts", kind)
+    parts = load_objects_dir(str(tmp_path / "parts"), CellConfig().gripper.max_width).objects
+    cfg = CellConfig()
+    w = SimWorld(cfg, np.random.default_rng(0))
+    try:
+        pb, K = w.pb, w.intrinsics
+        cam = np.asarray(w.T_base_camera)[:3, 3]
+        centre = np.asarray(cfg.bin.center) + [0, 0, 0.05]
+        for part in parts:
+            body = pb.loadURDF(part.urdf, centre.tolist(), globalScaling=0.001, physicsClientId=w.client)
+            _, depth, seg = w.render()
+            P = depth_to_grid(depth.astype(float), K, np.asarray(w.T_base_camera), (0, K.height, 0, K.width))
+            seen = P[(np.asarray(seg) == body) & np.isfinite(P[..., 2])]
+            assert len(seen) > 100, part.name
+            hits = pb.rayTestBatch([cam.tolist()] * len(seen), (cam + 1.2 * (seen - cam)).tolist(),
+                                   physicsClientId=w.client)
+            gap = [np.linalg.norm(np.asarray(h[3]) - x) for h, x in zip(hits, seen) if h[0] == body]
+            assert len(gap) > 0.9 * len(seen), part.name
+            assert np.median(gap) < 0.002, f"{part.name}: rendered {np.median(gap) * 1000:.1f} mm off its collision"
+            pb.removeBody(body, physicsClientId=w.client)
+    finally:
+        w.close()

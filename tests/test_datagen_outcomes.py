@@ -30,7 +30,7 @@ def _spec(**kw) -> DatagenSpec:
 @pytest.fixture(scope="module")
 def parts_cell(tmp_path_factory) -> dict:
     """The cell on the example parts: with the built-in objects every grasp of these small scenes holds, and the
-    label checks need both labels (a cone or a wedge slips now and then)."""
+    label checks need both labels (a sloped part slips now and then)."""
     from cell.config import CellConfig
     from sim_backend.example_parts import write_parts
 
@@ -40,7 +40,7 @@ def parts_cell(tmp_path_factory) -> dict:
 
 
 def _made_spec(cell: dict, **kw) -> DatagenSpec:
-    return _spec(seed=5, cell=cell, **kw)
+    return _spec(seed=7, cell=cell, **kw)   # a seed whose scene of parts gives grasps that hold and some that do not
 
 
 @pytest.fixture(scope="module")

@@ -204,7 +204,8 @@ def _wound_outward(mesh_path: Path, mesh, out_dir: Path, name: str) -> Path:
     wound to face outward (an STL exported inside out, or with faces flipped), a copy in ``out_dir`` that is.
     pybullet's renderer draws a triangle only from the side its winding makes the front, so a part wound inside
     out shows the camera its far faces from within (a wedge lying on its base looked like its own floor), while
-    its collision shape, made from the vertices alone, is right: the depth image and the physics disagree."""
+    its collision shape, made from the vertices alone, is right: the depth image and the physics disagree. The
+    copy is an STL (an OBJ's colours are not kept; the planners use the depth image)."""
     import trimesh
 
     fixed = mesh.copy()

@@ -28,21 +28,28 @@ import numpy as np
 META = 'scale = [0.0009, 0.0011]\ndensity = 2700.0\n'
 
 
+def _moved(mesh, xyz):
+    mesh.apply_translation(xyz)
+    return mesh
+
+
+def _hull(points):
+    """The convex hull of ``points`` (mm), wound outward."""
+    import trimesh
+
+    return trimesh.Trimesh(np.asarray(points, dtype=float)).convex_hull
+
+
 def _parts() -> dict:
     """name -> trimesh.Trimesh, in millimetres."""
     import trimesh
     from trimesh.creation import annulus, box, capsule, cone, cylinder, icosphere
 
-    def moved(mesh, xyz):
-        mesh.apply_translation(xyz)
-        return mesh
-
-    bracket = trimesh.util.concatenate([moved(box((60, 40, 6)), (0, 0, 3)),
-                                        moved(box((6, 40, 45)), (-27, 0, 22.5))])
-    bushing = trimesh.util.concatenate([moved(cylinder(radius=28, height=8), (0, 0, 4)),
-                                        moved(cylinder(radius=13, height=32), (0, 0, 24))])
-    wedge = trimesh.Trimesh(np.array([[0, 0, 0], [70, 0, 0], [0, 0, 35], [0, 40, 0], [70, 40, 0], [0, 40, 35]],
-                                     dtype=float)).convex_hull
+    bracket = trimesh.util.concatenate([_moved(box((60, 40, 6)), (0, 0, 3)),
+                                        _moved(box((6, 40, 45)), (-27, 0, 22.5))])
+    bushing = trimesh.util.concatenate([_moved(cylinder(radius=28, height=8), (0, 0, 4)),
+                                        _moved(cylinder(radius=13, height=32), (0, 0, 24))])
+    wedge = _hull([[0, 0, 0], [70, 0, 0], [0, 0, 35], [0, 40, 0], [70, 40, 0], [0, 40, 35]])
     return {
         "shaft_24x90": cylinder(radius=12, height=90, sections=48),
         "shaft_capsule_24x70": capsule(radius=12, height=46),
@@ -63,23 +70,16 @@ def _validation_parts() -> dict:
     import trimesh
     from trimesh.creation import annulus, box, cylinder, icosphere
 
-    def moved(mesh, xyz):
-        mesh.apply_translation(xyz)
-        return mesh
-
-    def hull(points):
-        return trimesh.Trimesh(np.asarray(points, dtype=float)).convex_hull
-
     ring = np.array([[np.cos(t), np.sin(t)] for t in np.linspace(0, 2 * np.pi, 48, endpoint=False)])
-    frustum = hull(np.vstack([np.c_[25 * ring, np.zeros(48)], np.c_[15 * ring, np.full(48, 35.0)]]))
-    pyramid = hull([[0, 0, 0], [45, 0, 0], [0, 45, 0], [45, 45, 0], [22.5, 22.5, 35]])
+    frustum = _hull(np.vstack([np.c_[25 * ring, np.zeros(48)], np.c_[15 * ring, np.full(48, 35.0)]]))
+    pyramid = _hull([[0, 0, 0], [45, 0, 0], [0, 45, 0], [45, 45, 0], [22.5, 22.5, 35]])
     sphere = np.asarray(icosphere(subdivisions=3, radius=25).vertices)
-    dome = hull(sphere[sphere[:, 2] >= -1e-9])
-    chamfered = hull([[x, y, z] for x in (-20, 20) for y in (-20, 20) for z in (-7, 7)]
+    dome = _hull(sphere[sphere[:, 2] >= -1e-9])
+    chamfered = _hull([[x, y, z] for x in (-20, 20) for y in (-20, 20) for z in (-7, 7)]
                      + [[x, y, z] for x in (-12, 12) for y in (-12, 12) for z in (-15, 15)])
-    wedge = hull([[0, 0, 0], [60, 0, 0], [0, 0, 30], [0, 45, 0], [60, 45, 0], [0, 45, 30]])
-    t_bar = trimesh.util.concatenate([moved(box((60, 40, 8)), (0, 0, 36)), moved(box((8, 40, 32)), (0, 0, 16))])
-    double_cone = hull(np.vstack([np.c_[20 * ring, np.zeros(48)], [[0, 0, -30], [0, 0, 30]]]))
+    wedge = _hull([[0, 0, 0], [60, 0, 0], [0, 0, 30], [0, 45, 0], [60, 45, 0], [0, 45, 30]])
+    t_bar = trimesh.util.concatenate([_moved(box((60, 40, 8)), (0, 0, 36)), _moved(box((8, 40, 32)), (0, 0, 16))])
+    double_cone = _hull(np.vstack([np.c_[20 * ring, np.zeros(48)], [[0, 0, -30], [0, 0, 30]]]))
     return {
         "frustum_50_30x35": frustum,
         "pyramid_45x35": pyramid,

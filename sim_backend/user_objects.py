@@ -189,19 +189,16 @@ CONVEX_VOLUME_RATIO = 0.98
 
 
 def _solid_mass(mesh) -> tuple[float, np.ndarray] | None:
-    """The volume enclosed by ``mesh`` and its centre of mass at uniform density (its units), or None when it is
-    not watertight (then it says nothing)."""
-    import trimesh
-
-    m = mesh.copy()
-    trimesh.repair.fix_normals(m)   # a consistent winding, so that the volume is the solid's
-    vol = abs(float(m.volume))
-    return (vol, np.asarray(m.center_mass, dtype=float)) if m.is_watertight and vol > 0 else None
+    """The volume enclosed by ``mesh`` (wound outward: :func:`_wound_outward`) and its centre of mass at uniform
+    density (its units), or None when it is not watertight (then it says nothing)."""
+    vol = abs(float(mesh.volume))
+    return (vol, np.asarray(mesh.center_mass, dtype=float)) if mesh.is_watertight and vol > 0 else None
 
 
-def _wound_outward(mesh_path: Path, mesh, out_dir: Path, name: str) -> Path:
-    """The file the simulator loads for the mesh of ``mesh_path``: that file, or, where its triangles are not all
-    wound to face outward (an STL exported inside out, or with faces flipped), a copy in ``out_dir`` that is.
+def _wound_outward(mesh_path: Path, mesh, out_dir: Path, name: str):
+    """The mesh of ``mesh_path`` wound outward, and the file the simulator loads for it: that file, or, where its
+    triangles are not all wound to face outward (an STL exported inside out, or with faces flipped), a copy in
+    ``out_dir`` that is.
     pybullet's renderer draws a triangle only from the side its winding makes the front, so a part wound inside
     out shows the camera its far faces from within (a wedge lying on its base looked like its own floor), while
     its collision shape, made from the vertices alone, is right: the depth image and the physics disagree. The
@@ -211,12 +208,12 @@ def _wound_outward(mesh_path: Path, mesh, out_dir: Path, name: str) -> Path:
     fixed = mesh.copy()
     trimesh.repair.fix_normals(fixed)
     if np.array_equal(np.asarray(fixed.faces), np.asarray(mesh.faces)):
-        return mesh_path
+        return fixed, mesh_path
     out = out_dir / f"{name}.stl"
     fixed.export(out)
     print(f"{mesh_path.name}: some of its triangles face inward (wound inside out); the simulator renders a copy "
           f"wound outward (export the part with outward normals to silence this)", file=sys.stderr)
-    return out
+    return fixed, out
 
 
 def _mesh_urdf(mesh_path: Path, out_dir: Path, name: str, centre_of_mass: np.ndarray,
@@ -286,8 +283,8 @@ def load_objects_dir(folder: str, max_width: float) -> UserObjectSet:
             else:
                 # Concave: a watertight mesh filling less than CONVEX_VOLUME_RATIO of its hull, or one that is not
                 # watertight (its decomposition then comes out close to its hull where it is convex after all).
-                sim_mesh = _wound_outward(path, mesh, out_dir, name)
-                solid = _solid_mass(mesh)
+                outward, sim_mesh = _wound_outward(path, mesh, out_dir, name)
+                solid = _solid_mass(outward)
                 if solid is not None and solid[0] >= CONVEX_VOLUME_RATIO * volume:
                     volume, com = solid
                     urdf = _mesh_urdf(sim_mesh, out_dir, name, com)

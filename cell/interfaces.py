@@ -181,6 +181,25 @@ class AttemptDiagnostics:
     touched_before_close: str | None = None
 
 
+@dataclass(frozen=True)
+class LeftObject:
+    """An object still in the bin when a benchmark round ended, as the simulator knows it (``--diagnose``
+    tabulates them by how the round ended). Lengths in m.
+
+    - ``name``: its model name.
+    - ``wall_gap_m``: the smallest horizontal gap between its axis-aligned bounds and the bin's inner walls
+      (0 or less: touching or leaning on a wall). A pad needs a finger's thickness and its clearance beside the
+      part (``gripper.finger_thickness + gripper.approach_clearance``).
+    - ``height_m``: how high its top stands above the bin's floor.
+    - ``on_object``: it touches another object (lies on one, or leans on one).
+    """
+
+    name: str
+    wall_gap_m: float
+    height_m: float
+    on_object: bool
+
+
 class SimOracle(abc.ABC):
     """Ground truth a sim backend exposes for scoring. The tree never uses it to decide what to do."""
 
@@ -214,6 +233,10 @@ class SimOracle(abc.ABC):
 
     @abc.abstractmethod
     def sim_time_s(self) -> float: ...
+
+    def objects_left(self) -> tuple[LeftObject, ...]:
+        """The objects still in the bin, where each lies (empty when not measured)."""
+        return ()
 
 
 @dataclass

@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from cell.config import CellConfig
 from cell.errors import ArmError, CameraError, InputError
-from cell.interfaces import Arm, AttemptDiagnostics, AttemptTruth, Backend, Camera, Gripper, SimOracle
+from cell.interfaces import Arm, AttemptDiagnostics, AttemptTruth, Backend, Camera, Gripper, LeftObject, SimOracle
 from cell.types import (GripperState, MotionProgress, MotionStatus, RGBDFrame, RobotMode, RobotState,
                         SafetyStatus)
 from planning import kinematics
@@ -542,6 +542,26 @@ class SimOracleImpl(SimOracle):
 
     def sim_time_s(self) -> float:
         return self.world.sim_time
+
+    def objects_left(self) -> tuple[LeftObject, ...]:
+        """Each object still in the pick bin: its gap to the nearest wall (pybullet's closest points between the
+        collision shapes, up to 0.5 m), its top above the floor and whether it touches another object."""
+        w = self.world
+        pb, c = w.pb, w.client
+        bodies = {o.body for o in w.objects}
+        floor_z = w.cfg.bin.center[2]
+        out = []
+        for o in w.objects:
+            if not w.in_bin(o.body, w.cfg.bin):
+                continue
+            gaps = [p[8] for wall in w.bin_bodies[1:]
+                    for p in pb.getClosestPoints(o.body, wall, 0.5, physicsClientId=c)]
+            touching = any(p[2] in bodies and p[2] != o.body
+                           for p in pb.getContactPoints(bodyA=o.body, physicsClientId=c))
+            top = float(pb.getAABB(o.body, physicsClientId=c)[1][2])
+            out.append(LeftObject(name=o.name, wall_gap_m=round(float(min(gaps, default=0.5)), 4),
+                                  height_m=round(top - floor_z, 4), on_object=touching))
+        return tuple(out)
 
     def clear_placed(self) -> int:
         """Remove objects resting in the place bin (they were delivered); returns how many."""

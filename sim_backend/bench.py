@@ -13,7 +13,8 @@ non-target object before closing / attempts whose contacts were checked), comple
 placed), first-grasp success (success of each round's first attempt, Fig. 7 left), planning time per stage
 (p50/p95, wall) and sim picks per hour.
 
-Results go to a timestamped folder under ``--out``: ``attempts.csv``, ``rounds.csv``, ``summary.json`` (stable
+Results go to a timestamped folder under ``--out``: ``attempts.csv``, ``rounds.csv``, ``left.csv`` (the objects
+still in the bin when each round ended: gap to the nearest wall, height, on another object), ``summary.json`` (stable
 keys ``success_rate, collision_free_rate, completion, first_grasp_success, plan_time_p50_s, rounds,
 attempts``), ``table.md`` (laid out like the paper's Table I) and PNG plots. Finished rounds are kept in
 ``rounds/`` as they finish, so an interrupted run resumes with ``--resume DIR``. ``--compare DIR ...`` prints
@@ -38,6 +39,7 @@ import numpy as np
 from cell import metrics
 from cell.config import ConfigFlag, flags_from_overrides, parse_overrides, refuse_overrides
 from cell.errors import CellError, ConfigError
+from cell.interfaces import LeftObject
 from planning.planner import DEFAULT_PLANNER, PLANNER_FAILED, planner_names
 
 #: Failed attempts in a row that end a round (the VGN/GIGA rule).
@@ -120,6 +122,8 @@ class RoundRow:
     wall_s: float
     sim_s: float
     attempt_rows: tuple[AttemptRow, ...] = field(default=(), repr=False)
+    #: The objects still in the bin when the round ended (empty where the oracle does not measure them).
+    left_objects: tuple[LeftObject, ...] = field(default=(), repr=False)
 
 
 #: The setting's fields and the config field each sets in every round; a ``--set`` of one of these keys sets the
@@ -219,12 +223,14 @@ def run_round(setting: BenchSetting, index: int, runner_factory=_cell_runner) ->
                 break
         removed = oracle.objects_placed()
         sim_s = oracle.sim_time_s() - sim0
+        left = tuple(getattr(oracle, "objects_left", tuple)())
     finally:
         runner.close()
     done = metrics.completion(removed, placed)
     return RoundRow(round=index, seed=seed, objects=placed, removed=removed, attempts=len(rows),
                     successes=sum(r.success for r in rows), completion=done if done is not None else 0.0,
-                    end_reason=end, wall_s=time.perf_counter() - t0, sim_s=sim_s, attempt_rows=tuple(rows))
+                    end_reason=end, wall_s=time.perf_counter() - t0, sim_s=sim_s, attempt_rows=tuple(rows),
+                    left_objects=left)
 
 
 def _attempt_diagnostics(runner, outcome) -> dict:
@@ -295,7 +301,8 @@ def _load_round(path: Path) -> RoundRow | None:
     try:
         d = json.loads(path.read_text())
         atts = tuple(AttemptRow(**a) for a in d.pop("attempt_rows"))
-        return RoundRow(**d, attempt_rows=atts)
+        left = tuple(LeftObject(**o) for o in d.pop("left_objects", ()))  # none in folders made before
+        return RoundRow(**d, attempt_rows=atts, left_objects=left)
     except (OSError, ValueError, TypeError, KeyError):
         return None  # half-written or foreign: redone
 
@@ -328,11 +335,16 @@ def write_results(folder: Path, setting: BenchSetting, rounds: list[RoundRow]) -
         w = csv.DictWriter(f, fieldnames=list(AttemptRow.__dataclass_fields__))
         w.writeheader()
         w.writerows(asdict(a) for a in attempts)
+    nested = ("attempt_rows", "left_objects")
     with open(folder / "rounds.csv", "w", newline="") as f:
-        fields = [k for k in RoundRow.__dataclass_fields__ if k != "attempt_rows"]
+        fields = [k for k in RoundRow.__dataclass_fields__ if k not in nested]
         w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()
-        w.writerows({k: v for k, v in asdict(r).items() if k != "attempt_rows"} for r in rounds)
+        w.writerows({k: v for k, v in asdict(r).items() if k not in nested} for r in rounds)
+    with open(folder / "left.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["round", "end_reason", *LeftObject.__dataclass_fields__])
+        w.writeheader()
+        w.writerows({"round": r.round, "end_reason": r.end_reason, **asdict(o)} for r in rounds for o in r.left_objects)
     (folder / "summary.json").write_text(json.dumps(s, indent=2, sort_keys=True))
     (folder / "table.md").write_text(table_md(setting, s) + "\n")
     _plots(folder, rounds)

@@ -23,8 +23,10 @@ approach's tilt from vertical, the pads' depth below the object's top, the objec
 grasp's width, the grasp centre's offset from the object's middle along the closing line and how far the fingers
 were pushed apart on the approach, how far the surface normal at a pad leaned off the closing line at the close
 (and that lean against the object's friction angle), and the lever of the object's weight about the closing line,
-with a picture of each (``diagnose.png``); the success and most frequent cause per target model; and, for the
-approaches that stopped short ("arm blocked"), what they touched (:func:`touched_kinds`).
+with a picture of each (``diagnose.png``); the success and most frequent cause per target model; for the
+approaches that stopped short ("arm blocked"), what they touched (:func:`touched_kinds`); and the objects still
+in the bin when a round ended (``left.csv``), by how the round ended: how many lay against a wall (closer to it
+than a finger and its clearance, :func:`wall_room_m`), how many on another object, and which models they were.
 """
 
 from __future__ import annotations
@@ -102,6 +104,43 @@ def load_attempts(folder: Path) -> list[dict]:
             a["pushed_open_m"] = o_close - o if o is not None and o_close is not None else None
             rows.append(a)
     return rows
+
+
+def wall_room_m() -> float:
+    """The gap (m) a pad needs beside a part to come down between it and a wall: the default gripper's finger
+    thickness and approach clearance."""
+    from cell.config import GripperConfig
+
+    g = GripperConfig()
+    return g.finger_thickness + g.approach_clearance
+
+
+def load_left(folder: Path) -> list[dict] | None:
+    """The rows of ``left.csv`` (numbers and booleans parsed); None for a folder made before it."""
+    path = Path(folder) / "left.csv"
+    if not path.exists():
+        return None
+    with open(path, newline="") as f:
+        return [{"round": int(r["round"]), "end": r["end_reason"].split(":")[0], "name": r["name"],
+                 "wall_gap_m": float(r["wall_gap_m"]), "height_m": float(r["height_m"]),
+                 "on_object": r["on_object"] == "True"} for r in csv.DictReader(f)]
+
+
+def left_summary(left: list[dict]) -> dict:
+    """The objects left at the rounds' ends: per way a round ended (most objects first), how many, how many
+    against a wall (:func:`wall_room_m`) and how many on another object; and per model, most first."""
+    room = wall_room_m()
+    ends: dict[str, dict] = {}
+    models: dict[str, dict] = {}
+    for o in left:
+        for key, table in ((o["end"], ends), (o["name"], models)):
+            e = table.setdefault(key, {"objects": 0, "at_wall": 0, "on_object": 0})
+            e["objects"] += 1
+            e["at_wall"] += o["wall_gap_m"] < room
+            e["on_object"] += o["on_object"]
+    def most(t):
+        return dict(sorted(t.items(), key=lambda kv: (-kv[1]["objects"], kv[0])))
+    return {"objects": len(left), "wall_room_m": room, "by_end": most(ends), "by_model": most(models)}
 
 
 def cause(a: dict) -> str | None:
@@ -236,11 +275,25 @@ def _picture(d: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def left_md(s: dict) -> str:
+    room = f"{1000 * s['wall_room_m']:.0f} mm"
+    lines = [f"{s['objects']} objects were still in the bin when their rounds ended.", "",
+             f"| the round ended with | objects left | within {room} of a wall | on another object |",
+             "|---|---|---|---|"]
+    lines += [f"| {end} | {e['objects']} | {e['at_wall']} | {e['on_object']} |" for end, e in s["by_end"].items()]
+    lines += ["", f"| model left (most first) | objects | within {room} of a wall |", "|---|---|---|"]
+    lines += [f"| {m} | {e['objects']} | {e['at_wall']} |" for m, e in list(s["by_model"].items())[:10]]
+    return "\n".join(lines)
+
+
 def write_diagnosis(folder: Path) -> str:
     """Diagnose a result folder: writes ``diagnose.md`` and ``diagnose.png`` there, returns the report."""
     folder = Path(folder)
     d = diagnose(load_attempts(folder))
     md = report_md(d)
+    left = load_left(folder)
+    if left:
+        md += "\n\n" + left_md(left_summary(left))
     (folder / "diagnose.md").write_text(md + "\n")
     if d["failures"]:
         _picture(d, folder / "diagnose.png")

@@ -8,7 +8,7 @@ from dataclasses import asdict, fields
 import pytest
 
 from sim_backend.bench import AttemptRow, BenchSetting, run_bench
-from sim_backend.diagnose import CAUSES, cause, diagnose, load_attempts, report_md, write_diagnosis
+from sim_backend.diagnose import CAUSES, cause, diagnose, load_attempts, load_left, report_md, write_diagnosis
 
 
 def _row(**kw) -> dict:
@@ -123,6 +123,12 @@ def test_a_sim_round_records_what_the_simulator_knew_about_each_attempt(tmp_path
             assert a["held_at_close"] and a["held_after_lift"] and a["close_force_n"] > 0 and a["target"]
             # ... on surfaces whose normals lie near the closing line, within reach of its weight's lever.
             assert 0.0 <= a["contact_angle_deg"] < 60.0 and 0.0 <= a["lever_arm_m"] < 0.1
+    # The objects still in the bin at the round's end, each with where it lies.
+    with open(folder / "rounds.csv", newline="") as f:
+        (r,) = csv.DictReader(f)
+    left = load_left(folder)
+    assert left is not None and len(left) <= int(r["objects"]) - int(r["removed"])
+    assert all(o["end"] == r["end_reason"].split(":")[0] and 0.0 < o["height_m"] < 0.2 for o in left)
     md = write_diagnosis(folder)
     assert (folder / "diagnose.md").read_text().strip() == md.strip()
     assert f"of {len(rows)} attempts failed" in md
@@ -130,3 +136,24 @@ def test_a_sim_round_records_what_the_simulator_knew_about_each_attempt(tmp_path
     old = AttemptRow(**{k: v for k, v in asdict(AttemptRow(0, 1, 0, 1, "missed", False, None, "x", 0, 0, 0, 0, 0, 0,
                                                             0)).items()})
     assert old.target is None and old.held_at_close is None
+
+
+def test_the_objects_left_at_the_rounds_ends_are_counted_by_how_the_round_ended(tmp_path):
+    from sim_backend.diagnose import left_md, left_summary, load_left, wall_room_m
+
+    assert wall_room_m() == pytest.approx(0.020)   # a 12 mm finger and its 8 mm clearance
+    with open(tmp_path / "left.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["round", "end_reason", "name", "wall_gap_m", "height_m", "on_object"])
+        w.writerow([0, "no grasp: all 3 candidates are blocked", "pyramid", 0.08, 0.035, False])
+        w.writerow([1, "no grasp: O-PointNet found no contact", "t_bar", -0.003, 0.05, False])
+        w.writerow([1, "no grasp: O-PointNet found no contact", "rod", 0.019, 0.026, True])
+        w.writerow([2, "2 consecutive failures", "cone", 0.05, 0.045, False])
+    s = left_summary(load_left(tmp_path))
+    assert s["objects"] == 4
+    assert s["by_end"] == {"no grasp": {"objects": 3, "at_wall": 2, "on_object": 1},
+                           "2 consecutive failures": {"objects": 1, "at_wall": 0, "on_object": 0}}
+    assert s["by_model"]["t_bar"] == {"objects": 1, "at_wall": 1, "on_object": 0}
+    md = left_md(s)
+    assert "| no grasp | 3 | 2 | 1 |" in md and "within 20 mm of a wall" in md
+    assert load_left(tmp_path / "missing") is None   # a folder made before left.csv

@@ -368,3 +368,53 @@ def test_the_target_is_the_object_the_grasp_closes_across():
         assert truth.held_object == obj.body and not truth.collision
     finally:
         be.world.close()
+
+
+def test_the_oracle_says_where_each_object_left_in_the_bin_lies():
+    """An object set 5 mm from a wall is against it, one in the middle is not; set on top of the other, it is on
+    another object (what --diagnose tabulates for the objects a round leaves)."""
+    cfg = CellConfig().with_overrides(sim={"objects": 2, "seed": 3}, camera={"depth_noise": False})
+    be = make_sim_backend(cfg)
+    try:
+        w = be.world
+        pb, c = w.pb, w.client
+        a, b = w.objects[:2]
+        cx, cy, cz = cfg.bin.center
+        hx = cfg.bin.size_x / 2
+
+        def place(o, x, y, z_bottom, x_is_max=False):
+            pos, q = pb.getBasePositionAndOrientation(o.body, physicsClientId=c)
+            lo, hi = (np.asarray(v) for v in pb.getAABB(o.body, physicsClientId=c))
+            # Move the bounds' centre (or, with x_is_max, their +x face) to x, their centre to y, their bottom to
+            # z_bottom.
+            dx = x - (hi[0] if x_is_max else (lo[0] + hi[0]) / 2)
+            shift = np.array([dx, y - (lo[1] + hi[1]) / 2, z_bottom - lo[2]])
+            pb.resetBasePositionAndOrientation(o.body, np.asarray(pos) + shift, q, physicsClientId=c)
+            pb.resetBaseVelocity(o.body, [0, 0, 0], [0, 0, 0], physicsClientId=c)
+            pb.performCollisionDetection(physicsClientId=c)   # the bounds and the closest points at the new pose
+            return hi - lo
+
+        place(a, cx, cy, cz + 0.001)
+        ext = place(b, cx + hx - 0.005, cy, cz + 0.001, x_is_max=True)   # its bounds 5 mm from the +x wall
+        left = {o.name: o for o in be.oracle.objects_left()}
+        # The shape itself lies at least as far from the wall as its (loose) bounds, and the gap is a distance:
+        # moved that much less 2 mm toward the wall, the shape is 2 mm from it.
+        gap = left[b.name].wall_gap_m
+        assert gap >= 0.005 - 0.001 and left[a.name].wall_gap_m > 0.1
+        pos, q = pb.getBasePositionAndOrientation(b.body, physicsClientId=c)
+        pb.resetBasePositionAndOrientation(b.body, np.asarray(pos) + [gap - 0.002, 0, 0], q, physicsClientId=c)
+        pb.performCollisionDetection(physicsClientId=c)
+        left = {o.name: o for o in be.oracle.objects_left()}
+        assert left[b.name].wall_gap_m == pytest.approx(0.002, abs=0.0015)
+        # ... where the bounds (pybullet's, loose for a turned hull) reach into the wall: the gap is the shape's.
+        assert pb.getAABB(b.body, physicsClientId=c)[1][0] > cx + hx + 0.005
+        assert not left[a.name].on_object and not left[b.name].on_object
+        assert left[b.name].height_m == pytest.approx(ext[2], abs=0.01)
+        top = pb.getAABB(a.body, physicsClientId=c)[1][2]
+        place(b, cx, cy, top + 0.002)
+        w.step(int(0.15 / w.dt))   # fallen onto the other (before it may roll off)
+        left = {o.name: o for o in be.oracle.objects_left()}
+        assert left[b.name].on_object and left[a.name].on_object
+        assert left[b.name].height_m > left[a.name].height_m
+    finally:
+        be.world.close()

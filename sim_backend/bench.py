@@ -28,6 +28,7 @@ import csv
 import json
 import multiprocessing as mp
 import os
+import re
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -107,6 +108,9 @@ class AttemptRow:
     lever_arm_m: float | None = None
     held_after_lift: bool | None = None
     touched_before_close: str | None = None
+    #: The planner's search that found the executed grasp (the last of the contact stage's steps, numbers as
+    #: ``#``: "top # PGAs", "rim couples without O-PointNet in # tiles", ...); "" for a planner without steps.
+    search: str | None = None
 
 
 @dataclass(frozen=True)
@@ -242,8 +246,17 @@ def _attempt_diagnostics(runner, outcome) -> dict:
     tilt = float(np.degrees(np.arccos(np.clip(-float(g.approach[2]), -1.0, 1.0))))
     d = runner.backend.oracle.diagnostics()
     opening = runner.cfg.gripper.approach_opening(g)
+    contacts = getattr(runner.bb, "contacts", None)
     return {"approach_tilt_deg": round(tilt, 2), "grasp_width_m": round(float(g.width), 5),
-            "opening_m": round(opening, 5), **asdict(d)}
+            "opening_m": round(opening, 5), **asdict(d), "search": search_name(getattr(contacts, "steps", ()))}
+
+
+def search_name(steps) -> str:
+    """The search that found a plan's grasps, from its contact stage's steps (each search the planner made, in
+    order: the last one found them), with its numbers as ``#`` so that equal searches count together; "" when
+    the planner names no steps."""
+    steps = tuple(steps or ())
+    return re.sub(r"\d+", "#", steps[-1]) if steps else ""
 
 
 def summarize(rounds: list[RoundRow]) -> dict:

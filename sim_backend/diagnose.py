@@ -24,9 +24,11 @@ grasp's width, the grasp centre's offset from the object's middle along the clos
 were pushed apart on the approach, how far the surface normal at a pad leaned off the closing line at the close
 (and that lean against the object's friction angle), and the lever of the object's weight about the closing line,
 with a picture of each (``diagnose.png``); the success and most frequent cause per target model; for the
-approaches that stopped short ("arm blocked"), what they touched (:func:`touched_kinds`); and the objects still
-in the bin when a round ended (``left.csv``), by how the round ended: how many lay against a wall (closer to it
-than a finger and its clearance, :func:`wall_room_m`), how many on another object, and which models they were.
+approaches that stopped short ("arm blocked"), what they touched (:func:`touched_kinds`); success by the planner's
+search that found the grasp (its top PGAs, further PGAs, the rim couples of every tile, the relaxed limits); and
+the objects still in the bin when a round ended (``left.csv``), by how the round ended: how many lay against a
+wall (closer to it than a finger and its clearance, :func:`wall_room_m`), how many on another object, and which
+models they were.
 """
 
 from __future__ import annotations
@@ -95,6 +97,7 @@ def load_attempts(folder: Path) -> list[dict]:
                 a[k] = _bool(r.get(k, ""))
             a["target"] = r.get("target") or None
             a["touched_before_close"] = r.get("touched_before_close")  # None in folders made before the column
+            a["search"] = r.get("search") or None   # the planner's search that found the grasp
             ext, w = a["extent_m"], a["grasp_width_m"]
             a["extent_ratio"] = ext / w if ext is not None and w else None
             ang, mu = a["contact_angle_deg"], a["target_friction"]
@@ -200,6 +203,14 @@ def diagnose(rows: list[dict]) -> dict:
         if cause(a) == "arm blocked" and a.get("touched_before_close") is not None:
             for what in touched_kinds(a["touched_before_close"]):
                 blocked[what] = blocked.get(what, 0) + 1
+    searches: dict[str, dict] = {}
+    for a in rows:
+        if a.get("search"):
+            e = searches.setdefault(a["search"], {"attempts": 0, "successes": 0})
+            e["attempts"] += 1
+            e["successes"] += bool(a["success"])
+    for e in searches.values():
+        e["success_rate"] = metrics.success_rate(e["successes"], e["attempts"])
     for m in models.values():
         m["success_rate"] = metrics.success_rate(m["successes"], m["attempts"])
         m["top_cause"] = max(m["causes"].items(), key=lambda kv: (kv[1], -CAUSES.index(kv[0])))[0] \
@@ -207,6 +218,7 @@ def diagnose(rows: list[dict]) -> dict:
     by_model = dict(sorted(models.items(), key=lambda kv: (kv[1]["success_rate"], kv[0])))
     return {"attempts": len(rows), "failures": sum(counts.values()), "causes": ranked, "factors": factors,
             "models": by_model,
+            "searches": dict(sorted(searches.items(), key=lambda kv: -kv[1]["attempts"])),
             "close_force_n_p5_p50_p95": [float(np.percentile(held, q)) for q in (5, 50, 95)] if held else None,
             "arm_blocked_touched": dict(sorted(blocked.items(), key=lambda kv: (-kv[1], kv[0])))}
 
@@ -244,6 +256,9 @@ def report_md(d: dict) -> str:
         lines += ["", "| target model (worst first) | attempts | success | most frequent cause |", "|---|---|---|---|"]
         lines += [f"| {name} | {m['attempts']} | {100 * m['success_rate']:.1f} % | {m['top_cause'] or '-'} |"
                   for name, m in d["models"].items()]
+    if d.get("searches"):
+        lines += ["", "| the planner's search that found the grasp | attempts | success |", "|---|---|---|"]
+        lines += [f"| {name} | {e['attempts']} | {100 * e['success_rate']:.1f} % |" for name, e in d["searches"].items()]
     if d.get("arm_blocked_touched"):
         lines += ["", "| an approach stopped short (arm blocked) touched | attempts |", "|---|---|"]
         lines += [f"| {what} | {k} |" for what, k in d["arm_blocked_touched"].items()]

@@ -117,6 +117,7 @@ def test_a_sim_round_records_what_the_simulator_knew_about_each_attempt(tmp_path
     for a in executed:
         assert 0.0 <= a["approach_tilt_deg"] <= 90.0 and a["grasp_width_m"] > 0
         assert a["touched_before_close"] is not None   # measured ("" when nothing was touched)
+        assert a["search"] is None   # the geometric planner names no searches
         # The opening the approach started with, and the one the close began from (a push only widens it).
         assert a["opening_m"] > a["grasp_width_m"] and a["pushed_open_m"] > -0.003
         if a["success"]:  # a pick: the pads held its object at the close and after the lift
@@ -157,3 +158,20 @@ def test_the_objects_left_at_the_rounds_ends_are_counted_by_how_the_round_ended(
     md = left_md(s)
     assert "| no grasp | 3 | 2 | 1 |" in md and "within 20 mm of a wall" in md
     assert load_left(tmp_path / "missing") is None   # a folder made before left.csv
+
+
+def test_success_is_given_by_the_search_that_found_the_grasp():
+    rows = ([_row(success=True, search="top # PGAs")] * 3 + [_row(search="top # PGAs")]
+            + [_row(search="those tilted # deg about their baseline")] * 2 + [_row(success=True, search=None)])
+    d = diagnose(rows)
+    assert d["searches"] == {"top # PGAs": {"attempts": 4, "successes": 3, "success_rate": 0.75},
+                             "those tilted # deg about their baseline": {"attempts": 2, "successes": 0,
+                                                                          "success_rate": 0.0}}
+    assert "| top # PGAs | 4 | 75.0 % |" in report_md(d)
+    # The learned planner's steps: the last one found the grasp; counts are folded.
+    from sim_backend.bench import search_name
+
+    assert search_name(("top 2 PGAs", "3 further PGAs")) == "# further PGAs"
+    assert search_name(("top 2 PGAs", "rim couples without O-PointNet in 60 tiles (none clear)",
+                        "those tilted 10 deg about their baseline")) == "those tilted # deg about their baseline"
+    assert search_name(()) == ""

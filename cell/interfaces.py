@@ -187,10 +187,10 @@ class LeftObject:
     tabulates them by how the round ended). Lengths in m.
 
     - ``name``: its model name.
-    - ``wall_gap_m``: the smallest horizontal gap between its axis-aligned bounds and the bin's inner walls
-      (0 or less: touching or leaning on a wall). A pad needs a finger's thickness and its clearance beside the
-      part (``gripper.finger_thickness + gripper.approach_clearance``).
-    - ``height_m``: how high its top stands above the bin's floor.
+    - ``wall_gap_m``: the smallest distance between its shape and the bin's four walls (0 or less: touching or
+      leaning on a wall). A pad needs a finger's thickness and its clearance beside the part
+      (``gripper.finger_thickness + gripper.approach_clearance``).
+    - ``height_m``: how high its top (the top of its bounding box) stands above the bin's floor.
     - ``on_object``: it touches another object (lies on one, or leans on one).
     """
 

@@ -156,7 +156,7 @@ class CheckClearance(py_trees.behaviour.Behaviour):
         if not fresh.grasps:
             return fail(self, self.bb, OutcomeKind.NO_GRASP, fresh.reason)
         step = selection.clearance_step(fresh.grasps, self.bb.pgas.bin_points, self.bin, self.gripper, self.keep,
-                                        searches=searches)
+                                        searches=searches, room_first=self.gripper.room_first)
         self.bb.timing.select_s += step.wall_s
         self.bb.ranked = step.grasps
         if not step.grasps:

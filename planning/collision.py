@@ -213,12 +213,18 @@ class SweptClearance:
         as it was. An opening only as wide as the rim couple lands a pad on an object whose side bulges beyond
         its top edge (the rims are the top's edges seen from above); a pad that comes down on it pushes the
         fingers apart and the object aside."""
+        return self.widen_levels(grasps)[0]
+
+    def widen_levels(self, grasps: tuple[Grasp, ...] | list[Grasp]) -> tuple[tuple[Grasp, ...], tuple[int, ...]]:
+        """:meth:`widen`, and for each grasp the room the sweep found: 0 at ``approach_clearance_max``, 1
+        halfway, 2 neither (a grasp that already had its opening: 0)."""
         g0, g1 = self.gripper.approach_clearance, self.gripper.approach_clearance_max
         out = list(grasps)
-        if g1 <= g0 or not out:
-            return tuple(out)
         todo = [i for i, g in enumerate(out) if g.opening is None]
-        for c in (g1, (g0 + g1) / 2):
+        level = [0] * len(out)
+        if g1 <= g0 or not out:
+            return tuple(out), tuple(level)
+        for n, c in enumerate((g1, (g0 + g1) / 2)):
             if not todo:
                 break
             trial = [replace(out[i], opening=self.gripper.pregrasp_opening(out[i].width, c)) for i in todo]
@@ -228,8 +234,19 @@ class SweptClearance:
             for i, t, h in zip(todo, trial, hit):
                 if not h:
                     out[i] = t
+                    level[i] = n
             todo = [i for i, h in zip(todo, hit) if h]
-        return tuple(out)
+        for i in todo:
+            level[i] = 2
+        return tuple(out), tuple(level)
+
+    def room_first(self, grasps: tuple[Grasp, ...] | list[Grasp]) -> tuple[Grasp, ...]:
+        """The clear ``grasps`` widened (:meth:`widen`) and reordered by the room the sweep found beside their
+        pads, most first, keeping their order within each level: a grasp whose pads cannot open wider than
+        ``approach_clearance`` has a neighbour (or the target's own bulge) close beside a pad."""
+        out, level = self.widen_levels(grasps)
+        order = sorted(range(len(out)), key=lambda i: (level[i], i))
+        return tuple(out[i] for i in order)
 
 
 #: The last scene's checks (one entry: a new bin cloud replaces it).
@@ -253,6 +270,12 @@ def first_clear(ranked: tuple[Grasp, ...] | list[Grasp], scene_points: np.ndarra
                 gripper: GripperConfig, n: int, chunk: int = 8) -> tuple[Grasp, ...]:
     """The first ``n`` grasps of ``ranked`` (in order) whose swept gripper is free (:class:`SweptClearance`)."""
     return _checker(scene_points, bin, gripper).first_clear(ranked, n, chunk)
+
+
+def room_first(grasps: tuple[Grasp, ...] | list[Grasp], scene_points: np.ndarray, bin: BinGeometry,
+               gripper: GripperConfig) -> tuple[Grasp, ...]:
+    """Clear grasps widened and those with the most room beside their pads first (:meth:`SweptClearance.room_first`)."""
+    return _checker(scene_points, bin, gripper).room_first(grasps)
 
 
 def widen_openings(grasps: tuple[Grasp, ...] | list[Grasp], scene_points: np.ndarray, bin: BinGeometry,

@@ -12,7 +12,8 @@ The cell's whole selection pipeline is defined here once, one function per step,
 2. :func:`ranking_step` - highest first, or the planner's own order (``ContactStage.keep_order``);
 3. :func:`repeats_step` - without the grasps that failed on earlier captures (:class:`Repeats`; the tree's
    failed-grasp memory), so that they neither end the search nor take the places of the grasps to try;
-4. :func:`clearance_step` - the first grasps whose swept gripper is free (:func:`planning.collision.first_clear`).
+4. :func:`clearance_step` - the first grasps whose swept gripper is free (:func:`planning.collision.first_clear`);
+   with ``gripper.room_first``, those with the most room beside the pads first.
    The tree gives the grasp it is about to try the widest approach opening the sweep finds room for
    (:func:`planning.collision.widen_openings`, in ``behaviours.act.NextCandidate``).
 
@@ -31,7 +32,7 @@ import numpy as np
 from cell.config import GripperConfig
 from cell.errors import InputError
 from cell.types import BinGeometry, Grasp
-from planning.collision import first_clear
+from planning.collision import first_clear, room_first as collision_room_first
 
 __all__ = [
     "approach_line_point", "in_approach_region", "filter_approach_region", "rank_by_height", "select_grasps",
@@ -209,13 +210,17 @@ def repeats_step(ranked: Iterable[Grasp], repeats: Repeats | None) -> SelectionS
 
 
 def clearance_step(ranked: Iterable[Grasp], scene_points: np.ndarray, bin: BinGeometry, gripper: GripperConfig,
-                   keep: int, searches: tuple[str, ...] = ()) -> SelectionStep:
+                   keep: int, searches: tuple[str, ...] = (), room_first: bool = False) -> SelectionStep:
     """Step 4: the first ``keep`` grasps of ``ranked`` (in order) whose swept gripper is free of
     ``scene_points`` and the bin (:func:`planning.collision.first_clear`). ``searches``: step 2's searches
-    (``ContactStage.steps``), named in the reason."""
+    (``ContactStage.steps``), named in the reason. With ``room_first`` (``gripper.room_first`` in the tree) the
+    kept grasps are widened and those the sweep finds the most room beside the pads for go first, in rank order
+    within each (:func:`planning.collision.room_first`)."""
     t0 = time.perf_counter()
     ranked = tuple(ranked)
     clear = first_clear(ranked, scene_points, bin, gripper, keep)
+    if room_first and clear:
+        clear = collision_room_first(clear, scene_points, bin, gripper)
     reason = ""
     if not clear:
         reason = BLOCKED.format(n=len(ranked))

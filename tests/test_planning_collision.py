@@ -147,3 +147,33 @@ def test_the_opening_widens_as_far_as_the_sweep_finds_room():
     assert GRIP.approach_opening(g) == GRIP.pregrasp_opening(0.04)
     assert grip.approach_opening(Grasp(contact=g.contact, width=0.04, approach=g.approach, baseline=g.baseline,
                                        opening=0.07)) == 0.07
+
+
+def test_room_first_tries_the_grasps_with_room_beside_their_pads_first_in_rank_order_within_each():
+    """clearance_step(room_first=True): of the clear grasps, those the sweep finds room for at
+    approach_clearance_max go first, then halfway, then the rest; rank order within each. Without it the rank
+    order stands."""
+    from planning.selection import clearance_step
+
+    grip = GRIP.model_copy(update={"approach_clearance_max": 0.02})
+    parts, grasps = [], []
+    # Five 4 cm boxes in a row along y, each with a neighbour beyond its +x finger at the gaps of the test
+    # above: room for the default only, halfway, or the widest opening.
+    for k, near_x in enumerate((0.743, 0.749, 0.80, 0.743, 0.80)):
+        y = -0.16 + 0.08 * k
+        parts += [box_surface((0.68, y - 0.02, 0.0), (0.72, y + 0.02, 0.05)),
+                  box_surface((near_x, y - 0.02, 0.0), (near_x + 0.03, y + 0.02, 0.06))]
+        g = _top_down(0.70, 0.04)
+        grasps.append(Grasp(contact=g.contact + np.array([0.0, y, 0.0]), width=g.width, approach=g.approach,
+                            baseline=g.baseline))
+    scene = np.concatenate(parts)
+    scene.setflags(write=False)
+    plain = clearance_step(grasps, scene, BIN, grip, keep=5)
+    assert [g.contact[1] for g in plain.grasps] == pytest.approx([g.contact[1] for g in grasps])
+    assert all(g.opening is None for g in plain.grasps)
+    roomy = clearance_step(grasps, scene, BIN, grip, keep=5, room_first=True)
+    assert [g.contact[1] for g in roomy.grasps] == pytest.approx([grasps[i].contact[1] for i in (2, 4, 1, 0, 3)])
+    assert [g.opening for g in roomy.grasps] == pytest.approx([0.08, 0.08, 0.068, None, None])
+    # Only the kept grasps are reordered: with keep=2 the first two clear ones, the roomier first.
+    two = clearance_step(grasps, scene, BIN, grip, keep=2, room_first=True)
+    assert [g.contact[1] for g in two.grasps] == pytest.approx([grasps[i].contact[1] for i in (1, 0)])

@@ -55,6 +55,9 @@ FACTORS = (
     ("extent_ratio", "true extent / grasp width", (0.0, 0.8, 1.0, 1.2, 1.4, 2.0, np.inf)),
     # Off the object's middle, the first pad to arrive pushes it (light objects turn or slide away).
     ("centre_offset_m", "grasp centre off the object's middle (m)", (0.0, 0.002, 0.005, 0.01, 0.02, np.inf)),
+    # How far outside each contact the pads opened for the approach: as wide as the swept check found room for
+    # (gripper.approach_clearance_max, halfway, else approach_clearance), so narrow means a neighbour close by.
+    ("pad_room_m", "pads opened outside each contact (m)", (-np.inf, 0.007, 0.009, 0.011, 0.013, np.inf)),
     # The fingers came down on an object and were pushed apart on the approach.
     ("pushed_open_m", "fingers pushed apart on the approach (m)", (-np.inf, 0.002, 0.005, 0.01, np.inf)),
     # Sloped or curved sides: the surface normal at a pad leans away from the closing line.
@@ -105,6 +108,7 @@ def load_attempts(folder: Path) -> list[dict]:
                 if ang is not None and mu is not None else None
             o, o_close = a["opening_m"], a["opening_before_close_m"]
             a["pushed_open_m"] = o_close - o if o is not None and o_close is not None else None
+            a["pad_room_m"] = (o - w) / 2 if o is not None and w is not None else None
             rows.append(a)
     return rows
 

@@ -7,6 +7,7 @@ from dataclasses import asdict, fields
 
 import pytest
 
+from cell.config import CellConfig
 from sim_backend.bench import AttemptRow, BenchSetting, run_bench
 from sim_backend.diagnose import CAUSES, cause, diagnose, load_attempts, load_left, report_md, write_diagnosis
 
@@ -120,6 +121,9 @@ def test_a_sim_round_records_what_the_simulator_knew_about_each_attempt(tmp_path
         assert a["search"] is None   # the geometric planner names no searches
         # The opening the approach started with, and the one the close began from (a push only widens it).
         assert a["opening_m"] > a["grasp_width_m"] and a["pushed_open_m"] > -0.003
+        # ... its pads as far outside the contacts as the swept check found room for, within the gripper's limits.
+        grip = CellConfig().gripper
+        assert grip.approach_clearance - 1e-6 <= a["pad_room_m"] <= grip.approach_clearance_max + 1e-6
         if a["success"]:  # a pick: the pads held its object at the close and after the lift
             assert a["held_at_close"] and a["held_after_lift"] and a["close_force_n"] > 0 and a["target"]
             # ... on surfaces whose normals lie near the closing line, within reach of its weight's lever.

@@ -102,6 +102,30 @@ def test_the_approach_opens_as_wide_as_the_swept_check_allows(cfg):
         assert bb.attempts[-1].grasp.opening == (None if c is narrow else pytest.approx(0.08))
 
 
+def test_the_grasp_with_room_beside_its_pads_is_tried_before_a_higher_one_without(cfg):
+    """gripper.room_first: a neighbour close beside the highest grasp's +x pad leaves it no room to open wider
+    than approach_clearance; the lower grasp, with room, is tried first. Off: the highest first."""
+    from cell.types import PGAStage, PGATile
+    from tests.support.geometry import box_surface
+
+    neighbour = box_surface((0.741, -0.02, 0.0), (0.77, 0.02, 0.06))   # 1 mm beyond the default pad's face
+    neighbour.setflags(write=False)
+
+    class Crowded(ScriptedPlanner):
+        def find_pgas(self, frame, bin):
+            tile = PGATile(0, 0, 0, 10, 10, 0.9, 9)
+            return PGAStage((tile,), (tile,), neighbour)
+
+    for room_first, first_y in ((True, 0.05), (False, 0.0)):
+        c = cfg.with_overrides(gripper={"room_first": room_first})
+        tree, root, backend, bb = make(c, planner=Crowded())
+        run_to_end(tree, root)
+        assert root.status == Status.SUCCESS
+        assert bb.attempts[0].grasp.contact[1] == pytest.approx(first_y)
+        # Both are clear; the one without room keeps the default opening.
+        assert len(bb.ranked) == 2
+
+
 def test_missed_grasp_backs_off_and_tries_the_next_candidate(cfg):
     tree, root, backend, bb = make(cfg, holds=(2,))
     run_to_end(tree, root)

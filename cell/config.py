@@ -49,10 +49,10 @@ class GripperConfig(_Section):
                                           description="the pads open up to this far outside the contacts where the "
                                           "swept-gripper check finds room (then halfway), m; at most "
                                           "approach_clearance: always that")
-    room_first: bool = Field(True, description="of the clear grasps kept to try, those the swept-gripper check "
+    room_first: bool = Field(False, description="of the clear grasps kept to try, those the swept-gripper check "
                              "finds room beside the pads for at approach_clearance_max go first, then halfway, then "
                              "the rest, in rank order within each; false: rank order alone (docs/benchmarks.md, "
-                             "The opening)")
+                             "Room beside the pads first)")
     # Networked real grippers (cell/real/onrobot.py, cell/real/robotiq.py; docs/real-grippers.md).
     host: str | None = Field(None, description="OnRobot Compute Box IP (default 192.168.1.1) or, for a Robotiq "
                                                "URCap, the UR controller (default robot.host)")

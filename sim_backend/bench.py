@@ -486,7 +486,73 @@ def compare(folders: list[Path]) -> str:
                      f"{s['rounds']} | {_pct(s['success_rate'])} | {_pct(s['collision_free_rate'])} | "
                      f"{_pct(s['completion'])} | {_pct(s['first_grasp_success'])} | "
                      f"{'n/a' if p50 is None else f'{p50:.3f}'} |")
+    if len(folders) == 2:
+        try:
+            lines += ["", paired_md(*folders, paired(*folders))]
+        except ConfigError:
+            pass  # not on the same scenes: the figures side by side only
     return "\n".join(lines)
+
+
+def _attempt_key(a: AttemptRow) -> tuple | None:
+    """What identifies an executed grasp across two runs of the same scene: its target and its grasp's width and
+    tilt (None where the attempt carries no diagnostics)."""
+    if a.grasp_width_m is None:
+        return None
+    return (a.target, round(a.grasp_width_m, 4), None if a.approach_tilt_deg is None else round(a.approach_tilt_deg, 2))
+
+
+def paired(a: Path, b: Path) -> dict:
+    """Two result folders on the same scenes (the same seed, objects and object set), round by round: the first
+    attempt at which ``b`` tried another grasp than ``a``. Up to it both saw the same scene, so its outcome in each
+    is a paired comparison of the two settings' choice there, free of how the rounds' later scenes differ.
+    Returns ``rounds`` (paired), ``same`` (rounds whose attempts were the same to the end), ``ended`` (rounds where
+    one run stopped where the other went on), ``diverged``, ``a_held`` and ``b_held`` at the first differing attempt, ``a_only`` and ``b_only`` (the discordant pairs) and ``p`` (the
+    two-sided sign test of the discordant pairs; None without any). Raises :class:`ConfigError` when the folders
+    are not on the same scenes."""
+    from scipy.stats import binomtest
+
+    sa, sb = (json.loads((Path(f) / "setting.json").read_text()) for f in (a, b))
+    for k in ("seed", "objects", "objects_split", "objects_dir", "with_bin", "noise"):
+        if sa.get(k) != sb.get(k):
+            raise ConfigError(f"--compare: {a} and {b} are not on the same scenes ({k}: {sa.get(k)!r} against "
+                              f"{sb.get(k)!r}); pair runs made with the same --seed, --objects and objects")
+    ra = {r.round: r for r in map(_load_round, sorted((Path(a) / "rounds").glob("round-*.json"))) if r}
+    rb = {r.round: r for r in map(_load_round, sorted((Path(b) / "rounds").glob("round-*.json"))) if r}
+    out = dict(rounds=0, same=0, ended=0, diverged=0, a_held=0, b_held=0, a_only=0, b_only=0, p=None)
+    for i in sorted(set(ra) & set(rb)):
+        xa, xb = ra[i].attempt_rows, rb[i].attempt_rows
+        out["rounds"] += 1
+        k = next((k for k in range(max(len(xa), len(xb)))
+                  if k >= len(xa) or k >= len(xb) or _attempt_key(xa[k]) != _attempt_key(xb[k])
+                  or _attempt_key(xa[k]) is None), None)
+        if k is None:
+            out["same"] += 1
+            continue
+        if k >= len(xa) or k >= len(xb):
+            out["ended"] += 1  # one run ended the round where the other went on, on the same scene
+            continue
+        if _attempt_key(xa[k]) is None or _attempt_key(xb[k]) is None:
+            continue  # no diagnostics to pair them by
+        out["diverged"] += 1
+        ha, hb = bool(xa[k].success), bool(xb[k].success)
+        out["a_held"] += ha
+        out["b_held"] += hb
+        out["a_only"] += ha and not hb
+        out["b_only"] += hb and not ha
+    n = out["a_only"] + out["b_only"]
+    if n:
+        out["p"] = float(binomtest(out["b_only"], n, 0.5).pvalue)
+    return out
+
+
+def paired_md(a: Path, b: Path, d: dict) -> str:
+    """:func:`paired` in words, A the first folder and B the second."""
+    p = "n/a" if d["p"] is None else f"{d['p']:.2f}"
+    return (f"Paired on the same scenes, A = {Path(a).name}, B = {Path(b).name} ({d['rounds']} rounds: "
+            f"{d['same']} the same to the end, {d['ended']} ended by one where the other went on): at the first "
+            f"attempt that differs ({d['diverged']} rounds) A held {d['a_held']} and B {d['b_held']}; held by A "
+            f"alone {d['a_only']}, by B alone {d['b_only']} (sign test p = {p}).")
 
 
 #: Object counts of the paper's Fig. 7 (left).

@@ -162,3 +162,44 @@ def test_round_scenes_are_seeded():
     finally:
         a.world.close()
         b.world.close()
+
+
+def test_two_runs_on_the_same_scenes_are_paired_at_the_first_attempt_that_differs(tmp_path):
+    from cell.errors import ConfigError
+    from sim_backend.bench import _save_round, paired, setting_dict, write_results
+
+    def att(k, width, ok):
+        return AttemptRow(0, k, 0, 10 - k, "picked" if ok else "missed", ok, False, "", 0, 0, 0, 0, 0, 0, 0,
+                          grasp_width_m=width, approach_tilt_deg=5.0, target=f"obj{k}")
+
+    def folder(name, rounds, **setting):
+        f = tmp_path / name
+        f.mkdir()
+        st = BenchSetting(**{"seed": 0, "rounds": len(rounds), **setting})
+        (f / "setting.json").write_text(json.dumps(setting_dict(st)))
+        rows = [RoundRow(i, i, 10, 0, len(atts), sum(a.success for a in atts), 0.0, "", 0, 0,
+                         attempt_rows=tuple(atts)) for i, atts in enumerate(rounds)]
+        for r in rows:
+            _save_round(f, r)
+        write_results(f, st, rows)
+        return f
+
+    same = [att(1, 0.03, True), att(2, 0.04, True)]
+    a = folder("a", [same,                                          # the same to the end
+                     [att(1, 0.03, True), att(2, 0.05, False)],     # differs at the 2nd: A missed
+                     [att(1, 0.02, True)],                          # differs at the 1st: both held
+                     [att(1, 0.03, True)]])                         # A stopped, B went on
+    b = folder("b", [same,
+                     [att(1, 0.03, True), att(2, 0.06, True), att(3, 0.02, False)],
+                     [att(1, 0.07, True)],
+                     [att(1, 0.03, True), att(2, 0.04, True)]])
+    d = paired(a, b)
+    assert (d["rounds"], d["same"], d["ended"], d["diverged"]) == (4, 1, 1, 2)
+    assert (d["a_held"], d["b_held"], d["a_only"], d["b_only"]) == (1, 2, 0, 1)
+    assert d["p"] == pytest.approx(1.0)   # one discordant pair says nothing
+    assert "at the first attempt that differs (2 rounds) A held 1 and B 2" in compare([a, b])
+    # Runs on other scenes are not paired: compare shows the figures only, paired() says why.
+    other = folder("c", [same], seed=1)
+    with pytest.raises(ConfigError, match="not on the same scenes"):
+        paired(a, other)
+    assert "Paired" not in compare([a, other])

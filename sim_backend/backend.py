@@ -37,6 +37,8 @@ FINGER_GAIN = 0.2
 #: the pads, faster than an RG2's 127 mm/s. At the RG2's speed (``gripper.speed = 0.577``) the twin loses more
 #: held objects in the lift (``docs/benchmarks.md``, *The physics*).
 FINGER_SPEED = 0.11
+#: An open is done once the pads stand this close to its opening (m), or at the stroke's time.
+OPEN_TOLERANCE = 0.002
 
 
 def trapezoid(distance: float, v: float, a: float) -> tuple[float, callable]:
@@ -266,6 +268,7 @@ class SimGripper(Gripper):
         self._still = 0
         self._force = 0.0   # of the last open or close, N
         self._holding = False  # force control: each finger presses with ``_force`` (else the position motors)
+        self._target_width = self.max_width  # of the last open or close, m
         world.step_hooks.hooks.append(self._on_step)
 
     def _on_step(self) -> None:
@@ -291,6 +294,7 @@ class SimGripper(Gripper):
     def _command(self, half: float, force: float) -> None:
         pb = self.world.pb
         self._holding, self._force = False, force
+        self._target_width = 2 * half
         for j in self.world.finger_joints:
             pb.setJointMotorControl2(self.world.robot, j, pb.POSITION_CONTROL, targetPosition=half, force=force,
                                      positionGain=self.world.motor_gain(FINGER_GAIN),
@@ -321,7 +325,12 @@ class SimGripper(Gripper):
         st = self._finger_states()
         speed = max(abs(s[1]) for s in st)
         self._still = self._still + 1 if speed < 0.002 else 0
-        if self._still >= 2 or self.world.sim_time >= self._busy_until:
+        # A close ends where the fingers stall (on an object or on each other). An open ends at its opening: fingers
+        # that have just pressed on an object can stand still for up to half a second before pybullet's solver
+        # lets them go (a 22 mm part was still squeezed when the tree moved on and rode back with the arm), so
+        # standing still short of it is not done until the stroke's time is up.
+        arrived = self._closing or self.world.finger_width() >= self._target_width - OPEN_TOLERANCE
+        if (self._still >= 2 and arrived) or self.world.sim_time >= self._busy_until:
             self._status = MotionProgress(MotionStatus.SUCCEEDED)
             if self._closing and self.world.finger_width() > self.cfg.gripper.object_detect_width:
                 self._hold()

@@ -283,6 +283,38 @@ def test_the_sim_fingers_move_at_the_configured_speed(speed):
 
 
 @pytest.mark.sim
+def test_an_open_is_done_at_its_opening_not_where_the_fingers_first_stand_still():
+    """Fingers that have squeezed a part can stand still for a while after the open command before the solver lets
+    them go; an open that reported done then left the part squeezed when the tree moved on. Here the first polls
+    read the fingers as still: the open goes on until they reach its opening. A close still ends where they stall."""
+    cfg = CellConfig().with_overrides(sim={"objects": 1, "seed": 3}, camera={"depth_noise": False})
+    be = make_sim_backend(cfg)
+    try:
+        g, w = be.gripper, be.world
+        g.close()
+        run(g)
+        assert g.state().width < 0.002
+        real = g._finger_states
+        polls = []
+
+        def still_at_first():
+            polls.append(w.finger_width())
+            st = real()
+            return [(s[0], 0.0, *s[2:]) for s in st] if len(polls) <= 3 else st
+
+        g._finger_states = still_at_first
+        g.open(0.06)
+        run(g)
+        assert len(polls) > 3 and w.finger_width() == pytest.approx(0.06, abs=0.002)
+        g._finger_states = real
+        # A close that stalls on nothing but the fingers themselves ends there, as before.
+        g.close()
+        assert run(g).status is MotionStatus.SUCCEEDED and g.state().width < 0.002
+    finally:
+        be.world.close()
+
+
+@pytest.mark.sim
 @pytest.mark.parametrize("speed, force", [(1.0, 20.0), (0.4, 30.0)])
 def test_a_held_object_is_pressed_with_the_configured_force_at_any_closing_speed(speed, force):
     """Once the fingers stall on an object each presses with ``gripper.force`` (a force-controlled hold), through

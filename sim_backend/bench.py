@@ -495,17 +495,19 @@ def compare(folders: list[Path]) -> str:
 
 
 def _attempt_key(a: AttemptRow) -> tuple | None:
-    """What identifies an executed grasp across two runs of the same scene: its target and its grasp's width and
-    tilt (None where the attempt carries no diagnostics)."""
+    """What identifies an attempt across two runs of the same scene: its target, its grasp's width and tilt and
+    its outcome (None where the attempt carries no diagnostics)."""
     if a.grasp_width_m is None:
         return None
-    return (a.target, round(a.grasp_width_m, 4), None if a.approach_tilt_deg is None else round(a.approach_tilt_deg, 2))
+    tilt = None if a.approach_tilt_deg is None else round(a.approach_tilt_deg, 2)
+    return (a.target, round(a.grasp_width_m, 4), tilt, a.outcome)
 
 
 def paired(a: Path, b: Path) -> dict:
     """Two result folders on the same scenes (the same seed, objects and object set), round by round: the first
-    attempt at which ``b`` tried another grasp than ``a``. Up to it both saw the same scene, so its outcome in each
-    is a paired comparison of the two settings' choice there, free of how the rounds' later scenes differ.
+    attempt at which ``b`` tried another grasp than ``a``, or the same grasp with another outcome. Up to it both saw
+    the same scene, so its outcome in each is a paired comparison of the two settings there (their choice, or how
+    it was carried out), free of how the rounds' later scenes differ.
     Returns ``rounds`` (paired), ``same`` (rounds whose attempts were the same to the end), ``ended`` (rounds where
     one run stopped where the other went on), ``diverged``, ``a_held`` and ``b_held`` at the first differing attempt, ``a_only`` and ``b_only`` (the discordant pairs) and ``p`` (the
     two-sided sign test of the discordant pairs; None without any). Raises :class:`ConfigError` when the folders

@@ -188,16 +188,18 @@ def test_two_runs_on_the_same_scenes_are_paired_at_the_first_attempt_that_differ
     a = folder("a", [same,                                          # the same to the end
                      [att(1, 0.03, True), att(2, 0.05, False)],     # differs at the 2nd: A missed
                      [att(1, 0.02, True)],                          # differs at the 1st: both held
-                     [att(1, 0.03, True)]])                         # A stopped, B went on
+                     [att(1, 0.03, True)],                          # A stopped, B went on
+                     [att(1, 0.03, False)]])                        # the same grasp, and B held it
     b = folder("b", [same,
                      [att(1, 0.03, True), att(2, 0.06, True), att(3, 0.02, False)],
                      [att(1, 0.07, True)],
-                     [att(1, 0.03, True), att(2, 0.04, True)]])
+                     [att(1, 0.03, True), att(2, 0.04, True)],
+                     [att(1, 0.03, True)]])
     d = paired(a, b)
-    assert (d["rounds"], d["same"], d["ended"], d["diverged"]) == (4, 1, 1, 2)
-    assert (d["a_held"], d["b_held"], d["a_only"], d["b_only"]) == (1, 2, 0, 1)
-    assert d["p"] == pytest.approx(1.0)   # one discordant pair says nothing
-    assert "at the first attempt that differs (2 rounds) A held 1 and B 2" in compare([a, b])
+    assert (d["rounds"], d["same"], d["ended"], d["diverged"]) == (5, 1, 1, 3)
+    assert (d["a_held"], d["b_held"], d["a_only"], d["b_only"]) == (1, 3, 0, 2)
+    assert d["p"] == pytest.approx(0.5)   # two discordant pairs, both B's
+    assert "at the first attempt that differs (3 rounds) A held 1 and B 3" in compare([a, b])
     # Runs on other scenes are not paired: compare shows the figures only, paired() says why.
     other = folder("c", [same], seed=1)
     with pytest.raises(ConfigError, match="not on the same scenes"):

@@ -320,6 +320,12 @@ def _load_round(path: Path) -> RoundRow | None:
         return None  # half-written or foreign: redone
 
 
+def _load_rounds(folder: Path) -> dict[int, RoundRow]:
+    """The finished rounds of a result folder, by index (half-written ones left out)."""
+    rows = (_load_round(p) for p in sorted((folder / "rounds").glob("round-*.json")))
+    return {r.round: r for r in rows if r is not None}
+
+
 def _pct(v) -> str:
     return metrics.percent(v, 2, " ")
 
@@ -509,9 +515,9 @@ def paired(a: Path, b: Path) -> dict:
     the same scene, so its outcome in each is a paired comparison of the two settings there (their choice, or how
     it was carried out), free of how the rounds' later scenes differ.
     Returns ``rounds`` (paired), ``same`` (rounds whose attempts were the same to the end), ``ended`` (rounds where
-    one run stopped where the other went on), ``diverged``, ``a_held`` and ``b_held`` at the first differing attempt, ``a_only`` and ``b_only`` (the discordant pairs) and ``p`` (the
-    two-sided sign test of the discordant pairs; None without any). Raises :class:`ConfigError` when the folders
-    are not on the same scenes."""
+    one run stopped where the other went on), ``diverged``, ``a_held`` and ``b_held`` at the first differing
+    attempt, ``a_only`` and ``b_only`` (the discordant pairs) and ``p`` (the two-sided sign test of the discordant
+    pairs; None without any). Raises :class:`ConfigError` when the folders are not on the same scenes."""
     from scipy.stats import binomtest
 
     sa, sb = (json.loads((Path(f) / "setting.json").read_text()) for f in (a, b))
@@ -519,29 +525,24 @@ def paired(a: Path, b: Path) -> dict:
         if sa.get(k) != sb.get(k):
             raise ConfigError(f"--compare: {a} and {b} are not on the same scenes ({k}: {sa.get(k)!r} against "
                               f"{sb.get(k)!r}); pair runs made with the same --seed, --objects and objects")
-    ra = {r.round: r for r in map(_load_round, sorted((Path(a) / "rounds").glob("round-*.json"))) if r}
-    rb = {r.round: r for r in map(_load_round, sorted((Path(b) / "rounds").glob("round-*.json"))) if r}
+    ra, rb = _load_rounds(Path(a)), _load_rounds(Path(b))
     out = dict(rounds=0, same=0, ended=0, diverged=0, a_held=0, b_held=0, a_only=0, b_only=0, p=None)
     for i in sorted(set(ra) & set(rb)):
         xa, xb = ra[i].attempt_rows, rb[i].attempt_rows
+        ka, kb = [_attempt_key(x) for x in xa], [_attempt_key(x) for x in xb]
         out["rounds"] += 1
-        k = next((k for k in range(max(len(xa), len(xb)))
-                  if k >= len(xa) or k >= len(xb) or _attempt_key(xa[k]) != _attempt_key(xb[k])
-                  or _attempt_key(xa[k]) is None), None)
-        if k is None:
+        k = next((k for k, (p, q) in enumerate(zip(ka, kb)) if p != q or p is None), min(len(ka), len(kb)))
+        if k == len(ka) == len(kb):
             out["same"] += 1
-            continue
-        if k >= len(xa) or k >= len(xb):
+        elif k == min(len(ka), len(kb)):
             out["ended"] += 1  # one run ended the round where the other went on, on the same scene
-            continue
-        if _attempt_key(xa[k]) is None or _attempt_key(xb[k]) is None:
-            continue  # no diagnostics to pair them by
-        out["diverged"] += 1
-        ha, hb = bool(xa[k].success), bool(xb[k].success)
-        out["a_held"] += ha
-        out["b_held"] += hb
-        out["a_only"] += ha and not hb
-        out["b_only"] += hb and not ha
+        elif ka[k] is not None and kb[k] is not None:  # else no diagnostics to pair them by
+            out["diverged"] += 1
+            ha, hb = bool(xa[k].success), bool(xb[k].success)
+            out["a_held"] += ha
+            out["b_held"] += hb
+            out["a_only"] += ha and not hb
+            out["b_only"] += hb and not ha
     n = out["a_only"] + out["b_only"]
     if n:
         out["p"] = float(binomtest(out["b_only"], n, 0.5).pvalue)

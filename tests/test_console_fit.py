@@ -189,7 +189,9 @@ def run_in_pty(cols: int, rows: int, argv: list[str], stop_after_cycle_starts: b
 @pytest.mark.slow
 @pytest.mark.parametrize("cols, rows", SIZES)
 def test_a_sim_run_keeps_banner_and_counters_on_screen(tmp_path, cols, rows):
-    argv = ["--backend", "sim", "--objects", "4", "--seed", "1", "--max-cycles", "5", "--console",
+    # Enough objects and cycles that the run is still going when the key is pressed on a fast machine too (a
+    # cycle can take under a second of wall time; the run ends after the cycle the key falls in).
+    argv = ["--backend", "sim", "--objects", "12", "--seed", "1", "--max-cycles", "20", "--console",
             "--log-dir", str(tmp_path)]
     code, screens, final, history, raw = run_in_pty(cols, rows, argv, stop_after_cycle_starts=True,
                                                     stop_not_before_s=3.0)

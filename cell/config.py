@@ -205,6 +205,10 @@ class PerceptionConfig(_Section):
                            "whose sides lean out of the friction cone; false: every side is taken as vertical. "
                            "For parts with sloped sides (docs/own-objects.md): fewer grasps that slip, more rounds "
                            "that end with no grasp")
+    max_contact_depth: float = Field(
+        0.02, gt=0.003, le=0.06,
+        description="rim couples (perception/edge_contacts.py): the deepest a contact sits below its rim, m (half "
+                    "the rim's drop, leaving the finger tip 10 mm above what lies below, at most this)")
     free_radius: float = Field(0.03, gt=0.0, le=0.1, description="free sphere around contacts (labels), m")
     score_threshold: float = Field(0.5, gt=0.0, lt=1.0, description="O-PointNet point score threshold")
     max_candidates: int = Field(400, ge=1, description="contact candidates kept per tile (speed bound)")

@@ -8,7 +8,7 @@ parallel gripper close on exactly those sides. This rule infers them from the 2.
    ``MIN_DROP`` (the surface drops away beside it). Its outward direction ``o`` (horizontal, unit) is the mean
    horizontal offset toward the lower neighbours; the side below the rim is taken as vertical, so ``o`` is the
    side's outward normal. The contact sits on that side, ``depth`` below the rim:
-   ``depth = clip(min(drop / 2, drop - FINGER_TIP_CLEARANCE), 0, MAX_DEPTH)``; rims with a drop too small
+   ``depth = clip(min(drop / 2, drop - FINGER_TIP_CLEARANCE), 0, cfg.max_contact_depth)``; rims with a drop too small
    for a finger tip to pass below the contact are dropped.
    **Side slope** (``cfg.side_slope``): where the camera sees the side (it leans outward as it goes down: a
    cone, a chamfer, a wedge's face), the depth image says how much. From the rim pixel outward along ``o``, the
@@ -54,7 +54,7 @@ EDGE_RADIUS = 0.008
 MIN_DROP = 0.008
 #: Free height (m) a finger tip needs below the contact (pad centre to tip, plus margin).
 FINGER_TIP_CLEARANCE = 0.010
-#: Deepest contact below the rim (m).
+#: Deepest contact below the rim (m): the default of ``PerceptionConfig.max_contact_depth``.
 MAX_DEPTH = 0.02
 #: Smallest useful contact depth below the rim (m).
 MIN_DEPTH = 0.003
@@ -71,10 +71,10 @@ SLOPE_REACH = 3
 SLOPE_RADIUS = 0.006
 
 
-def contact_depth(drop: np.ndarray) -> np.ndarray:
+def contact_depth(drop: np.ndarray, max_depth: float = MAX_DEPTH) -> np.ndarray:
     """How deep below the rim (m) the contact sits, for the rim's drop (m): half the drop, leaving the finger tip
-    its clearance, at most ``MAX_DEPTH`` (rims with less than ``MIN_DEPTH`` are not used)."""
-    return np.minimum(np.minimum(drop / 2, drop - FINGER_TIP_CLEARANCE), MAX_DEPTH)
+    its clearance, at most ``max_depth`` (rims with less than ``MIN_DEPTH`` are not used)."""
+    return np.minimum(np.minimum(drop / 2, drop - FINGER_TIP_CLEARANCE), max_depth)
 
 
 def rim_radius_px(frame: RGBDFrame) -> int:
@@ -146,7 +146,7 @@ def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry, k: int | None 
 
 
 def side_tilts(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, drop: np.ndarray, pixels: np.ndarray,
-               reach_px: int) -> np.ndarray:
+               reach_px: int, max_depth: float = MAX_DEPTH) -> np.ndarray:
     """The lean from vertical (rad, >= 0) of the side below each rim point at its contact's height (module doc,
     *Side slope*): ``pts``, ``out``, ``drop`` and ``pixels`` as :func:`rim_points` gives them; the surface is
     read along ``out`` up to ``reach_px`` pixels from the rim pixel."""
@@ -171,7 +171,7 @@ def side_tilts(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, drop: np.ndar
     S[:, 0] = pts                                                 # the rim pixel itself
     z = S[..., 2]
     run = np.einsum("msk,mk->ms", S[..., :2] - pts[:, None, :2], out[:, :2])
-    zc = pts[:, 2] - contact_depth(drop)
+    zc = pts[:, 2] - contact_depth(drop, max_depth)
     hi = np.minimum(zc + SLOPE_BAND, pts[:, 2])
     lo = np.maximum(zc - SLOPE_BAND, pts[:, 2] - drop + 0.001)
     valid = np.isfinite(z)
@@ -238,7 +238,7 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
         dist, _ = cKDTree(near[:, :2]).query(pts[:, :2], distance_upper_bound=near_radius)
         close = np.isfinite(dist)
         pts, out, drop, px = pts[close], out[close], drop[close], px[close]
-    depth = contact_depth(drop)
+    depth = contact_depth(drop, cfg.max_contact_depth)
     keep = depth >= MIN_DEPTH
     pts, out, depth, drop, px = pts[keep], out[keep], depth[keep], drop[keep], px[keep]
     if len(pts) > MAX_RIM_POINTS:
@@ -287,7 +287,7 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
         used = np.unique(np.concatenate([I, J]))
         tilt = np.zeros(n)
         tilt[used] = smooth_over_side(c[used], side_tilts(frame, pts[used], out[used], drop[used], px[used],
-                                                          SLOPE_REACH * k))
+                                                          SLOPE_REACH * k, cfg.max_contact_depth))
         elev = np.arcsin(np.clip(dz, -1.0, 1.0))
         half = math.atan(cfg.friction)
         lean = (np.abs(elev + tilt[I]) <= half) & (np.abs(elev - tilt[J]) <= half)

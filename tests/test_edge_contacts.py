@@ -45,6 +45,16 @@ def test_box_is_gripped_across_its_width_below_the_rims():
     assert np.all(((x >= X0 - 0.0005) & (x <= X0 + EDGE_RADIUS)) | ((x <= X1 + 0.0005) & (x >= X1 - EDGE_RADIUS)))
 
 
+def test_the_contacts_sit_no_deeper_below_the_rim_than_configured():
+    frame, tile, scene = _scene()
+    # The 40 mm drop puts them 20 mm down by default (half the drop); a 12 mm limit lifts every one to it.
+    shallow = find_edge_contacts(frame, tile, scene, BIN, CFG.model_copy(update={"max_contact_depth": 0.012}), GRIP)
+    assert len(shallow) > 10
+    for p in (shallow.points, shallow.partners):
+        assert np.all((p[:, 2] >= TOP - 0.0121) & (p[:, 2] <= TOP - 0.011))
+    assert np.all(find_edge_contacts(frame, tile, scene, BIN, CFG, GRIP).points[:, 2] < TOP - 0.015)
+
+
 def test_near_points_keep_only_the_rims_close_to_them():
     frame, tile, scene = _scene()
     full = find_edge_contacts(frame, tile, scene, BIN, CFG, GRIP)

@@ -251,6 +251,28 @@ class VerifyHeld(py_trees.behaviour.Behaviour):
         return fail(self, self.bb, kind, reason)
 
 
+class VerifyReleased(py_trees.behaviour.Behaviour):
+    """After the release: the fingers stand at the full opening, within ``tolerance`` (m). Fingers that stopped
+    short of it are on something, a part caught between them, which would ride back into the bin and into the
+    next grasp: the cycle is not a pick. Reads the gripper, as on a real cell; a gripper without width feedback
+    (a NaN width) is not checked."""
+
+    def __init__(self, gripper: Gripper, tolerance: float, name: str = "Verify released"):
+        super().__init__(name)
+        self.gripper, self.tolerance = gripper, float(tolerance)
+        self.bb = client(self, reads=("failure",), writes=("failure",))
+
+    def update(self) -> Status:
+        width = float(self.gripper.state().width)
+        opening = float(self.gripper.max_width)
+        if not np.isfinite(width) or width >= opening - self.tolerance:
+            self.feedback_message = "open" if np.isfinite(width) else "open (no width feedback)"
+            return Status.SUCCESS
+        return fail(self, self.bb, OutcomeKind.DROPPED,
+                    f"released, but the fingers stopped at {width * 1000:.0f} mm of their {opening * 1000:.0f} mm "
+                    "opening: a part may be caught between them (check the gripper; gripper.release_tolerance)")
+
+
 class Delivered(py_trees.behaviour.Behaviour):
     """After release: the cycle picked its object."""
 

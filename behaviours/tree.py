@@ -33,6 +33,7 @@ Cell (sequence, no memory: the guard is ticked every tick)
     ├── To place bin                   joint move
     ├── Verify held (before release)   dropped during transport?
     ├── Release
+    ├── Verify released                fingers at the full opening? (else a part is caught)
     └── Delivered
 ```
 The run loop ticks it until the root leaves RUNNING (one cycle), turns the blackboard into a typed
@@ -48,7 +49,7 @@ import py_trees
 from py_trees.common import Status
 
 from behaviours.act import (AttemptStarted, Delivered, GripperAction, MoveJoints, MoveLinear, NextCandidate,
-                            RememberFailedGrasp, RobotHealthy, VerifyHeld)
+                            RememberFailedGrasp, RobotHealthy, VerifyHeld, VerifyReleased)
 from behaviours.common import StageClock, client
 from behaviours.gates import SafePoint
 from behaviours.perceive import (CheckClearance, Capture, DetectContacts, FilterApproachRegion, FindPGAs,
@@ -147,6 +148,7 @@ def build_tree(backend: Backend, planner: StagedPlanner, cfg: CellConfig) -> py_
         MoveJoints("To place bin", arm, lambda bb: place, m.joint_speed, m.joint_accel),
         VerifyHeld(gripper, None, "before release", OutcomeKind.DROPPED),
         GripperAction("Release", gripper, close=False),
+        VerifyReleased(gripper, cfg.gripper.release_tolerance),
         Delivered(),
     ])
     return py_trees.composites.Sequence("Cell", memory=False, children=[RobotHealthy(arm), cycle])

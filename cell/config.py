@@ -43,6 +43,11 @@ class GripperConfig(_Section):
     palm_width: float = Field(0.09, gt=0.01, le=0.3, description="gripper body size along the closing axis, m")
     palm_thickness: float = Field(0.05, gt=0.01, le=0.2, description="gripper body size across it, m")
     object_detect_width: float = Field(0.004, ge=0.0, description="stalled wider than this = object held, m")
+    release_tolerance: float = Field(
+        0.01, ge=0.0, le=0.05,
+        description="the release's open is done when the fingers stand within this of the full opening; stopped "
+                    "further short, something is caught between them and the cycle is not a pick, m (a gripper "
+                    "without width feedback is not checked)")
     approach_clearance: float = Field(0.008, ge=0.0, le=0.05,
                                       description="gap between each contact and its open pad on approach, m")
     approach_clearance_max: float = Field(0.012, ge=0.0, le=0.05,

@@ -94,7 +94,7 @@ class ScriptedGripper(Gripper):
         return MotionProgress(MotionStatus.SUCCEEDED)
 
     def state(self):
-        width = 0.05 if self.holding else 0.0
+        width = (0.05 if self.holding else 0.0) if self.closed else self.max_width
         return GripperState(width=width, object_detected=self.closed and self.holding, busy=self._left > 0)
 
 

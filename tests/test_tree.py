@@ -212,6 +212,36 @@ def test_drop_during_transport_is_detected_before_release(cfg):
     assert bb.failure.kind is OutcomeKind.DROPPED
 
 
+def _release_with_fingers_at(cfg, width):
+    """One cycle whose gripper, once the release has started, reads ``width`` (m)."""
+    from cell.types import GripperState
+
+    tree, root, backend, bb = make(cfg)
+    gripper, state = backend.gripper, backend.gripper.state
+    released = []
+
+    def on_tick(n, s):
+        if s.get("Release") == Status.RUNNING:
+            released.append(n)
+
+    gripper.state = lambda: GripperState(width=width, object_detected=False, busy=False) if released else state()
+    run_to_end(tree, root, on_tick=on_tick)
+    assert released
+    return root, bb
+
+
+def test_fingers_stopped_short_of_the_opening_at_the_release_are_not_a_pick(cfg):
+    root, bb = _release_with_fingers_at(cfg, 0.022)
+    assert root.status == Status.FAILURE and not bb.delivered
+    assert bb.failure.kind is OutcomeKind.DROPPED
+    assert "fingers stopped at 22 mm of their 85 mm opening" in bb.failure.reason
+    assert "caught" in bb.failure.reason and "gripper.release_tolerance" in bb.failure.reason
+    # Within the tolerance of the opening, or a gripper without width feedback: delivered.
+    for width in (0.085 - cfg.gripper.release_tolerance + 0.001, float("nan")):
+        root, bb = _release_with_fingers_at(cfg, width)
+        assert root.status == Status.SUCCESS and bb.delivered is True
+
+
 def _second_cycle_grasp(cfg, candidates):
     """Two cycles, one attempt each, the first grasp misses: which grasp does the second capture try?"""
     tree, root, backend, bb = make(cfg, ScriptedPlanner(candidates), holds=(2,))

@@ -54,8 +54,8 @@ EDGE_RADIUS = 0.008
 MIN_DROP = 0.008
 #: Free height (m) a finger tip needs below the contact (pad centre to tip, plus margin).
 FINGER_TIP_CLEARANCE = 0.010
-#: Deepest contact below the rim (m): the default of ``PerceptionConfig.max_contact_depth``.
-MAX_DEPTH = 0.02
+#: Deepest contact below the rim (m) unless configured: ``PerceptionConfig.max_contact_depth``'s default.
+MAX_DEPTH = float(PerceptionConfig.model_fields["max_contact_depth"].default)
 #: Smallest useful contact depth below the rim (m).
 MIN_DEPTH = 0.003
 #: Rim pixels kept per tile (deterministic stride) to bound the pair search.

@@ -509,15 +509,27 @@ def _attempt_key(a: AttemptRow) -> tuple | None:
     return (a.target, round(a.grasp_width_m, 4), tilt, a.outcome)
 
 
-def paired(a: Path, b: Path) -> dict:
+@dataclass(frozen=True)
+class Pairing:
+    """Two runs on the same scenes, paired round by round (:func:`paired`)."""
+
+    rounds: int     # rounds in both runs
+    same: int       # rounds whose attempts were the same to the end
+    ended: int      # rounds where one run stopped where the other went on
+    diverged: int   # rounds with a first differing attempt that both runs diagnosed
+    a_held: int     # that attempt held in the first run
+    b_held: int     # ... in the second
+    a_only: int     # held in the first run alone (a discordant pair)
+    b_only: int     # held in the second alone
+    p: float | None  # two-sided sign test of the discordant pairs; None without any
+
+
+def paired(a: Path, b: Path) -> Pairing:
     """Two result folders on the same scenes (the same seed, objects and object set), round by round: the first
     attempt at which ``b`` tried another grasp than ``a``, or the same grasp with another outcome. Up to it both saw
     the same scene, so its outcome in each is a paired comparison of the two settings there (their choice, or how
     it was carried out), free of how the rounds' later scenes differ.
-    Returns ``rounds`` (paired), ``same`` (rounds whose attempts were the same to the end), ``ended`` (rounds where
-    one run stopped where the other went on), ``diverged``, ``a_held`` and ``b_held`` at the first differing
-    attempt, ``a_only`` and ``b_only`` (the discordant pairs) and ``p`` (the two-sided sign test of the discordant
-    pairs; None without any). Raises :class:`ConfigError` when the folders are not on the same scenes."""
+    Raises :class:`ConfigError` when the folders are not on the same scenes."""
     from scipy.stats import binomtest
 
     sa, sb = (json.loads((Path(f) / "setting.json").read_text()) for f in (a, b))
@@ -526,36 +538,34 @@ def paired(a: Path, b: Path) -> dict:
             raise ConfigError(f"--compare: {a} and {b} are not on the same scenes ({k}: {sa.get(k)!r} against "
                               f"{sb.get(k)!r}); pair runs made with the same --seed, --objects and objects")
     ra, rb = _load_rounds(Path(a)), _load_rounds(Path(b))
-    out = dict(rounds=0, same=0, ended=0, diverged=0, a_held=0, b_held=0, a_only=0, b_only=0, p=None)
-    for i in sorted(set(ra) & set(rb)):
+    common = sorted(set(ra) & set(rb))
+    same = ended = 0
+    held: list[tuple[bool, bool]] = []   # (A, B) at each round's first differing attempt
+    for i in common:
         xa, xb = ra[i].attempt_rows, rb[i].attempt_rows
         ka, kb = [_attempt_key(x) for x in xa], [_attempt_key(x) for x in xb]
-        out["rounds"] += 1
         k = next((k for k, (p, q) in enumerate(zip(ka, kb)) if p != q or p is None), min(len(ka), len(kb)))
         if k == len(ka) == len(kb):
-            out["same"] += 1
+            same += 1
         elif k == min(len(ka), len(kb)):
-            out["ended"] += 1  # one run ended the round where the other went on, on the same scene
+            ended += 1  # one run ended the round where the other went on, on the same scene
         elif ka[k] is not None and kb[k] is not None:  # else no diagnostics to pair them by
-            out["diverged"] += 1
-            ha, hb = bool(xa[k].success), bool(xb[k].success)
-            out["a_held"] += ha
-            out["b_held"] += hb
-            out["a_only"] += ha and not hb
-            out["b_only"] += hb and not ha
-    n = out["a_only"] + out["b_only"]
-    if n:
-        out["p"] = float(binomtest(out["b_only"], n, 0.5).pvalue)
-    return out
+            held.append((bool(xa[k].success), bool(xb[k].success)))
+    a_only = sum(x and not y for x, y in held)
+    b_only = sum(y and not x for x, y in held)
+    p = float(binomtest(b_only, a_only + b_only, 0.5).pvalue) if a_only + b_only else None
+    return Pairing(rounds=len(common), same=same, ended=ended, diverged=len(held),
+                   a_held=sum(x for x, _ in held), b_held=sum(y for _, y in held), a_only=a_only, b_only=b_only,
+                   p=p)
 
 
-def paired_md(a: Path, b: Path, d: dict) -> str:
+def paired_md(a: Path, b: Path, d: Pairing) -> str:
     """:func:`paired` in words, A the first folder and B the second."""
-    p = "n/a" if d["p"] is None else f"{d['p']:.2f}"
-    return (f"Paired on the same scenes, A = {Path(a).name}, B = {Path(b).name} ({d['rounds']} rounds: "
-            f"{d['same']} the same to the end, {d['ended']} ended by one where the other went on): at the first "
-            f"attempt that differs ({d['diverged']} rounds) A held {d['a_held']} and B {d['b_held']}; held by A "
-            f"alone {d['a_only']}, by B alone {d['b_only']} (sign test p = {p}).")
+    p = "n/a" if d.p is None else f"{d.p:.2f}"
+    return (f"Paired on the same scenes, A = {Path(a).name}, B = {Path(b).name} ({d.rounds} rounds: "
+            f"{d.same} the same to the end, {d.ended} ended by one where the other went on): at the first "
+            f"attempt that differs ({d.diverged} rounds) A held {d.a_held} and B {d.b_held}; held by A "
+            f"alone {d.a_only}, by B alone {d.b_only} (sign test p = {p}).")
 
 
 #: Object counts of the paper's Fig. 7 (left).

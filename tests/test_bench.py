@@ -196,9 +196,9 @@ def test_two_runs_on_the_same_scenes_are_paired_at_the_first_attempt_that_differ
                      [att(1, 0.03, True), att(2, 0.04, True)],
                      [att(1, 0.03, True)]])
     d = paired(a, b)
-    assert (d["rounds"], d["same"], d["ended"], d["diverged"]) == (5, 1, 1, 3)
-    assert (d["a_held"], d["b_held"], d["a_only"], d["b_only"]) == (1, 3, 0, 2)
-    assert d["p"] == pytest.approx(0.5)   # two discordant pairs, both B's
+    assert (d.rounds, d.same, d.ended, d.diverged) == (5, 1, 1, 3)
+    assert (d.a_held, d.b_held, d.a_only, d.b_only) == (1, 3, 0, 2)
+    assert d.p == pytest.approx(0.5)   # two discordant pairs, both B's
     assert "at the first attempt that differs (3 rounds) A held 1 and B 3" in compare([a, b])
     # Runs on other scenes are not paired: compare shows the figures only, paired() says why.
     other = folder("c", [same], seed=1)

@@ -210,6 +210,12 @@ class PerceptionConfig(_Section):
                            "whose sides lean out of the friction cone; false: every side is taken as vertical. "
                            "For parts with sloped sides (docs/own-objects.md): fewer grasps that slip, more rounds "
                            "that end with no grasp")
+    follow_slopes: bool = Field(
+        False, description="rim couples (perception/edge_contacts.py): measure a rim's drop down the surface the "
+                           "camera sees outward of it while it keeps falling, so a contact on a rounded part's "
+                           "flank (a ball, a lying cylinder) goes as deep as on a vertical side, near its widest "
+                           "line; false: the drop within the rim's 8 mm neighbourhood, which puts such contacts "
+                           "just below the pixel, high on the part")
     max_contact_depth: float = Field(
         0.02, gt=0.003, le=0.06,
         description="rim couples (perception/edge_contacts.py): the deepest a contact sits below its rim, m (half "

@@ -10,6 +10,15 @@ parallel gripper close on exactly those sides. This rule infers them from the 2.
    side's outward normal. The contact sits on that side, ``depth`` below the rim:
    ``depth = clip(min(drop / 2, drop - FINGER_TIP_CLEARANCE), 0, cfg.max_contact_depth)``; rims with a drop too small
    for a finger tip to pass below the contact are dropped.
+   **Slopes** (``cfg.follow_slopes``): on a rounded part (a ball, a lying cylinder) pixels high up its flank are
+   rims too, because its surface falls more than ``MIN_DROP`` within ``EDGE_RADIUS``; measured within that
+   disc, their drop is a few millimetres of the flank, so their contacts sit just below them, high on the part,
+   where its side leans far from vertical and a squeeze slips (and the height ranking tries them first). With
+   the option the drop is measured down the surface the camera sees: from the rim pixel outward along ``o``
+   while each next pixel is lower (by more than ``SLOPE_STEP``), to the lowest one reached, as far as
+   ``SLOPE_REACH`` rim radii. A flank's contact then goes as deep as a vertical side's, near a ball's widest
+   line, and out to where the camera last saw the surface at or above it (else it would sit inside the part,
+   the pads opened too narrow); a flat top's edge, where the surface drops at once, keeps its drop and place.
    **Side slope** (``cfg.side_slope``): where the camera sees the side (it leans outward as it goes down: a
    cone, a chamfer, a wedge's face), the depth image says how much. From the rim pixel outward along ``o``, the
    surface crosses the height band ``SLOPE_BAND`` above and below the contact (each crossing interpolated
@@ -67,11 +76,17 @@ SLOPE_BAND = 0.006
 MIN_SLOPE_BAND = 0.004
 #: How far (in rim radii) the slope measurement looks outward from the rim pixel.
 SLOPE_REACH = 3
+#: Slopes (``cfg.follow_slopes``): a walk down the surface outward of a rim goes on over steps down of more than
+#: this (m; the depth noise of a flat surface between neighbouring pixels is about this).
+SLOPE_STEP = 0.001
+#: ... and a contact sits at least this far (m) below the foot of the slope seen (a ball's widest line is within a
+#: pixel or so below the last pixel the camera sees of its flank).
+FOOT_DEPTH = 0.003
 #: A contact's side lean is the mean of the readings of the contacts within this distance (m).
 SLOPE_RADIUS = 0.006
 
 
-def contact_depth(drop: np.ndarray, max_depth: float = MAX_DEPTH) -> np.ndarray:
+def contact_depth(drop: np.ndarray, max_depth: float | np.ndarray = MAX_DEPTH) -> np.ndarray:
     """How deep below the rim (m) the contact sits, for the rim's drop (m): half the drop, leaving the finger tip
     its clearance, at most ``max_depth`` (rims with less than ``MIN_DEPTH`` are not used)."""
     return np.minimum(np.minimum(drop / 2, drop - FINGER_TIP_CLEARANCE), max_depth)
@@ -145,18 +160,14 @@ def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry, k: int | None 
     return pts, out, drop[rim], np.column_stack([rr + r0, cc + c0])
 
 
-def side_tilts(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, drop: np.ndarray, pixels: np.ndarray,
-               reach_px: int, max_depth: float = MAX_DEPTH) -> np.ndarray:
-    """The lean from vertical (rad, >= 0) of the side below each rim point at its contact's height (module doc,
-    *Side slope*): ``pts``, ``out``, ``drop`` and ``pixels`` as :func:`rim_points` gives them; the surface is
-    read along ``out`` up to ``reach_px`` pixels from the rim pixel."""
-    m = len(pts)
-    tilt = np.zeros(m)
-    if m == 0:
-        return tilt
+def _outward_samples(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, pixels: np.ndarray, reach_px: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The bin's surface read outward from each rim pixel along its ``out``, one sample per pixel up to
+    ``reach_px``: (points (M, reach_px + 1, 3), NaN where invalid, sample 0 the rim point itself; their image
+    rows and cols (M, reach_px + 1))."""
     K = frame.intrinsics
     # The outward direction in the image: the camera's view of it (a camera above the bin sees xy nearly
-    # undistorted); the run along it is measured on the base-frame points themselves.
+    # undistorted); runs along it are measured on the base-frame points themselves.
     R_cb = np.asarray(frame.T_base_camera, dtype=np.float64)[:3, :3].T
     oc = out @ R_cb.T
     du, dv = oc[:, 0] * K.fx, oc[:, 1] * K.fy
@@ -167,11 +178,25 @@ def side_tilts(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, drop: np.ndar
     cols = np.clip(np.rint(pixels[:, 1:] + du[:, None] * steps[None, :]).astype(np.int64), 0, K.width - 1)
     r0, r1, c0, c1 = int(rows.min()), int(rows.max()) + 1, int(cols.min()), int(cols.max()) + 1
     G = depth_to_grid(frame.depth, K, frame.T_base_camera, (r0, r1, c0, c1))
-    S = G[rows - r0, cols - c0]                                   # (M, steps, 3), NaN where invalid
-    S[:, 0] = pts                                                 # the rim pixel itself
+    S = G[rows - r0, cols - c0]
+    S[:, 0] = pts
+    return S, rows, cols
+
+
+def side_tilts(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, drop: np.ndarray, pixels: np.ndarray,
+               reach_px: int, max_depth: float = MAX_DEPTH, depth: np.ndarray | None = None) -> np.ndarray:
+    """The lean from vertical (rad, >= 0) of the side below each rim point at its contact's height (module doc,
+    *Side slope*): ``pts``, ``out``, ``drop`` and ``pixels`` as :func:`rim_points` gives them; the surface is
+    read along ``out`` up to ``reach_px`` pixels from the rim pixel. The contacts sit ``depth`` below the
+    points, :func:`contact_depth` of ``drop`` when not given."""
+    m = len(pts)
+    tilt = np.zeros(m)
+    if m == 0:
+        return tilt
+    S, _, _ = _outward_samples(frame, pts, out, pixels, reach_px)   # (M, steps, 3)
     z = S[..., 2]
     run = np.einsum("msk,mk->ms", S[..., :2] - pts[:, None, :2], out[:, :2])
-    zc = pts[:, 2] - contact_depth(drop, max_depth)
+    zc = pts[:, 2] - (contact_depth(drop, max_depth) if depth is None else depth)
     hi = np.minimum(zc + SLOPE_BAND, pts[:, 2])
     lo = np.maximum(zc - SLOPE_BAND, pts[:, 2] - drop + 0.001)
     valid = np.isfinite(z)
@@ -207,6 +232,57 @@ def side_tilts(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, drop: np.ndar
     return np.nan_to_num(tilt, nan=0.0)
 
 
+def slope_contacts(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, drop: np.ndarray, pixels: np.ndarray,
+                   reach_px: int, floor_z: float, max_depth: float | np.ndarray = MAX_DEPTH
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each rim point's contact placed on the surface the camera sees outward of it (module doc, *Slopes*):
+    (points, drops, depths below the points). From the rim pixel outward along ``out``, up to ``reach_px``
+    pixels, the walk goes on while each sample is lower than the one before by more than ``SLOPE_STEP``, or the
+    two steps it is one of fall by twice that, an edge's drop not counted (a missing pixel, or one read twice,
+    is skipped). The drop is to
+    the lowest of the walk or of the rim's own neighbourhood (``drop``), never below ``floor_z``; the contact
+    sits :func:`contact_depth` of it below the rim (``max_depth`` as there), but no higher than ``FOOT_DEPTH``
+    below the foot of the slope (the lowest sample walked more than ``MIN_DROP`` above that lowest surface, less
+    the fall from the sample before it) and no lower than ``FINGER_TIP_CLEARANCE`` above that surface. The point keeps its height and takes the plane
+    position of the farthest sample walked that is still at or above its contact."""
+    m = len(pts)
+    if m == 0:
+        return pts, drop, np.zeros(0)
+    S, rows, cols = _outward_samples(frame, pts, out, pixels, reach_px)
+    z = S[..., 2]
+    valid = np.isfinite(z)
+    # A missing pixel reads as the last valid one before it (sample 0, the rim pixel, is valid) and neither ends
+    # the walk nor goes on with it; nor does the same pixel read twice (a diagonal walk rounds to it).
+    idx = np.maximum.accumulate(np.where(valid, np.arange(z.shape[1])[None, :], 0), axis=1)
+    ar = np.arange(m)
+    zv = z[ar[:, None], idx]
+    again = (rows[:, 1:] == rows[:, :-1]) & (cols[:, 1:] == cols[:, :-1])
+    # A step goes down when it falls, or the two steps it is one of fall twice as much, an edge's drop (more than
+    # MIN_DROP) not counted (one noisy pixel on a slope does not end the walk; a flat step before an edge does).
+    fall = zv[:, :-1] - zv[:, 1:]
+    slope = np.where(fall > MIN_DROP, 0.0, fall)
+    pair = slope[:, :-1] + slope[:, 1:]
+    no = np.full((m, 1), -np.inf)
+    down = ((fall > SLOPE_STEP) | (np.concatenate([no, pair], axis=1) > 2 * SLOPE_STEP)
+            | (np.concatenate([pair, no], axis=1) > 2 * SLOPE_STEP) | ~valid[:, 1:] | again)
+    walked = np.concatenate([np.ones((m, 1), dtype=bool), np.logical_and.accumulate(down, axis=1)], axis=1)
+    low = np.where(walked, zv, np.inf).min(axis=1)
+    lowest = np.maximum(np.minimum(pts[:, 2] - drop, low), floor_z)
+    drop = pts[:, 2] - lowest
+    flank = walked & valid & (z > (lowest + MIN_DROP)[:, None])              # sample 0 always is
+    # The last sample seen of the flank, less the fall into it: beyond it the surface goes on down at least as
+    # steeply for a pixel before the camera loses it.
+    two = np.sort(np.where(flank, z, np.inf), axis=1)[:, :2]
+    foot = np.where(np.isfinite(two[:, 1]), 2 * two[:, 0] - two[:, 1], two[:, 0])
+    zc = np.maximum(np.minimum(pts[:, 2] - contact_depth(drop, max_depth), foot - FOOT_DEPTH),
+                    lowest + FINGER_TIP_CLEARANCE)
+    above = walked & valid & (z >= zc[:, None])
+    far = z.shape[1] - 1 - np.argmax(above[:, ::-1], axis=1)     # sample 0 always qualifies
+    moved = pts.copy()
+    moved[:, :2] = S[ar, far, :2]
+    return moved, drop, pts[:, 2] - zc
+
+
 def smooth_over_side(contacts: np.ndarray, values: np.ndarray, radius: float = SLOPE_RADIUS) -> np.ndarray:
     """Each value replaced by the mean over the contacts within ``radius`` (m) of its own: the lean is a property
     of a patch of the side, and one pixel's noise would otherwise let the least-leaning reading of a cone pass."""
@@ -238,7 +314,11 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
         dist, _ = cKDTree(near[:, :2]).query(pts[:, :2], distance_upper_bound=near_radius)
         close = np.isfinite(dist)
         pts, out, drop, px = pts[close], out[close], drop[close], px[close]
-    depth = contact_depth(drop, cfg.max_contact_depth)
+    if cfg.follow_slopes:
+        pts, drop, depth = slope_contacts(frame, pts, out, drop, px, SLOPE_REACH * k, bin.floor_z,
+                                          cfg.max_contact_depth)
+    else:
+        depth = contact_depth(drop, cfg.max_contact_depth)
     keep = depth >= MIN_DEPTH
     pts, out, depth, drop, px = pts[keep], out[keep], depth[keep], drop[keep], px[keep]
     if len(pts) > MAX_RIM_POINTS:
@@ -287,7 +367,7 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
         used = np.unique(np.concatenate([I, J]))
         tilt = np.zeros(n)
         tilt[used] = smooth_over_side(c[used], side_tilts(frame, pts[used], out[used], drop[used], px[used],
-                                                          SLOPE_REACH * k, cfg.max_contact_depth))
+                                                          SLOPE_REACH * k, depth=depth[used]))
         elev = np.arcsin(np.clip(dz, -1.0, 1.0))
         half = math.atan(cfg.friction)
         lean = (np.abs(elev + tilt[I]) <= half) & (np.abs(elev - tilt[J]) <= half)

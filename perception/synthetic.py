@@ -31,6 +31,14 @@ class CylinderY:
 
 
 @dataclass(frozen=True)
+class Sphere:
+    """Sphere of radius ``r`` about ``center`` (base frame)."""
+
+    center: tuple[float, float, float]
+    r: float
+
+
+@dataclass(frozen=True)
 class Polytope:
     """Convex polytope, base frame: the points ``p`` with ``n . p <= c`` for every plane ``(nx, ny, nz, c)``."""
 
@@ -68,7 +76,7 @@ def top_down_pose(x: float, y: float, height: float, yaw: float = 0.0) -> np.nda
 
 def render_depth(intrinsics: CameraIntrinsics, T_base_camera: np.ndarray, floor_z: float | None = 0.0,
                  boxes: tuple[Box, ...] = (), cylinders: tuple[CylinderY, ...] = (),
-                 polytopes: tuple[Polytope, ...] = (), noise_std: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
+                 polytopes: tuple[Polytope, ...] = (), spheres: tuple[Sphere, ...] = (), noise_std: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
     """Metric depth (float32, along the optical axis) of the scene; 0 where a ray hits nothing."""
     h, w = intrinsics.height, intrinsics.width
     cols, rows = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
@@ -99,6 +107,13 @@ def render_depth(intrinsics: CameraIntrinsics, T_base_camera: np.ndarray, floor_
             y = o[1] + t * d[:, 1]
             hit = (disc >= 0) & (t > 0) & (y >= cy.y0) & (y <= cy.y1)
             best = np.where(hit, np.minimum(best, t), best)
+        for sp in spheres:
+            oc = o - np.asarray(sp.center, dtype=np.float64)
+            a = np.einsum("ij,ij->i", d, d)
+            b = 2 * (d @ oc)
+            disc = b * b - 4 * a * (oc @ oc - sp.r ** 2)
+            t = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
+            best = np.where((disc >= 0) & (t > 0), np.minimum(best, t), best)
         for poly in polytopes:
             enter = np.zeros(d.shape[0])
             leave = np.full(d.shape[0], np.inf)

@@ -11,7 +11,7 @@ from cell.config import (BinConfig, CameraConfig, GripperConfig, PerceptionConfi
 from cell.types import PGATile, RGBDFrame
 from perception.cloud import crop_to_bin, depth_to_points
 from perception.edge_contacts import EDGE_RADIUS, FINGER_TIP_CLEARANCE, find_edge_contacts
-from perception.synthetic import Box, render_depth, top_down_pose
+from perception.synthetic import Box, Sphere, render_depth, top_down_pose
 
 BIN = BinConfig().geometry()
 CFG = PerceptionConfig()
@@ -213,3 +213,43 @@ def test_the_relaxed_last_search_takes_a_leaning_side_rather_than_none():
     assert sum(abs(g.baseline[0]) > 0.9 for g in relaxed) > 10
     # The cell's own setting is left as it was.
     assert planner.cfg.perception.side_slope
+
+
+def _ball(r: float, noise: float):
+    intr = default_intrinsics(CameraConfig())
+    T = top_down_pose(0.7, 0.0, 1.0)
+    depth = render_depth(intr, T, 0.0, spheres=(Sphere((0.7, 0.0, r), r),), noise_std=noise,
+                         rng=np.random.default_rng(3))
+    frame = RGBDFrame(np.zeros((intr.height, intr.width, 3), np.uint8), depth, intr, T, 0.0)
+    pts, _ = depth_to_points(depth, intr, T)
+    tile = PGATile(index=0, row0=180, col0=260, row1=300, col1=380, score=1.0, n_couples=10)
+    return frame, tile, pts[crop_to_bin(pts, BIN)]
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.001])
+def test_on_a_balls_flank_the_drop_is_measured_down_the_slope(noise):
+    # A 79 mm ball on the floor. Pixels high on its flank are rims (the surface falls 8 mm within EDGE_RADIUS);
+    # their drop measured within that disc is small, so their contacts sit just below them, more than 20 mm
+    # above the ball's centre, where its side leans more than 30 deg from vertical.
+    r = 0.0395
+    frame, tile, scene = _ball(r, noise)
+
+    def above_centre(cs):
+        return np.concatenate([cs.points[:, 2], cs.partners[:, 2]]) - r
+
+    assert above_centre(find_edge_contacts(frame, tile, scene, BIN, CFG, GRIP)).max() > 0.02
+    # Measured down the slope, every contact sits within 14 mm of the widest line (a lean under 21 deg, the
+    # friction angle of mu = 0.4) or below, half of them within 3 mm.
+    slopes = find_edge_contacts(frame, tile, scene, BIN, CFG.model_copy(update={"follow_slopes": True}), GRIP)
+    assert len(slopes) > 100
+    assert above_centre(slopes).max() < 0.014
+    assert abs(np.median(above_centre(slopes))) < 0.003
+
+
+def test_a_flat_tops_edge_keeps_its_drop_when_slopes_are_followed():
+    frame, tile, scene = _scene()
+    plain = find_edge_contacts(frame, tile, scene, BIN, CFG, GRIP)
+    slopes = find_edge_contacts(frame, tile, scene, BIN, CFG.model_copy(update={"follow_slopes": True}), GRIP)
+    assert len(plain) > 10
+    np.testing.assert_array_equal(slopes.points, plain.points)
+    np.testing.assert_array_equal(slopes.partners, plain.partners)

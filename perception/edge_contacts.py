@@ -16,9 +16,11 @@ parallel gripper close on exactly those sides. This rule infers them from the 2.
    where its side leans far from vertical and a squeeze slips (and the height ranking tries them first). With
    the option the drop is measured down the surface the camera sees: from the rim pixel outward along ``o``
    while each next pixel is lower (by more than ``SLOPE_STEP``), to the lowest one reached, as far as
-   ``SLOPE_REACH`` rim radii. A flank's contact then goes as deep as a vertical side's, near a ball's widest
-   line, and out to where the camera last saw the surface at or above it (else it would sit inside the part,
-   the pads opened too narrow); a flat top's edge, where the surface drops at once, keeps its drop and place.
+   ``SLOPE_REACH`` rim radii (:func:`slope_contacts`). A flank's contact then goes as deep as a vertical
+   side's, but no higher than just below the last pixel seen of the flank (near a ball's widest line), and out
+   to where the camera last saw the surface at or above it (else it would sit inside the part, the pads opened
+   too narrow); a flat top's edge, where the surface drops at once, keeps its drop and place. On a part whose
+   flat faces slope all the way down (a pyramid) the contacts then land on those faces, and slip.
    **Side slope** (``cfg.side_slope``): where the camera sees the side (it leans outward as it goes down: a
    cone, a chamfer, a wedge's face), the depth image says how much. From the rim pixel outward along ``o``, the
    surface crosses the height band ``SLOPE_BAND`` above and below the contact (each crossing interpolated
@@ -236,15 +238,17 @@ def slope_contacts(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, drop: np.
                    reach_px: int, floor_z: float, max_depth: float | np.ndarray = MAX_DEPTH
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each rim point's contact placed on the surface the camera sees outward of it (module doc, *Slopes*):
-    (points, drops, depths below the points). From the rim pixel outward along ``out``, up to ``reach_px``
-    pixels, the walk goes on while each sample is lower than the one before by more than ``SLOPE_STEP``, or the
-    two steps it is one of fall by twice that, an edge's drop not counted (a missing pixel, or one read twice,
-    is skipped). The drop is to
-    the lowest of the walk or of the rim's own neighbourhood (``drop``), never below ``floor_z``; the contact
-    sits :func:`contact_depth` of it below the rim (``max_depth`` as there), but no higher than ``FOOT_DEPTH``
-    below the foot of the slope (the lowest sample walked more than ``MIN_DROP`` above that lowest surface, less
-    the fall from the sample before it) and no lower than ``FINGER_TIP_CLEARANCE`` above that surface. The point keeps its height and takes the plane
-    position of the farthest sample walked that is still at or above its contact."""
+    (points, drops, depths below the points).
+
+    From the rim pixel outward along ``out``, up to ``reach_px`` pixels, the walk goes on while each sample is
+    lower than the one before by more than ``SLOPE_STEP``, or the two steps it is one of fall by twice that, an
+    edge's drop not counted (a missing pixel, or one read twice, is skipped). The drop is to the lowest of the
+    walk or of the rim's own neighbourhood (``drop``), never below ``floor_z``. The contact sits
+    :func:`contact_depth` of it below the rim (``max_depth`` as there), but no higher than ``FOOT_DEPTH`` below
+    the foot of the slope (the lowest sample walked more than ``MIN_DROP`` above that lowest surface, less the
+    fall from the sample before it) and no lower than ``FINGER_TIP_CLEARANCE`` above that surface. The point
+    keeps its height and takes the plane position of the farthest sample walked still at or above its contact.
+    """
     m = len(pts)
     if m == 0:
         return pts, drop, np.zeros(0)

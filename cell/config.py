@@ -216,6 +216,12 @@ class PerceptionConfig(_Section):
                            "flank (a ball, a lying cylinder) goes as deep as on a vertical side, near its widest "
                            "line; false: the drop within the rim's 8 mm neighbourhood, which puts such contacts "
                            "just below the pixel, high on the part")
+    contacts_to_side: bool = Field(
+        False, description="rim couples (perception/edge_contacts.py): move each contact out along its rim's "
+                           "outward direction to the last pixel the camera sees at or above the contact's height "
+                           "(a flat top's edge, a sloped side at that height), so the couple's width is the part's "
+                           "and the pads open outside its sides; false: the contact stays below its rim pixel, up "
+                           "to 8 mm inside the edge")
     max_contact_depth: float = Field(
         0.02, gt=0.003, le=0.06,
         description="rim couples (perception/edge_contacts.py): the deepest a contact sits below its rim, m (half "

@@ -21,6 +21,12 @@ parallel gripper close on exactly those sides. This rule infers them from the 2.
    to where the camera last saw the surface at or above it (else it would sit inside the part, the pads opened
    too narrow); a flat top's edge, where the surface drops at once, keeps its drop and place. On a part whose
    flat faces slope all the way down (a pyramid) the contacts then land on those faces, and slip.
+   **To the side** (``cfg.contacts_to_side``): a rim pixel is any pixel within ``EDGE_RADIUS`` of the drop, so a
+   contact below one inside a flat top's edge sits inside the part, up to 8 mm from its side: the couple's width
+   is the part's less up to 16 mm, and the pads, opened ``approach_clearance`` outside the contacts, come down
+   that much closer to the part. With the option each contact moves out along ``o`` to the last pixel the camera
+   sees at or above the contact's height (the top's edge, or a sloped side at that height), within
+   ``SLOPE_REACH`` rim radii.
    **Side slope** (``cfg.side_slope``): where the camera sees the side (it leans outward as it goes down: a
    cone, a chamfer, a wedge's face), the depth image says how much. From the rim pixel outward along ``o``, the
    surface crosses the height band ``SLOPE_BAND`` above and below the contact (each crossing interpolated
@@ -287,6 +293,27 @@ def slope_contacts(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, drop: np.
     return moved, drop, pts[:, 2] - zc
 
 
+def contacts_to_side(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, pixels: np.ndarray, depth: np.ndarray,
+                     reach_px: int) -> np.ndarray:
+    """Each rim point moved out along ``out`` to the side the camera sees at its contact's height, ``depth``
+    below it (module doc, *To the side*): the farthest of the samples up to ``reach_px`` pixels out that are all,
+    from the rim pixel on, at or above the contact (a missing pixel is skipped); its height is the rim's."""
+    m = len(pts)
+    if m == 0:
+        return pts
+    S, _, _ = _outward_samples(frame, pts, out, pixels, reach_px)
+    z = S[..., 2]
+    valid = np.isfinite(z)
+    idx = np.maximum.accumulate(np.where(valid, np.arange(z.shape[1])[None, :], 0), axis=1)
+    ar = np.arange(m)
+    zv = z[ar[:, None], idx]
+    on = np.logical_and.accumulate(zv >= (pts[:, 2] - depth)[:, None], axis=1)   # sample 0 always is
+    far = idx[ar, on.shape[1] - 1 - np.argmax(on[:, ::-1], axis=1)]
+    moved = pts.copy()
+    moved[:, :2] = S[ar, far, :2]
+    return moved
+
+
 def smooth_over_side(contacts: np.ndarray, values: np.ndarray, radius: float = SLOPE_RADIUS) -> np.ndarray:
     """Each value replaced by the mean over the contacts within ``radius`` (m) of its own: the lean is a property
     of a patch of the side, and one pixel's noise would otherwise let the least-leaning reading of a cone pass."""
@@ -325,6 +352,8 @@ def find_edge_contacts(frame: RGBDFrame, tile: PGATile, scene_points: np.ndarray
         depth = contact_depth(drop, cfg.max_contact_depth)
     keep = depth >= MIN_DEPTH
     pts, out, depth, drop, px = pts[keep], out[keep], depth[keep], drop[keep], px[keep]
+    if cfg.contacts_to_side:
+        pts = contacts_to_side(frame, pts, out, px, depth, SLOPE_REACH * k)
     if len(pts) > MAX_RIM_POINTS:
         sel = np.linspace(0, len(pts) - 1, MAX_RIM_POINTS).round().astype(int)
         pts, out, depth, drop, px = pts[sel], out[sel], depth[sel], drop[sel], px[sel]

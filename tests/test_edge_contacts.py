@@ -253,3 +253,19 @@ def test_a_flat_tops_edge_keeps_its_drop_when_slopes_are_followed():
     assert len(plain) > 10
     np.testing.assert_array_equal(slopes.points, plain.points)
     np.testing.assert_array_equal(slopes.partners, plain.partners)
+
+
+def test_contacts_to_side_put_the_couple_on_the_boxs_sides():
+    frame, tile, scene = _scene()
+    # Below rim pixels up to EDGE_RADIUS inside the top's edges, the couples are narrower than the 40 mm box.
+    inside = find_edge_contacts(frame, tile, scene, BIN, CFG, GRIP)
+    assert np.median(inside.widths) < 0.036
+    cs = find_edge_contacts(frame, tile, scene, BIN, CFG.model_copy(update={"contacts_to_side": True}), GRIP)
+    assert len(cs) > 10
+    # Moved out to the last pixel at the contact's height: the sides themselves (within a pixel), at the same
+    # height as before.
+    for p in (cs.points, cs.partners):
+        x = p[:, 0]
+        assert np.all((np.abs(x - X0) < 0.0015) | (np.abs(x - X1) < 0.0015))
+        assert np.all((p[:, 2] <= TOP - 0.01) & (p[:, 2] >= TOP - 0.0201))
+    assert np.all(np.abs(cs.widths - (X1 - X0)) < 0.003)

@@ -191,6 +191,14 @@ def _outward_samples(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, pixels:
     return S, rows, cols
 
 
+def _filled(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Heights read outward (M, K), NaN where invalid: (valid, the index of the last valid sample at or before
+    each, the heights with each missing pixel read as that one). Sample 0, the rim pixel, is valid."""
+    valid = np.isfinite(z)
+    idx = np.maximum.accumulate(np.where(valid, np.arange(z.shape[1])[None, :], 0), axis=1)
+    return valid, idx, z[np.arange(z.shape[0])[:, None], idx]
+
+
 def side_tilts(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, drop: np.ndarray, pixels: np.ndarray,
                reach_px: int, max_depth: float = MAX_DEPTH, depth: np.ndarray | None = None) -> np.ndarray:
     """The lean from vertical (rad, >= 0) of the side below each rim point at its contact's height (module doc,
@@ -260,12 +268,10 @@ def slope_contacts(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, drop: np.
         return pts, drop, np.zeros(0)
     S, rows, cols = _outward_samples(frame, pts, out, pixels, reach_px)
     z = S[..., 2]
-    valid = np.isfinite(z)
-    # A missing pixel reads as the last valid one before it (sample 0, the rim pixel, is valid) and neither ends
-    # the walk nor goes on with it; nor does the same pixel read twice (a diagonal walk rounds to it).
-    idx = np.maximum.accumulate(np.where(valid, np.arange(z.shape[1])[None, :], 0), axis=1)
+    valid, idx, zv = _filled(z)
     ar = np.arange(m)
-    zv = z[ar[:, None], idx]
+    # A missing pixel neither ends the walk nor goes on with it; nor does the same pixel read twice (a diagonal
+    # walk rounds to it).
     again = (rows[:, 1:] == rows[:, :-1]) & (cols[:, 1:] == cols[:, :-1])
     # A step goes down when it falls, or the two steps it is one of fall twice as much, an edge's drop (more than
     # MIN_DROP) not counted (one noisy pixel on a slope does not end the walk; a flat step before an edge does).
@@ -302,11 +308,8 @@ def contacts_to_side(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, pixels:
     if m == 0:
         return pts
     S, _, _ = _outward_samples(frame, pts, out, pixels, reach_px)
-    z = S[..., 2]
-    valid = np.isfinite(z)
-    idx = np.maximum.accumulate(np.where(valid, np.arange(z.shape[1])[None, :], 0), axis=1)
+    _, idx, zv = _filled(S[..., 2])
     ar = np.arange(m)
-    zv = z[ar[:, None], idx]
     on = np.logical_and.accumulate(zv >= (pts[:, 2] - depth)[:, None], axis=1)   # sample 0 always is
     far = idx[ar, on.shape[1] - 1 - np.argmax(on[:, ::-1], axis=1)]
     moved = pts.copy()

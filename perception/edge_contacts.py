@@ -94,7 +94,7 @@ FOOT_DEPTH = 0.003
 SLOPE_RADIUS = 0.006
 
 
-def contact_depth(drop: np.ndarray, max_depth: float | np.ndarray = MAX_DEPTH) -> np.ndarray:
+def contact_depth(drop: np.ndarray, max_depth: float = MAX_DEPTH) -> np.ndarray:
     """How deep below the rim (m) the contact sits, for the rim's drop (m): half the drop, leaving the finger tip
     its clearance, at most ``max_depth`` (rims with less than ``MIN_DEPTH`` are not used)."""
     return np.minimum(np.minimum(drop / 2, drop - FINGER_TIP_CLEARANCE), max_depth)
@@ -199,8 +199,17 @@ def _filled(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return valid, idx, z[np.arange(z.shape[0])[:, None], idx]
 
 
+def _moved_out(pts: np.ndarray, S: np.ndarray, reach: np.ndarray) -> np.ndarray:
+    """The points, each at the plane position of its farthest sample in ``S`` (M, K, 3) where ``reach`` (M, K)
+    holds (sample 0 always does), at its own height."""
+    far = reach.shape[1] - 1 - np.argmax(reach[:, ::-1], axis=1)
+    moved = pts.copy()
+    moved[:, :2] = S[np.arange(len(pts)), far, :2]
+    return moved
+
+
 def side_tilts(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, drop: np.ndarray, pixels: np.ndarray,
-               reach_px: int, max_depth: float = MAX_DEPTH, depth: np.ndarray | None = None) -> np.ndarray:
+               reach_px: int, depth: np.ndarray | None = None) -> np.ndarray:
     """The lean from vertical (rad, >= 0) of the side below each rim point at its contact's height (module doc,
     *Side slope*): ``pts``, ``out``, ``drop`` and ``pixels`` as :func:`rim_points` gives them; the surface is
     read along ``out`` up to ``reach_px`` pixels from the rim pixel. The contacts sit ``depth`` below the
@@ -212,13 +221,10 @@ def side_tilts(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, drop: np.ndar
     S, _, _ = _outward_samples(frame, pts, out, pixels, reach_px)   # (M, steps, 3)
     z = S[..., 2]
     run = np.einsum("msk,mk->ms", S[..., :2] - pts[:, None, :2], out[:, :2])
-    zc = pts[:, 2] - (contact_depth(drop, max_depth) if depth is None else depth)
+    zc = pts[:, 2] - (contact_depth(drop) if depth is None else depth)
     hi = np.minimum(zc + SLOPE_BAND, pts[:, 2])
     lo = np.maximum(zc - SLOPE_BAND, pts[:, 2] - drop + 0.001)
-    valid = np.isfinite(z)
-    # For each sample, the last valid one at or before it (the rim pixel, sample 0, is valid).
-    idx = np.where(valid, np.arange(z.shape[1])[None, :], 0)
-    last = np.maximum.accumulate(idx, axis=1)
+    valid, last, _ = _filled(z)   # last: for each sample, the last valid one at or before it
     ar = np.arange(m)
 
     def crossing(level):
@@ -249,7 +255,7 @@ def side_tilts(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, drop: np.ndar
 
 
 def slope_contacts(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, drop: np.ndarray, pixels: np.ndarray,
-                   reach_px: int, floor_z: float, max_depth: float | np.ndarray = MAX_DEPTH
+                   reach_px: int, floor_z: float, max_depth: float = MAX_DEPTH
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each rim point's contact placed on the surface the camera sees outward of it (module doc, *Slopes*):
     (points, drops, depths below the points).
@@ -268,8 +274,7 @@ def slope_contacts(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, drop: np.
         return pts, drop, np.zeros(0)
     S, rows, cols = _outward_samples(frame, pts, out, pixels, reach_px)
     z = S[..., 2]
-    valid, idx, zv = _filled(z)
-    ar = np.arange(m)
+    valid, _, zv = _filled(z)
     # A missing pixel neither ends the walk nor goes on with it; nor does the same pixel read twice (a diagonal
     # walk rounds to it).
     again = (rows[:, 1:] == rows[:, :-1]) & (cols[:, 1:] == cols[:, :-1])
@@ -292,11 +297,7 @@ def slope_contacts(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, drop: np.
     foot = np.where(np.isfinite(two[:, 1]), 2 * two[:, 0] - two[:, 1], two[:, 0])
     zc = np.maximum(np.minimum(pts[:, 2] - contact_depth(drop, max_depth), foot - FOOT_DEPTH),
                     lowest + FINGER_TIP_CLEARANCE)
-    above = walked & valid & (z >= zc[:, None])
-    far = z.shape[1] - 1 - np.argmax(above[:, ::-1], axis=1)     # sample 0 always qualifies
-    moved = pts.copy()
-    moved[:, :2] = S[ar, far, :2]
-    return moved, drop, pts[:, 2] - zc
+    return _moved_out(pts, S, walked & valid & (z >= zc[:, None])), drop, pts[:, 2] - zc
 
 
 def contacts_to_side(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, pixels: np.ndarray, depth: np.ndarray,
@@ -308,13 +309,8 @@ def contacts_to_side(frame: RGBDFrame, pts: np.ndarray, out: np.ndarray, pixels:
     if m == 0:
         return pts
     S, _, _ = _outward_samples(frame, pts, out, pixels, reach_px)
-    _, idx, zv = _filled(S[..., 2])
-    ar = np.arange(m)
-    on = np.logical_and.accumulate(zv >= (pts[:, 2] - depth)[:, None], axis=1)   # sample 0 always is
-    far = idx[ar, on.shape[1] - 1 - np.argmax(on[:, ::-1], axis=1)]
-    moved = pts.copy()
-    moved[:, :2] = S[ar, far, :2]
-    return moved
+    valid, _, zv = _filled(S[..., 2])
+    return _moved_out(pts, S, valid & np.logical_and.accumulate(zv >= (pts[:, 2] - depth)[:, None], axis=1))
 
 
 def smooth_over_side(contacts: np.ndarray, values: np.ndarray, radius: float = SLOPE_RADIUS) -> np.ndarray:

@@ -76,7 +76,8 @@ def top_down_pose(x: float, y: float, height: float, yaw: float = 0.0) -> np.nda
 
 def render_depth(intrinsics: CameraIntrinsics, T_base_camera: np.ndarray, floor_z: float | None = 0.0,
                  boxes: tuple[Box, ...] = (), cylinders: tuple[CylinderY, ...] = (),
-                 polytopes: tuple[Polytope, ...] = (), spheres: tuple[Sphere, ...] = (), noise_std: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
+                 polytopes: tuple[Polytope, ...] = (), spheres: tuple[Sphere, ...] = (), noise_std: float = 0.0,
+                 rng: np.random.Generator | None = None) -> np.ndarray:
     """Metric depth (float32, along the optical axis) of the scene; 0 where a ray hits nothing."""
     h, w = intrinsics.height, intrinsics.width
     cols, rows = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))

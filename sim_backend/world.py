@@ -341,13 +341,17 @@ class SimWorld:
         K = self.intrinsics
         near, far = 0.1, 3.0
         self._near, self._far = near, far
-        # OpenGL projection from pinhole intrinsics (principal point may be off centre).
+        # OpenGL projection from pinhole intrinsics (principal point may be off centre), for pybullet's
+        # TinyRenderer as it rasterises: each pixel is sampled at its corner and the rows come back flipped, so
+        # pixel (u, v) sees NDC (2u / w - 1, 1 - 2 (v + 1) / h). With these terms the pixel (u, v) sees the ray
+        # of the pinhole model at (u, v), the one perception back-projects it along (a box's top edges land
+        # where they are, not a pixel's half off in x and y: tests/test_sim_camera.py).
         w, h = K.width, K.height
         proj = np.zeros((4, 4))
         proj[0, 0] = 2 * K.fx / w
         proj[1, 1] = 2 * K.fy / h
-        proj[0, 2] = 1 - 2 * (K.cx + 0.5) / w
-        proj[1, 2] = 2 * (K.cy + 0.5) / h - 1
+        proj[0, 2] = 1 - 2 * K.cx / w
+        proj[1, 2] = 2 * (K.cy + 1) / h - 1
         proj[2, 2] = -(far + near) / (far - near)
         proj[2, 3] = -2 * far * near / (far - near)
         proj[3, 2] = -1

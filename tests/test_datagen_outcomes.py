@@ -40,7 +40,7 @@ def parts_cell(tmp_path_factory) -> dict:
 
 
 def _made_spec(cell: dict, **kw) -> DatagenSpec:
-    return _spec(seed=7, cell=cell, **kw)   # a seed whose scene of parts gives grasps that hold and some that do not
+    return _spec(seed=14, cell=cell, **kw)   # a seed whose scene of parts gives grasps that hold and one that does not
 
 
 @pytest.fixture(scope="module")

@@ -268,8 +268,10 @@ def test_a_mesh_wound_inside_out_is_rendered_as_the_solid_it_collides_as(tmp_pat
 @pytest.mark.parametrize("kind", ["example", "validation"])
 def test_every_example_part_is_rendered_where_it_collides(tmp_path, kind):
     """What the cell's camera sees of each part is its collision shape: along the camera's ray through each pixel
-    of the part, the rendered depth and pybullet's ray hit on the collision shape agree to 2 mm at the median. A
-    part wound inside out showed the camera its far faces, 15-25 mm away."""
+    of the part, the rendered depth and pybullet's ray hit on the collision shape agree to 5 mm at the median: the
+    shape's 1 mm collision margin, read along a ray that meets a steep face at a slant (3.6 mm on the validation
+    frustum's flank, which leans 16 deg from vertical). A part wound inside out showed the camera its far faces,
+    15-25 mm away. (Where the render sits against the pinhole model: tests/test_sim_camera.py.)"""
     from perception.cloud import depth_to_grid
     from sim_backend.example_parts import write_parts
     from sim_backend.world import SimWorld
@@ -292,7 +294,7 @@ def test_every_example_part_is_rendered_where_it_collides(tmp_path, kind):
                                    physicsClientId=w.client)
             gap = [np.linalg.norm(np.asarray(h[3]) - x) for h, x in zip(hits, seen) if h[0] == body]
             assert len(gap) > 0.9 * len(seen), part.name
-            assert np.median(gap) < 0.002, f"{part.name}: rendered {np.median(gap) * 1000:.1f} mm off its collision"
+            assert np.median(gap) < 0.005, f"{part.name}: rendered {np.median(gap) * 1000:.1f} mm off its collision"
             pb.removeBody(body, physicsClientId=w.client)
     finally:
         w.close()

@@ -224,6 +224,8 @@ def test_a_sim_run_keeps_banner_and_counters_on_screen(tmp_path, cols, rows):
     # the order it was drawn, so the clock never steps back.
     clocks = [float(x) for x in re.findall(r"t=\s*([\d.]+) s", raw)]
     gaps = np.diff(clocks)
-    assert clocks[-1] >= 3.0 and len(clocks) > 15 and gaps.min() >= 0.0 and gaps.max() < 2.0, clocks
+    # (How many frames a second depends on the machine's load: at least 1.5 on average; a view redrawn only at
+    # the cycles' ends would show one every few seconds.)
+    assert clocks[-1] >= 3.0 and len(clocks) > 1.5 * clocks[-1] and gaps.min() >= 0.0 and gaps.max() < 2.0, clocks
     # No stale copies of the view in the scrollback: at most the last frame, pushed up by the summary.
     assert sum("success rate" in ln and "│" in ln for ln in history) <= 1 + (cols >= 110), "\n".join(history)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from cell.config import CellConfig
+from perception.cloud import depth_to_points
 from sim_backend.world import SimWorld
 
 
@@ -24,10 +25,8 @@ def test_a_box_top_is_seen_where_it_is():
         for ox, oy in np.random.default_rng(1).uniform(-0.15, 0.15, size=(16, 2)):
             body = pb.createMultiBody(0, shape, -1, [cx + ox, cy + oy, cz + hz], physicsClientId=c)
             _, depth, seg = world.render()
-            v, u = np.nonzero(seg == body)
-            d = depth[v, u].astype(np.float64)
-            P = np.c_[(u - K.cx) / K.fx * d, (v - K.cy) / K.fy * d, d] @ T[:3, :3].T + T[:3, 3]
-            top = P[np.abs(P[:, 2] - (cz + 2 * hz)) < 1e-3]
+            P, _ = depth_to_points(depth, K, T, mask=seg == body)   # as perception back-projects it
+            top = P[np.abs(P[:, 2] - (cz + 2 * hz)) < 1e-3].astype(np.float64)
             assert len(top) > 100
             mid = (top[:, :2].min(axis=0) + top[:, :2].max(axis=0)) / 2
             offsets.append(mid - (cx + ox, cy + oy))

@@ -201,7 +201,10 @@ def _filled(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def _moved_out(pts: np.ndarray, S: np.ndarray, reach: np.ndarray) -> np.ndarray:
     """The points, each at the plane position of its farthest sample in ``S`` (M, K, 3) where ``reach`` (M, K)
-    holds (sample 0 always does), at its own height."""
+    holds, at its own height; sample 0, the rim point itself, counts as reached, so a point none of whose
+    samples reach stays where it is."""
+    reach = reach.copy()
+    reach[:, 0] = True
     far = reach.shape[1] - 1 - np.argmax(reach[:, ::-1], axis=1)
     moved = pts.copy()
     moved[:, :2] = S[np.arange(len(pts)), far, :2]

@@ -269,3 +269,18 @@ def test_contacts_to_side_put_the_couple_on_the_boxs_sides():
         assert np.all((np.abs(x - X0) < 0.0015) | (np.abs(x - X1) < 0.0015))
         assert np.all((p[:, 2] <= TOP - 0.01) & (p[:, 2] >= TOP - 0.0201))
     assert np.all(np.abs(cs.widths - (X1 - X0)) < 0.003)
+
+
+def test_a_rim_point_whose_samples_do_not_reach_stays_where_it_is():
+    from perception.edge_contacts import _moved_out
+    pts = np.array([[0.0, 0.0, 0.05], [1.0, 1.0, 0.05]])
+    S = np.zeros((2, 4, 3))
+    S[:, :, 0] = np.arange(4) * 0.001          # samples walk out along x
+    S[:, 0, :2] = pts[:, :2]                   # sample 0 is the rim point itself
+    reach = np.array([[True, True, False, True], [False, False, False, False]])
+    moved = _moved_out(pts, S, reach)
+    # The first goes to its farthest reached sample (a gap in the reach does not stop it); the second, reaching
+    # none, keeps its own place rather than taking the last sample's.
+    np.testing.assert_allclose(moved[0], [0.003, 0.0, 0.05])
+    np.testing.assert_allclose(moved[1], pts[1])
+    assert not reach[1].any()                  # the caller's mask is not changed

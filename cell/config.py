@@ -54,6 +54,12 @@ class GripperConfig(_Section):
                                           description="the pads open up to this far outside the contacts where the "
                                           "swept-gripper check finds room (then halfway), m; at most "
                                           "approach_clearance: always that")
+    sweep_side_tolerance: float = Field(
+        0.0, ge=0.0, le=0.01,
+        description="the swept-gripper check's boxes shrink by this much across the approach (their faces toward "
+                    "the contacts and beside the pads) against the bin cloud, m; along the approach they shrink by "
+                    "2 mm, for the noise of the surface below the finger tips (docs/benchmarks.md, The swept check "
+                    "across the approach)")
     room_first: bool = Field(False, description="of the clear grasps kept to try, those the swept-gripper check "
                              "finds room beside the pads for at approach_clearance_max go first, then halfway, then "
                              "the rest, in rank order within each; false: rank order alone (docs/benchmarks.md, "

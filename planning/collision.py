@@ -106,7 +106,9 @@ def sweep_collisions(grasps: tuple[Grasp, ...] | list[Grasp], scene_points: np.n
                      obstacles: np.ndarray | None = None) -> np.ndarray:
     """(K,) bool: True where the gripper, swept along grasp k's approach to it, meets an obstacle point.
 
-    ``tolerance`` shrinks the boxes a little (m) so sensor noise on the contact surface itself does not count;
+    ``tolerance`` shrinks the boxes along the approach (m), so sensor noise on the surface below the finger tips
+    does not count; across it they shrink by ``gripper.sweep_side_tolerance`` (default none: a point 1 mm inside a
+    pad's edge is an object the pad will come down on);
     the scene is thinned to one point per ``voxel`` (m) first (:func:`obstacle_cloud`; pass its result as
     ``obstacles`` to check several batches against one scene). Vectorised over grasps in chunks (float32).
     """
@@ -120,7 +122,9 @@ def sweep_collisions(grasps: tuple[Grasp, ...] | list[Grasp], scene_points: np.n
     rots = np.array([g.rotation for g in grasps], dtype=np.float32)  # (K, 3, 3), columns b, a x b, a
     boxes = np.array([gripper_boxes(gripper, g.width, g.opening) for g in grasps],
                      dtype=np.float32)  # (K, 4, 2, 3)
-    for obs, grow in ((scene, -tolerance), (walls.astype(np.float32), BIN_MARGIN)):
+    side = gripper.sweep_side_tolerance
+    for obs, grow in ((scene, np.array([-side, -side, -tolerance], dtype=np.float32)),
+                      (walls.astype(np.float32), np.full(3, BIN_MARGIN, dtype=np.float32))):
         grown = boxes.copy()
         grown[:, :, 0] -= grow
         grown[:, :, 1] += grow

@@ -177,3 +177,18 @@ def test_room_first_tries_the_grasps_with_room_beside_their_pads_first_in_rank_o
     # Only the kept grasps are reordered: with keep=2 the first two clear ones, the roomier first.
     two = clearance_step(grasps, scene, BIN, grip, keep=2, room_first=True)
     assert [g.contact[1] for g in two.grasps] == pytest.approx([grasps[i].contact[1] for i in (1, 0)])
+
+
+def test_a_point_just_inside_a_pads_edge_blocks_unless_a_side_tolerance_is_set():
+    box = box_surface((0.68, -0.02, 0.0), (0.72, 0.02, 0.05))
+    g = _top_down(0.70, 0.04)
+    inner = 0.02 + GRIP.approach_clearance            # the +x finger's inner face, from the grasp centre
+    # A neighbour's corner 1 mm inside the +x finger's box at its edge across the closing line, at the pads'
+    # height; and one 1 mm inside its inner face (the object's own side bulging out, as a rounded part does).
+    edge = np.array([[0.70 + inner + GRIP.finger_thickness / 2, GRIP.finger_width / 2 - 0.001, 0.03]])
+    face = np.array([[0.70 + inner + 0.001, 0.0, 0.03]])
+    loose = GRIP.model_copy(update={"sweep_side_tolerance": 0.002})
+    for p in (edge, face):
+        cloud = np.concatenate([box, p.astype(np.float32)])
+        assert collision.sweep_collisions([g], cloud, BIN, GRIP)[0]
+        assert not collision.sweep_collisions([g], cloud, BIN, loose)[0]

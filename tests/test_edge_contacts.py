@@ -10,7 +10,7 @@ from cell.config import (BinConfig, CameraConfig, GripperConfig, PerceptionConfi
                          default_intrinsics)
 from cell.types import PGATile, RGBDFrame
 from perception.cloud import crop_to_bin, depth_to_points
-from perception.edge_contacts import EDGE_RADIUS, FINGER_TIP_CLEARANCE, find_edge_contacts
+from perception.edge_contacts import EDGE_RADIUS, FINGER_TIP_CLEARANCE, _moved_out, find_edge_contacts
 from perception.synthetic import Box, Sphere, render_depth, top_down_pose
 
 BIN = BinConfig().geometry()
@@ -272,7 +272,6 @@ def test_contacts_to_side_put_the_couple_on_the_boxs_sides():
 
 
 def test_a_rim_point_whose_samples_do_not_reach_stays_where_it_is():
-    from perception.edge_contacts import _moved_out
     pts = np.array([[0.0, 0.0, 0.05], [1.0, 1.0, 0.05]])
     S = np.zeros((2, 4, 3))
     S[:, :, 0] = np.arange(4) * 0.001          # samples walk out along x

@@ -121,14 +121,18 @@ def run_in_pty(cols: int, rows: int, argv: list[str], stop_after_cycle_starts: b
     while it ran, the final screen, the scrollback, everything it wrote as text). With ``stop_after_cycle_starts``
     the operator's stop key is pressed while an early motion of a cycle runs, once the console's clock shows at least
     ``stop_not_before_s`` (so the run lasts about as long on a fast machine as on a slow one), or two clock seconds
-    after that when no sampled screen showed one."""
+    after that when no sampled screen showed one.
+
+    A thread drains the terminal as fast as the run writes, as a terminal emulator does; the emulation here (pyte,
+    pure Python, tens of milliseconds a frame at 200x50) runs beside it on whatever has arrived. Read and emulated
+    in one loop, the run's writes waited on the emulator, and the run's frame rate was the emulator's."""
     import fcntl
     import os
-    import select
     import struct
     import subprocess
     import sys
     import termios
+    import threading
     import time
     from pathlib import Path
 
@@ -141,29 +145,45 @@ def run_in_pty(cols: int, rows: int, argv: list[str], stop_after_cycle_starts: b
     proc = subprocess.Popen([sys.executable, "-m", "cell.run", *argv], stdin=slave, stdout=slave, stderr=slave,
                             cwd=Path(__file__).resolve().parents[1], env=env, start_new_session=True, close_fds=True)
     os.close(slave)
+    chunks: list[tuple[float, bytes]] = []   # (when it arrived, what): appended by the drain thread only
+    ended = threading.Event()
+
+    def drain() -> None:
+        while True:
+            try:
+                data = os.read(master, 65536)
+            except OSError:   # the run closed its end
+                break
+            if not data:
+                break
+            chunks.append((time.monotonic(), data))
+        ended.set()
+
+    reader = threading.Thread(target=drain, name="pty-drain", daemon=True)
+    reader.start()
     scr = pyte.HistoryScreen(cols, rows, history=100000)
     stream = pyte.ByteStream(scr)
     screens: list[list[str]] = []
     raw = bytearray()
     sent = False
-    last_sample = 0.0
+    fed = 0
+    unsampled = False
+    last_arrival = last_sample = 0.0
     deadline = time.monotonic() + timeout_s
     try:
         while time.monotonic() < deadline:
-            ready, _, _ = select.select([master], [], [], 0.2)
-            if ready:
-                try:
-                    data = os.read(master, 65536)
-                except OSError:
-                    break
-                if not data:
-                    break
+            arrived = chunks[fed:]
+            fed += len(arrived)
+            for _t, data in arrived:
                 raw += data
                 stream.feed(data)
-                if select.select([master], [], [], 0.02)[0] and time.monotonic() - last_sample < 0.5:
-                    continue  # a frame still arriving: look at the screen once the output pauses (or every 0.5 s)
+            if arrived:
+                unsampled, last_arrival = True, arrived[-1][0]
+            now = time.monotonic()
+            # Look at the screen once the output pauses (a frame is whole), or every 0.5 s.
+            if unsampled and (now - last_arrival >= 0.02 or now - last_sample >= 0.5):
                 screens.append(list(scr.display))
-                last_sample = time.monotonic()
+                unsampled, last_sample = False, now
                 # The clock from the byte stream: on a loaded machine a sampled screen can be a frame still being
                 # drawn, without its bottom line.
                 clock = [float(x) for x in re.findall(rb"t=\s*([\d.]+) s", bytes(raw[-20000:]))]
@@ -174,12 +194,19 @@ def run_in_pty(cols: int, rows: int, argv: list[str], stop_after_cycle_starts: b
                         or clock[-1] >= stop_not_before_s + 2.0):
                     os.write(master, b"s")
                     sent = True
-            elif proc.poll() is not None:
-                break
+            elif not arrived:
+                # The run has closed the terminal (or exited and left it open for a second): stop once all of
+                # what it wrote is on the emulated screen.
+                if ended.is_set() or (proc.poll() is not None and not ended.wait(1.0)):
+                    if fed == len(chunks) and not unsampled:
+                        break
+                    continue
+                time.sleep(0.01)
         code = proc.wait(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
+        reader.join(5.0)
         os.close(master)
     history = ["".join(line[x].data for x in sorted(line)) for line in scr.history.top]
     return code, screens, list(scr.display), history, raw.decode("utf-8", errors="replace")
@@ -224,8 +251,9 @@ def test_a_sim_run_keeps_banner_and_counters_on_screen(tmp_path, cols, rows):
     # the order it was drawn, so the clock never steps back.
     clocks = [float(x) for x in re.findall(r"t=\s*([\d.]+) s", raw)]
     gaps = np.diff(clocks)
-    # (How many frames a second depends on the machine's load: at least 1.5 on average; a view redrawn only at
-    # the cycles' ends would show one every few seconds.)
-    assert clocks[-1] >= 3.0 and len(clocks) > 1.5 * clocks[-1] and gaps.min() >= 0.0 and gaps.max() < 2.0, clocks
+    # (The console draws 8 frames a second; on a machine busy with two other processes this read 7 a second with
+    # no gap over 0.2 s. At least 4 on average and no gap of 1 s: a view redrawn only at the cycles' ends, or one
+    # whose drawing waits on the tree, would show a frame every few seconds.)
+    assert clocks[-1] >= 3.0 and len(clocks) > 4.0 * clocks[-1] and gaps.min() >= 0.0 and gaps.max() < 1.0, clocks
     # No stale copies of the view in the scrollback: at most the last frame, pushed up by the summary.
     assert sum("success rate" in ln and "│" in ln for ln in history) <= 1 + (cols >= 110), "\n".join(history)

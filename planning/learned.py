@@ -26,7 +26,8 @@ region and passes the swept-gripper check, the next k tiles of PGAs-Net's rankin
 and so on: the best two areas of a bin can hold nothing the gripper can take while other objects can be taken.
 Then two last searches before "no grasp", each named in the cycle's reason: the geometric rule's rim couples in
 every tile (``perception.fallback_rims``), and the relaxed limits (``perception.fallback_relaxed``): those rim
-couples with the swept-gripper check alone deciding the fingers' room, then tilted about their baseline. What is
+couples with the swept-gripper check alone deciding the fingers' room, then tilted about their baseline, then
+both with the pads opened wider for the approach. What is
 left in a bin at the end of a round is mostly a small or thin object beside a wall or in a corner, which the
 rule's cautious pad columns refuse although the gripper's own boxes fit (``docs/benchmarks.md``).
 """
@@ -34,6 +35,7 @@ rule's cautious pad columns refuse although the gripper's own boxes fit (``docs/
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import NamedTuple
 
@@ -405,8 +407,12 @@ class LearnedPlanner:
         pre-check, :func:`perception.edge_contacts.find_edge_contacts`) and up to the gripper's whole stroke
         (not only ``perception.max_grasp_width``) and without the side-slope test (``perception.side_slope``: a
         grasp on a leaning side may still hold, where the alternative is none), then the same couples with the
-        approach tilted about their baseline (:data:`RELAXED_TILTS_DEG`, :func:`planning.grasps.tilted_about_baseline`).
-        Stops at the first of these that gives a clear grasp. Returns (the grasps, the searches made)."""
+        approach tilted about their baseline (:data:`RELAXED_TILTS_DEG`, :func:`planning.grasps.tilted_about_baseline`),
+        then all of these again with the pads opened wider for the approach, each of
+        ``perception.relaxed_clearances`` outside the contacts in turn (the opening at most the stroke): a couple on
+        a part whose side bulges beyond its top edge lands a pad on it when the pads open only
+        ``gripper.approach_clearance`` outside. Stops at the first of these that gives a clear grasp. Returns (the
+        grasps, the searches made)."""
         from perception.edge_contacts import rim_radius_px
         from planning.selection import filter_approach_region
 
@@ -419,11 +425,18 @@ class LearnedPlanner:
         if self._any_clear(found, pgas, bin, repeats):
             return found, steps
         inside = filter_approach_region(found, bin)
-        for deg in RELAXED_TILTS_DEG:
-            tilted = list(tilted_about_baseline(inside, deg))
+        tilts = [(deg, list(tilted_about_baseline(inside, deg))) for deg in RELAXED_TILTS_DEG]
+        for deg, tilted in tilts:
             steps.append(f"those tilted {deg:g} deg about their baseline")
             if self._any_clear(tilted, pgas, bin, repeats):
                 return tilted, steps
+        gripper = self.cfg.gripper
+        for c in sorted(pc.relaxed_clearances):
+            steps.append(f"all of those with the pads opened {1000 * c:g} mm outside the contacts")
+            for grasps in [found] + [tilted for _deg, tilted in tilts]:
+                wide = [replace(g, opening=gripper.pregrasp_opening(g.width, c)) for g in grasps]
+                if self._any_clear(wide, pgas, bin, repeats):
+                    return wide, steps
         steps[-1] += " (none clear)"
         return [], steps
 

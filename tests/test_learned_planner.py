@@ -122,6 +122,25 @@ def test_next_pgas_are_searched_when_the_top_ones_give_no_grasp(monkeypatch):
     leaned = [np.degrees(np.arccos(np.clip(-c.approach[2], -1, 1))) for c in cs.candidates]
     assert all(leaning(c) and abs(c.approach @ c.baseline) < 1e-9 for c in cs.candidates)
     assert all(9.0 < t < 11.0 + 35.0 for t in leaned)
+    # Nothing clear with the pads approach_clearance outside the contacts, tilted or not (only openings at least
+    # 20 mm outside count as clear here): the same couples with the pads opened wider, 12 mm first, then 20 mm.
+    def opened(g, c=0.02):
+        return g.opening is not None and g.opening - g.width >= 2 * c - 1e-9
+
+    monkeypatch.setattr(fallback, "_any_clear", lambda grasps, pgas, b, repeats=None: really_clear(
+        [g for g in grasps if opened(g)], pgas, b, repeats))
+    cs = fallback.detect_contacts(frame, bin, stage)
+    assert cs.steps[-2:] == ("all of those with the pads opened 12 mm outside the contacts",
+                             "all of those with the pads opened 20 mm outside the contacts"), cs.steps
+    assert cs.candidates and all(abs(c.opening - min(cfg.gripper.max_width, c.width + 0.04)) < 1e-9
+                                 for c in cs.candidates)
+    # With no wider openings to try, the relaxed search ends there and says so.
+    narrow = LearnedPlanner(cfg.with_overrides(perception={"relaxed_clearances": []}))
+    monkeypatch.setattr(narrow, "_grasps", lambda *a: [])
+    monkeypatch.setattr(narrow, "_any_clear", lambda grasps, pgas, b, repeats=None: really_clear(
+        [g for g in grasps if opened(g)], pgas, b, repeats))
+    cs = narrow.detect_contacts(frame, bin, stage)
+    assert not cs.candidates and cs.steps[-1] == "those tilted 20 deg about their baseline (none clear)"
     # Without fallback_relaxed the cycle gives up after the rim couples.
     strict = LearnedPlanner(cfg.with_overrides(perception={"fallback_relaxed": False}))
     monkeypatch.setattr(strict, "_grasps", lambda *a: [])

@@ -251,9 +251,10 @@ def test_a_sim_run_keeps_banner_and_counters_on_screen(tmp_path, cols, rows):
     # the order it was drawn, so the clock never steps back.
     clocks = [float(x) for x in re.findall(r"t=\s*([\d.]+) s", raw)]
     gaps = np.diff(clocks)
-    # (The console draws 8 frames a second; on a machine busy with two other processes this read 7 a second with
-    # no gap over 0.2 s. At least 4 on average and no gap of 1 s: a view redrawn only at the cycles' ends, or one
-    # whose drawing waits on the tree, would show a frame every few seconds.)
-    assert clocks[-1] >= 3.0 and len(clocks) > 4.0 * clocks[-1] and gaps.min() >= 0.0 and gaps.max() < 1.0, clocks
+    # (The console draws 8 frames a second. Run alone beside two busy processes this read 7 a second with no gap
+    # over 0.2 s; inside the whole suite on 2 cores, about 3 a second. At least 2 on average and no gap of 2 s: a
+    # view redrawn only at the cycles' ends, or one whose drawing waits on the tree, shows a frame every few
+    # seconds.)
+    assert clocks[-1] >= 3.0 and len(clocks) > 2.0 * clocks[-1] and gaps.min() >= 0.0 and gaps.max() < 2.0, clocks
     # No stale copies of the view in the scrollback: at most the last frame, pushed up by the summary.
     assert sum("success rate" in ln and "│" in ln for ln in history) <= 1 + (cols >= 110), "\n".join(history)

@@ -18,6 +18,10 @@ import numpy as np
 NA = "n/a"
 #: The percentiles of every timing figure.
 TIMING_PERCENTILES = (50, 95)
+#: Confidence level of the intervals the benchmark reports with its rates.
+CONFIDENCE = 0.95
+#: Resamples of the rounds for a rate's bootstrap interval.
+BOOTSTRAP_RESAMPLES = 2000
 
 
 def success_rate(successes: int, attempts: int) -> float | None:
@@ -59,6 +63,52 @@ def first_grasp_success(firsts: Sequence[bool]) -> float | None:
     """Success of each round's first attempt: rounds whose first attempt succeeded / rounds with an attempt
     (the paper's Fig. 7, left); None without rounds."""
     return float(np.mean(firsts)) if len(firsts) else None
+
+
+def wilson_interval(hits: float, n: float, confidence: float = CONFIDENCE) -> tuple[float, float] | None:
+    """Wilson's score interval of the rate ``hits / n`` at ``confidence``, for ``n`` outcomes independent of one
+    another (``n`` may be an effective count, not a whole number: :func:`rate_interval`); None when ``n`` is 0."""
+    from scipy.stats import norm
+
+    if n <= 0:
+        return None
+    p, z = hits / n, float(norm.ppf(0.5 + confidence / 2))
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
+def rate_interval(hits: Sequence[float], totals: Sequence[float], rng: np.random.Generator,
+                  confidence: float = CONFIDENCE, resamples: int = BOOTSTRAP_RESAMPLES) -> tuple[float, float] | None:
+    """An interval for the rate ``sum(hits) / sum(totals)`` of figures counted per round (successes of a round's
+    attempts, objects it removed of those placed), at ``confidence``; None when nothing was counted.
+
+    The attempts and objects of one round are not independent: a round that ends with no grasp found leaves
+    several objects at once, and a hard scene makes every attempt in it harder. So the rate's variance is measured
+    by resampling the rounds with replacement (a bootstrap, draws from ``rng``), and Wilson's interval
+    (:func:`wilson_interval`) is taken with the pooled count divided by how much larger that variance is than
+    independent outcomes would give (the design effect, at least 1). Wilson's form keeps the interval inside
+    [0, 1] and not a point at a rate of 100 %.
+    """
+    h, t = np.asarray(hits, dtype=float), np.asarray(totals, dtype=float)
+    keep = t > 0
+    h, t = h[keep], t[keep]
+    if not len(t):
+        return None
+    n, p = float(t.sum()), float(h.sum() / t.sum())
+    effect = 1.0
+    if len(t) > 1 and 0.0 < p < 1.0:
+        pick = rng.integers(0, len(t), size=(resamples, len(t)))
+        variance = float(np.var(h[pick].sum(axis=1) / t[pick].sum(axis=1)))
+        effect = max(1.0, variance / (p * (1 - p) / n))
+    return wilson_interval(p * n / effect, n / effect, confidence)
+
+
+def interval_text(interval: tuple[float, float] | None, decimals: int = 1) -> str:
+    """An interval as ``96.8–98.6 %``, :data:`NA` for None."""
+    if interval is None:
+        return NA
+    return f"{100 * interval[0]:.{decimals}f}–{100 * interval[1]:.{decimals}f} %"
 
 
 def picks_per_hour(picks: int, seconds: float) -> float | None:

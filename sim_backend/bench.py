@@ -259,6 +259,13 @@ def search_name(steps) -> str:
     return re.sub(r"\d+", "#", steps[-1]) if steps else ""
 
 
+#: Seed of the bootstrap behind the reported intervals, so a result folder always gives the same ones.
+INTERVAL_SEED = 0
+#: The rates reported with an interval, as table.md names them.
+INTERVAL_LABELS = (("success_rate", "success"), ("collision_free_rate", "collision-free"),
+                   ("completion", "completion"), ("first_grasp_success", "first grasp"))
+
+
 def summarize(rounds: list[RoundRow]) -> dict:
     """The benchmark's metrics from round records (:mod:`cell.metrics`; tested on hand-made records)."""
     attempts = [a for r in rounds for a in r.attempt_rows]
@@ -270,6 +277,16 @@ def summarize(rounds: list[RoundRow]) -> dict:
     stages = {st: metrics.percentiles([getattr(a, st) for a in planned]) for st in STAGES}
     sim_s = sum(r.sim_s for r in rounds)
     wall_s = sum(r.wall_s for r in rounds)
+    rng = np.random.default_rng(INTERVAL_SEED)
+    checked = [[a.collision for a in r.attempt_rows if a.collision is not None] for r in rounds]
+    intervals = {
+        "success_rate": metrics.rate_interval([sum(a.success for a in r.attempt_rows) for r in rounds],
+                                              [len(r.attempt_rows) for r in rounds], rng),
+        "collision_free_rate": metrics.rate_interval([sum(not c for c in cs) for cs in checked],
+                                                     [len(cs) for cs in checked], rng),
+        "completion": metrics.rate_interval([r.removed for r in rounds], [r.objects for r in rounds], rng),
+        "first_grasp_success": metrics.wilson_interval(sum(firsts), len(firsts)),
+    }
     return {
         "rounds": len(rounds),
         "attempts": n,
@@ -286,6 +303,7 @@ def summarize(rounds: list[RoundRow]) -> dict:
         "objects_removed": sum(r.removed for r in rounds),
         "end_reasons": _count(r.end_reason.split(":")[0] for r in rounds),
         "outcomes": _count(a.outcome for a in attempts),
+        "intervals_95": {k: None if v is None else list(v) for k, v in intervals.items()},
     }
 
 
@@ -342,6 +360,9 @@ def table_md(setting: BenchSetting, s: dict) -> str:
         "",
         f"{s['rounds']} rounds of {setting.objects} objects, {s['attempts']} attempts, noise "
         f"{'on' if setting.noise else 'off'}, objects: {setting.objects_split}, seed {setting.seed}.",
+        *([] if "intervals_95" not in s else [
+            "95 % intervals (the rounds resampled; cell/metrics.py): " + ", ".join(
+                f"{label} {metrics.interval_text(s['intervals_95'][key])}" for key, label in INTERVAL_LABELS) + "."]),
     ])
 
 

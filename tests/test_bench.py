@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from cell import metrics
 from cell.config import CellConfig
 from cell.types import CycleTimings, OutcomeKind, PickOutcome, PlanTimings
 from planning.planner import PLANNER_FAILED, GuardedPlanner, make_planner
@@ -112,6 +113,14 @@ def test_metric_arithmetic_on_hand_made_records():
     assert s["plan_time_p50_s"] == pytest.approx(0.1)
     assert s["picks_per_hour_sim"] == pytest.approx(3 / 40 * 3600)
     assert "Success rate" in table_md(BenchSetting(), s)
+    # Each rate comes with its 95 % interval, which holds the figure, and table.md says it.
+    for key in ("success_rate", "collision_free_rate", "completion", "first_grasp_success"):
+        lo, hi = s["intervals_95"][key]
+        assert 0.0 <= lo < s[key] < hi <= 1.0, key
+    assert s["intervals_95"]["first_grasp_success"] == list(metrics.wilson_interval(1, 2))
+    assert s["intervals_95"] == summarize(rounds)["intervals_95"]  # the same folder, the same intervals
+    line = table_md(BenchSetting(), s).splitlines()[-1]
+    assert line.startswith("95 % intervals") and f"success {metrics.interval_text(s['intervals_95']['success_rate'])}" in line
 
 
 def test_guarded_planner_turns_raise_hang_and_garbage_into_reasons():

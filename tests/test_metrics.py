@@ -112,3 +112,31 @@ def test_bench_summary_uses_the_definitions_and_is_n_a_without_rounds():
     for key in ("success_rate", "collision_free_rate", "completion", "first_grasp_success", "plan_time_p50_s",
                 "picks_per_hour_sim"):
         assert empty[key] is None, key
+
+
+def test_wilson_interval_matches_scipys_for_whole_counts_and_is_n_a_without_outcomes():
+    from scipy.stats import binomtest
+
+    for hits, n in ((0, 10), (5, 10), (10, 10), (97, 100), (1, 3)):
+        ci = binomtest(hits, n).proportion_ci(confidence_level=0.95, method="wilson")
+        assert metrics.wilson_interval(hits, n) == pytest.approx((ci.low, ci.high), abs=1e-9), (hits, n)
+    assert metrics.wilson_interval(0, 0) is None
+    lo, hi = metrics.wilson_interval(20, 20)
+    assert hi == 1.0 and 0.8 < lo < 0.9  # a rate of 100 % is not a point
+
+
+def test_rate_interval_widens_for_rounds_that_go_all_or_nothing():
+    # The same pooled rate, 50 of 100: ten rounds of ten outcomes that go all one way, against 100 rounds of one.
+    clustered = metrics.rate_interval([10] * 5 + [0] * 5, [10] * 10, np.random.default_rng(0))
+    single = metrics.rate_interval([1] * 50 + [0] * 50, [1] * 100, np.random.default_rng(0))
+    pooled = metrics.wilson_interval(50, 100)
+    assert single == pytest.approx(pooled, abs=0.02)  # independent outcomes: Wilson's, up to the bootstrap's noise
+    assert clustered[1] - clustered[0] > 2.5 * (pooled[1] - pooled[0])
+    assert clustered[0] < 0.5 < clustered[1]
+    # Every round cleared: Wilson's interval over the pooled count, not the bootstrap's point at 100 %.
+    assert metrics.rate_interval([10] * 10, [10] * 10, np.random.default_rng(0)) == metrics.wilson_interval(100, 100)
+    # Reproducible from its generator; rounds with nothing counted are left out; nothing counted: n/a.
+    a = metrics.rate_interval([9, 10, 7, 10], [10, 10, 10, 10], np.random.default_rng(3))
+    assert a == metrics.rate_interval([9, 10, 0, 7, 10], [10, 10, 0, 10, 10], np.random.default_rng(3))
+    assert metrics.rate_interval([], [], np.random.default_rng(0)) is None
+    assert metrics.interval_text(None) == "n/a" and metrics.interval_text((0.9681, 0.9862)) == "96.8–98.6 %"

@@ -248,12 +248,16 @@ class PerceptionConfig(_Section):
     fallback_relaxed: bool = Field(True, description="learned planner: when the rim couples give no clear grasp "
                                    "either, search them with the swept-gripper check alone deciding the fingers' "
                                    "room and the whole stroke, then tilted 10 and 20 deg about their baseline, "
-                                   "then all of these with the pads opened wider (relaxed_clearances), before "
-                                   "giving up")
+                                   "then all of these with the pads opened wider (relaxed_clearances), then the "
+                                   "tilted ones raised (relaxed_raise_tilts), before giving up")
     relaxed_clearances: tuple[Annotated[float, Field(ge=0.0, le=0.06)], ...] = Field(
         (0.012, 0.02, 0.03), description="learned planner: in the relaxed last search, the pads' distances outside "
         "the contacts for the approach tried after gripper.approach_clearance, each in turn, smallest first, m (the "
         "opening at most the stroke); empty: none")
+    relaxed_raise_tilts: bool = Field(
+        True, description="learned planner: last in the relaxed search, its tilted couples raised by as much as the "
+        "tilt lowered their finger tips (a tilted finger's corner dips below the tips of the upright grasp), at "
+        "gripper.approach_clearance and then at each of relaxed_clearances")
     cloud_points: int = Field(1024, ge=64, le=8192, description="points per PGA cloud fed to O-PointNet")
     pga_model: str = Field("perception/models/pgas_net.pt", description="PGAs-Net weights; in a config file a "
                            "relative path is relative to that file (the default: the shipped weights)")

@@ -82,6 +82,17 @@ def gripper_boxes(gripper: GripperConfig, width: float, opening: float | None = 
 WRIST_SHAPE = 3
 
 
+def lowest_finger_point(grasps, gripper: GripperConfig) -> np.ndarray:
+    """The base-frame height (m) of the lowest corner of the finger boxes (:func:`gripper_boxes`, their tips
+    :data:`FINGER_TIP` below the pad centres) of each grasp at its grasp pose, one per grasp."""
+    out = np.empty(len(grasps))
+    for k, g in enumerate(grasps):
+        boxes = gripper_boxes(gripper, g.width, g.opening)[:2]  # the two fingers
+        corners = np.array([[x, y, box[1, 2]] for box in boxes for x in box[:, 0] for y in box[:, 1]])
+        out[k] = float(g.center[2] + (corners @ np.asarray(g.rotation).T)[:, 2].min())
+    return out
+
+
 def _voxel_thin(points: np.ndarray, voxel: float) -> np.ndarray:
     """One point per ``voxel`` cube (the first), for a lighter obstacle set."""
     if len(points) == 0:

@@ -24,7 +24,7 @@ from cell.errors import InputError
 from cell.types import Grasp
 
 __all__ = ["VERTICAL_TOL", "approach_from_baseline", "baseline_angle_deg", "grasp_key", "reconstruct",
-           "tilted_about_baseline"]
+           "tilted_about_baseline", "tilted_keeping_tips"]
 
 #: A baseline whose horizontal component (after normalising) is shorter than this is "vertical": no approach.
 #: sin(angle to z) < 1e-3, i.e. within about 0.057 degrees of +z or -z.
@@ -161,6 +161,24 @@ def tilted_about_baseline(grasps, angle_deg: float) -> tuple[Grasp, ...]:
             out.append(Grasp(contact=g.contact, width=g.width, approach=a / np.linalg.norm(a), baseline=g.baseline,
                              score=g.score, tile_index=g.tile_index))
     return tuple(out)
+
+
+def tilted_keeping_tips(grasps, angle_deg: float, gripper) -> tuple[Grasp, ...]:
+    """:func:`tilted_about_baseline`, each tilted grasp raised (both contacts, straight up in the base frame) by
+    as much as the tilt lowered its fingers' lowest corner (:func:`planning.collision.lowest_finger_point`): the
+    finger tips stand as high as the grasp's own, where a couple placed just above the floor's margin would put
+    a tilted finger's corner into the floor. A tilt that lowers nothing raises nothing."""
+    from dataclasses import replace
+
+    from planning.collision import lowest_finger_point
+
+    grasps = tuple(grasps)
+    tilted = tilted_about_baseline(grasps, angle_deg)
+    if not tilted:
+        return ()
+    drop = np.repeat(lowest_finger_point(grasps, gripper), 2) - lowest_finger_point(tilted, gripper)
+    return tuple(replace(t, contact=t.contact + np.array([0.0, 0.0, max(0.0, float(d))]))
+                 for t, d in zip(tilted, drop))
 
 
 def grasp_key(g: Grasp) -> tuple[int, ...]:

@@ -46,7 +46,7 @@ from scipy.spatial import cKDTree
 from cell.config import CellConfig, PerceptionConfig
 from cell.errors import InputError
 from cell.types import BinGeometry, ContactStage, Grasp, PGAStage, PGATile, PlanResult, RGBDFrame
-from planning.grasps import flattest_baseline, grasp_key, reconstruct, tilted_about_baseline
+from planning.grasps import flattest_baseline, grasp_key, reconstruct, tilted_about_baseline, tilted_keeping_tips
 from planning.selection import Repeats, select
 from planning.stages import bin_cloud_stage, plan_in_two_steps
 
@@ -411,8 +411,11 @@ class LearnedPlanner:
         then all of these again with the pads opened wider for the approach, each of
         ``perception.relaxed_clearances`` outside the contacts in turn (the opening at most the stroke): a couple on
         a part whose side bulges beyond its top edge lands a pad on it when the pads open only
-        ``gripper.approach_clearance`` outside. Stops at the first of these that gives a clear grasp. Returns (the
-        grasps, the searches made)."""
+        ``gripper.approach_clearance`` outside; then (``perception.relaxed_raise_tilts``) the tilted couples raised
+        by as much as the tilt lowered their finger tips (:func:`planning.grasps.tilted_keeping_tips`: a couple
+        placed just above the floor's margin puts a tilted finger's corner into the floor), at
+        ``approach_clearance`` and then at each of ``relaxed_clearances``. Stops at the first of these that gives
+        a clear grasp. Returns (the grasps, the searches made)."""
         from perception.edge_contacts import rim_radius_px
         from planning.selection import filter_approach_region
 
@@ -437,6 +440,19 @@ class LearnedPlanner:
                 wide = [replace(g, opening=gripper.pregrasp_opening(g.width, c)) for g in grasps]
                 if self._any_clear(wide, pgas, bin, repeats):
                     return wide, steps
+        if pc.relaxed_raise_tilts and tilts:
+            raised = [[r for r, t in zip(tilted_keeping_tips(inside, deg, gripper), tilted)
+                       if r.contact[2] > t.contact[2] + 1e-6] for deg, tilted in tilts]  # those a tilt lowered
+            steps.append("the tilted ones raised to keep their finger tips' height")
+            for grasps in raised:
+                if self._any_clear(grasps, pgas, bin, repeats):
+                    return grasps, steps
+            for c in sorted(pc.relaxed_clearances):
+                steps.append(f"those raised with the pads opened {1000 * c:g} mm outside the contacts")
+                for grasps in raised:
+                    wide = [replace(g, opening=gripper.pregrasp_opening(g.width, c)) for g in grasps]
+                    if self._any_clear(wide, pgas, bin, repeats):
+                        return wide, steps
         steps[-1] += " (none clear)"
         return [], steps
 

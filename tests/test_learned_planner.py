@@ -134,13 +134,50 @@ def test_next_pgas_are_searched_when_the_top_ones_give_no_grasp(monkeypatch):
                              "all of those with the pads opened 20 mm outside the contacts"), cs.steps
     assert cs.candidates and all(abs(c.opening - min(cfg.gripper.max_width, c.width + 0.04)) < 1e-9
                                  for c in cs.candidates)
-    # With no wider openings to try, the relaxed search ends there and says so.
+    # Nothing clear but the tilted couples raised by what the tilt lowered their finger tips
+    # (planning.grasps.tilted_keeping_tips, whose geometry tests/test_planning_grasps.py checks): those, last, at
+    # approach_clearance first, each search named.
+    import planning.learned as learned_module
+
+    raised_ids: set[int] = set()
+    real_keeping = learned_module.tilted_keeping_tips
+
+    def keeping(grasps, deg, gripper):
+        out = real_keeping(grasps, deg, gripper)
+        raised_ids.update(id(g) for g in out)
+        return out
+
+    monkeypatch.setattr(learned_module, "tilted_keeping_tips", keeping)
+
+    def keeps_tips(g):
+        return id(g) in raised_ids
+
+    monkeypatch.setattr(fallback, "_any_clear", lambda grasps, pgas, b, repeats=None: really_clear(
+        [g for g in grasps if keeps_tips(g)], pgas, b, repeats))
+    cs = fallback.detect_contacts(frame, bin, stage)
+    assert cs.steps[-2:] == ("all of those with the pads opened 30 mm outside the contacts",
+                             "the tilted ones raised to keep their finger tips' height"), cs.steps
+    assert cs.candidates and all(keeps_tips(c) and leaning(c) and c.opening is None for c in cs.candidates)
+    # ... and without that step the search ends at the widest opening.
+    raised_ids.clear()
+    flat = LearnedPlanner(cfg.with_overrides(perception={"relaxed_raise_tilts": False}))
+    monkeypatch.setattr(flat, "_grasps", lambda *a: [])
+    monkeypatch.setattr(flat, "_any_clear", lambda grasps, pgas, b, repeats=None: really_clear(
+        [g for g in grasps if keeps_tips(g)], pgas, b, repeats))
+    cs = flat.detect_contacts(frame, bin, stage)
+    assert not cs.candidates
+    assert cs.steps[-1] == "all of those with the pads opened 30 mm outside the contacts (none clear)"
+    assert not raised_ids  # not even made
+    # With no wider openings to try, the relaxed search ends after the raised tilts (at approach_clearance only)
+    # and says so.
     narrow = LearnedPlanner(cfg.with_overrides(perception={"relaxed_clearances": []}))
     monkeypatch.setattr(narrow, "_grasps", lambda *a: [])
     monkeypatch.setattr(narrow, "_any_clear", lambda grasps, pgas, b, repeats=None: really_clear(
         [g for g in grasps if opened(g)], pgas, b, repeats))
     cs = narrow.detect_contacts(frame, bin, stage)
-    assert not cs.candidates and cs.steps[-1] == "those tilted 20 deg about their baseline (none clear)"
+    assert not cs.candidates
+    assert cs.steps[-2:] == ("those tilted 20 deg about their baseline",
+                             "the tilted ones raised to keep their finger tips' height (none clear)"), cs.steps
     # Without fallback_relaxed the cycle gives up after the rim couples.
     strict = LearnedPlanner(cfg.with_overrides(perception={"fallback_relaxed": False}))
     monkeypatch.setattr(strict, "_grasps", lambda *a: [])

@@ -158,3 +158,30 @@ def test_tilting_about_the_baseline_keeps_the_contacts_and_leans_the_approach():
     assert plus.approach[1] * minus.approach[1] < 0 and abs(plus.approach[0]) < 1e-12
     assert plus.approach[2] == pytest.approx(-math.cos(math.radians(20.0)))
     assert tilted_about_baseline([], 10.0) == ()
+
+
+def test_a_tilted_grasp_is_raised_by_what_its_tilt_lowered_the_finger_tips():
+    from cell.config import GripperConfig
+    from planning.collision import FINGER_TIP, lowest_finger_point
+    from planning.grasps import tilted_about_baseline, tilted_keeping_tips
+
+    gripper = GripperConfig()
+    (g,) = reconstruct(np.array([[0.7, 0.0, 0.02]]), np.array([[1.0, 0.0, 0.0]]), np.array([0.03]), np.array([0.9]))
+    # Upright, the tips stand FINGER_TIP below the pads; tilted by t, a finger's outer corner drops by
+    # (finger_width / 2) sin t less FINGER_TIP (1 - cos t).
+    assert lowest_finger_point([g], gripper)[0] == pytest.approx(0.02 - FINGER_TIP)
+    for deg in (10.0, 20.0):
+        t = math.radians(deg)
+        drop = gripper.finger_width / 2 * math.sin(t) - FINGER_TIP * (1 - math.cos(t))
+        tilted, raised = tilted_about_baseline([g], deg), tilted_keeping_tips([g], deg, gripper)
+        assert len(raised) == 2
+        for a, r in zip(tilted, raised):
+            assert lowest_finger_point([a], gripper)[0] == pytest.approx(0.02 - FINGER_TIP - drop)
+            assert r.contact - a.contact == pytest.approx([0.0, 0.0, drop])  # straight up, both contacts
+            assert np.allclose(r.approach, a.approach) and r.width == a.width and np.allclose(r.baseline, a.baseline)
+            assert lowest_finger_point([r], gripper)[0] == pytest.approx(0.02 - FINGER_TIP)
+    # Fingers so narrow that the tilt lifts their corners: nothing is raised (never lowered either).
+    thin = GripperConfig(finger_width=0.0021)
+    for a, r in zip(tilted_about_baseline([g], 30.0), tilted_keeping_tips([g], 30.0, thin)):
+        assert np.allclose(r.contact, a.contact)
+    assert tilted_keeping_tips([], 10.0, gripper) == ()

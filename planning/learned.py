@@ -433,28 +433,37 @@ class LearnedPlanner:
             steps.append(f"those tilted {deg:g} deg about their baseline")
             if self._any_clear(tilted, pgas, bin, repeats):
                 return tilted, steps
-        gripper = self.cfg.gripper
-        for c in sorted(pc.relaxed_clearances):
-            steps.append(f"all of those with the pads opened {1000 * c:g} mm outside the contacts")
-            for grasps in [found] + [tilted for _deg, tilted in tilts]:
-                wide = [replace(g, opening=gripper.pregrasp_opening(g.width, c)) for g in grasps]
-                if self._any_clear(wide, pgas, bin, repeats):
-                    return wide, steps
+        wide = self._opened_clear([found] + [tilted for _deg, tilted in tilts], "all of those", steps, pgas, bin,
+                                  repeats)
+        if wide:
+            return wide, steps
         if pc.relaxed_raise_tilts and tilts:
+            gripper = self.cfg.gripper
             raised = [[r for r, t in zip(tilted_keeping_tips(inside, deg, gripper), tilted)
                        if r.contact[2] > t.contact[2] + 1e-6] for deg, tilted in tilts]  # those a tilt lowered
             steps.append("the tilted ones raised to keep their finger tips' height")
             for grasps in raised:
                 if self._any_clear(grasps, pgas, bin, repeats):
                     return grasps, steps
-            for c in sorted(pc.relaxed_clearances):
-                steps.append(f"those raised with the pads opened {1000 * c:g} mm outside the contacts")
-                for grasps in raised:
-                    wide = [replace(g, opening=gripper.pregrasp_opening(g.width, c)) for g in grasps]
-                    if self._any_clear(wide, pgas, bin, repeats):
-                        return wide, steps
+            wide = self._opened_clear(raised, "those raised", steps, pgas, bin, repeats)
+            if wide:
+                return wide, steps
         steps[-1] += " (none clear)"
         return [], steps
+
+    def _opened_clear(self, groups, which: str, steps: list[str], pgas: PGAStage, bin: BinGeometry,
+                      repeats: Repeats | None) -> list[Grasp]:
+        """The first of ``groups`` that gives a clear grasp with the pads opened each of
+        ``perception.relaxed_clearances`` outside the contacts in turn (the opening at most the stroke), each
+        opening named in ``steps`` (``which`` says of which couples); [] when none does."""
+        gripper = self.cfg.gripper
+        for c in sorted(self.cfg.perception.relaxed_clearances):
+            steps.append(f"{which} with the pads opened {1000 * c:g} mm outside the contacts")
+            for grasps in groups:
+                wide = [replace(g, opening=gripper.pregrasp_opening(g.width, c)) for g in grasps]
+                if self._any_clear(wide, pgas, bin, repeats):
+                    return wide
+        return []
 
     def plan(self, frame: RGBDFrame, bin: BinGeometry) -> PlanResult:
         return plan_in_two_steps(self, self.cfg, frame, bin)

@@ -128,14 +128,15 @@ class GripperAction(py_trees.behaviour.Behaviour):
 
 class NextCandidate(py_trees.behaviour.Behaviour):
     """Take the next ranked grasp that the arm can reach (IK of pre-grasp, grasp, lift and the straight
-    segments between them); unreachable ones are skipped."""
+    segments between them); unreachable ones are skipped. After a failed attempt of this cycle, the rest of the
+    ranking has the candidates near it (``cycle.failed_grasp_defer``) last."""
 
     def __init__(self, arm: Arm, cfg: CellConfig, bin: BinGeometry, oracle: SimOracle | None = None,
                  name: str = "Next candidate"):
         super().__init__(name)
         self.arm, self.cfg, self.bin, self.oracle = arm, cfg, bin, oracle
         self.bb = client(self, reads=("ranked", "candidate_index", "attempts", "failure", "pgas", "timing"),
-                         writes=("candidate_index", "pick_plan", "attempts", "failure", "timing"))
+                         writes=("ranked", "candidate_index", "pick_plan", "attempts", "failure", "timing"))
 
     def update(self) -> Status:
         ranked, i = self.bb.ranked, self.bb.candidate_index
@@ -144,6 +145,10 @@ class NextCandidate(py_trees.behaviour.Behaviour):
         repeats = 0
         last_err = ""
         tried = [a.grasp for a in self.bb.attempts]
+        if tried and i < len(ranked):
+            # A retry on the same capture: candidates near this cycle's failed grasps (their object) go last.
+            ranked = (*ranked[:i], *selection.defer_near(ranked[i:], tried, self.cfg.cycle.failed_grasp_defer))
+            self.bb.ranked = ranked
         while i < len(ranked):
             g = ranked[i]
             i += 1

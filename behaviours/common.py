@@ -8,7 +8,7 @@ Every key lives under the ``/cell`` namespace; each behaviour declares the keys 
 | ``pgas``            | PGAStage                   | FindPGAs              |
 | ``contacts``        | ContactStage               | DetectContacts        |
 | ``filtered``        | tuple[Grasp, ...]          | FilterApproachRegion  |
-| ``ranked``          | tuple[Grasp, ...]          | SelectHighest         |
+| ``ranked``          | tuple[Grasp, ...]          | SelectHighest/CheckClearance/NextCandidate |
 | ``candidate_index`` | int (next to try)          | SelectHighest/NextCandidate |
 | ``pick_plan``       | PickPlan                   | NextCandidate         |
 | ``attempts``        | tuple[AttemptRecord, ...]  | NextCandidate/Verify  |

@@ -60,8 +60,10 @@ class FindPGAs(py_trees.behaviour.Behaviour):
 
 
 def repeats_of(bb, cycle: CycleConfig) -> selection.Repeats:
-    """The failed-grasp memory (``failed_grasps``, kept across cycles) as the selection's :class:`Repeats`."""
-    return selection.Repeats(tuple(bb.failed_grasps or ()), cycle.failed_grasp_radius, cycle.failed_grasp_angle)
+    """The failed-grasp memory (``failed_grasps``, kept across cycles) as the selection's :class:`Repeats`: what
+    is not tried again, and what is tried after the rest."""
+    return selection.Repeats(tuple(bb.failed_grasps or ()), cycle.failed_grasp_radius, cycle.failed_grasp_angle,
+                             cycle.failed_grasp_defer)
 
 
 def _takes_repeats(planner) -> bool:

@@ -335,6 +335,12 @@ class CycleConfig(_Section):
                                        description="m; a candidate whose centre is closer than this to a "
                                                    "remembered failed grasp is skipped, unless it closes "
                                                    "along another line (failed_grasp_angle)")
+    failed_grasp_defer: float = Field(0.0, ge=0.0, le=0.3,
+                                      description="m; after a failed attempt, the candidates whose centre lies "
+                                                  "within this of a remembered failed grasp (most likely the same "
+                                                  "object) are tried after all others, on later captures and on "
+                                                  "the retries of the same capture: another object goes first "
+                                                  "(0.04 measured in docs/benchmarks.md). 0: off")
     failed_grasp_angle: float = Field(30.0, ge=0.0, le=90.0,
                                       description="deg; a candidate near a remembered failed grasp whose closing "
                                                   "line differs from that grasp's by more than this is a "

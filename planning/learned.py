@@ -271,7 +271,9 @@ class LearnedPlanner:
         """O-PointNet on the selected PGAs and the grasps its positive points make. When none of them is inside
         the approach region and clear of the swept-gripper check, the next PGAs are searched (``next_pgas``):
         a bin whose best two areas hold nothing the gripper can take still has other objects. A grasp that is one
-        of ``repeats`` (the tree's failed-grasp memory) does not count as clear: the search goes on past it.
+        of ``repeats`` (the tree's failed-grasp memory) does not count as clear: the search goes on past it; nor
+        does one the memory puts last (near a failed grasp): the search goes on for another object's, and keeps
+        it for when none is found.
         ``contacts_s`` is O-PointNet's time; ``grasps_s`` the rest of step 2 (grasps from the positive points,
         the search for a clear one)."""
         pc = self.cfg.perception
@@ -283,7 +285,7 @@ class LearnedPlanner:
         searched: list[int] = []
         sparse: list[int] = []
         groups = self._groups(pgas)
-        clear = False
+        clear = deferred = False
         later: dict[int, _Scored] | None = None
         for n, group in enumerate(groups):
             t1 = time.perf_counter()
@@ -303,9 +305,13 @@ class LearnedPlanner:
             sparse += thin
             found = self._grasps(frame, bin, pgas, scored)
             grasps += found
-            if self._any_clear(found, pgas, bin, repeats):
+            first = self._first_clear(found, pgas, bin, repeats)
+            if first is not None and not (repeats and repeats.defers(first)):
                 clear = True
                 break
+            # Only grasps near a failed one (tried last): the search goes on for another object's.
+            deferred = deferred or first is not None
+        clear = clear or deferred
         steps = [f"top {len(pgas.selected)} PGAs"]
         if len(searched) > len(pgas.selected):
             steps.append(f"{len(searched) - len(pgas.selected)} further PGAs")
@@ -356,9 +362,15 @@ class LearnedPlanner:
         ranked = rank_by_quality(inside, self.quality(inside, bin_points, bin)) if inside else ()
         return (*ranked, *rank_by_height(outside))
 
+    def _first_clear(self, grasps, pgas: PGAStage, bin: BinGeometry, repeats: Repeats | None = None
+                     ) -> Grasp | None:
+        """The first grasp of ``grasps`` the selection pipeline (:func:`planning.selection.select`) leaves."""
+        kept = select(grasps, pgas.bin_points, bin, self.cfg.gripper, 1, repeats=repeats).grasps
+        return kept[0] if kept else None
+
     def _any_clear(self, grasps, pgas: PGAStage, bin: BinGeometry, repeats: Repeats | None = None) -> bool:
         """Whether the selection pipeline (:func:`planning.selection.select`) leaves a grasp of ``grasps``."""
-        return bool(select(grasps, pgas.bin_points, bin, self.cfg.gripper, 1, repeats=repeats).grasps)
+        return self._first_clear(grasps, pgas, bin, repeats) is not None
 
     def _rims_everywhere(self, frame: RGBDFrame, bin: BinGeometry, pgas: PGAStage, repeats: Repeats | None = None
                          ) -> tuple[list[Grasp], list[int]]:

@@ -11,7 +11,8 @@ The cell's whole selection pipeline is defined here once, one function per step,
 1. :func:`approach_region_step` - eqs. (6)-(8);
 2. :func:`ranking_step` - highest first, or the planner's own order (``ContactStage.keep_order``);
 3. :func:`repeats_step` - without the grasps that failed on earlier captures (:class:`Repeats`; the tree's
-   failed-grasp memory), so that they neither end the search nor take the places of the grasps to try;
+   failed-grasp memory), so that they neither end the search nor take the places of the grasps to try; and
+   with the grasps near one of them (most likely on the same object) after all the others;
 4. :func:`clearance_step` - the first grasps whose swept gripper is free (:func:`planning.collision.first_clear`);
    with ``gripper.room_first``, those with the most room beside the pads first.
    The tree gives the grasp it is about to try the widest approach opening the sweep finds room for
@@ -37,7 +38,7 @@ from planning.collision import first_clear, room_first as collision_room_first
 __all__ = [
     "approach_line_point", "in_approach_region", "filter_approach_region", "rank_by_height", "select_grasps",
     "SelectionStep", "Selection", "OUTSIDE_REGION", "BLOCKED", "REPEATS", "Repeats", "approach_region_step",
-    "ranking_step", "repeats_step", "clearance_step", "select", "distinct_from"]
+    "ranking_step", "repeats_step", "clearance_step", "select", "distinct_from", "defer_near"]
 
 #: |a_z| below this counts as a horizontal approach (no intersection with a horizontal plane).
 _HORIZONTAL_EPS = 1e-9
@@ -120,6 +121,18 @@ def distinct_from(grasp: Grasp, tried: Iterable[Grasp], min_distance: float = 0.
     return True
 
 
+def defer_near(grasps: Iterable[Grasp], failed: Iterable[Grasp], radius: float) -> tuple[Grasp, ...]:
+    """``grasps`` with those whose centre lies within ``radius`` (m) of a ``failed`` grasp's centre moved after
+    all the others, each part in its order: after a failed attempt another object goes first, and the one that
+    failed (its grasps are near the failed one) is tried again when nothing else is left."""
+    memory = Repeats(tuple(failed), radius=0.0, defer_radius=radius)
+    grasps = tuple(grasps)
+    if not memory:
+        return grasps
+    near = [memory.defers(g) for g in grasps]
+    return (*(g for g, n in zip(grasps, near) if not n), *(g for g, n in zip(grasps, near) if n))
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # The selection pipeline, step by step
 
@@ -137,17 +150,25 @@ REPEATS = ("all {n} candidates are within {radius_mm:.0f} mm of a grasp that fai
 class Repeats:
     """The grasps not to try again: those that failed on earlier captures (base frame), and what makes a
     candidate one of them (:func:`distinct_from`: centre within ``radius`` m and closing line within
-    ``angle_deg``). Empty: nothing is avoided."""
+    ``angle_deg``); and the candidates to try after all others, those whose centre lies within
+    ``defer_radius`` m of a failed grasp (:func:`defer_near`; 0: none). Empty: nothing is avoided."""
 
     failed: tuple[Grasp, ...] = ()
     radius: float = 0.025
     angle_deg: float = 30.0
+    defer_radius: float = 0.0
 
     def allows(self, grasp: Grasp) -> bool:
         return distinct_from(grasp, self.failed, self.radius, self.angle_deg)
 
+    def defers(self, grasp: Grasp) -> bool:
+        """Whether ``grasp`` goes after the others: its centre lies within ``defer_radius`` of a failed grasp's."""
+        return self.defer_radius > 0 and any(
+            float(np.linalg.norm(np.asarray(grasp.center, dtype=float) - np.asarray(f.center, dtype=float)))
+            < self.defer_radius for f in self.failed)
+
     def __bool__(self) -> bool:
-        return bool(self.failed) and self.radius > 0
+        return bool(self.failed) and (self.radius > 0 or self.defer_radius > 0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -199,12 +220,13 @@ def ranking_step(grasps: Iterable[Grasp], keep_order: bool = False) -> Selection
 
 
 def repeats_step(ranked: Iterable[Grasp], repeats: Repeats | None) -> SelectionStep:
-    """Step 3: the grasps of ``ranked`` (in order) that are not repeats of a failed grasp (:class:`Repeats`)."""
+    """Step 3: the grasps of ``ranked`` (in order) that are not repeats of a failed grasp (:class:`Repeats`), those
+    near a failed grasp after the others (:func:`defer_near`)."""
     t0 = time.perf_counter()
     ranked = tuple(ranked)
     if not repeats:
         return SelectionStep(ranked, "", time.perf_counter() - t0)
-    kept = tuple(g for g in ranked if repeats.allows(g))
+    kept = defer_near((g for g in ranked if repeats.allows(g)), repeats.failed, repeats.defer_radius)
     reason = "" if kept else REPEATS.format(n=len(ranked), radius_mm=repeats.radius * 1000, angle=repeats.angle_deg)
     return SelectionStep(kept, reason, time.perf_counter() - t0)
 

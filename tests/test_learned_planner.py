@@ -199,6 +199,16 @@ def test_next_pgas_are_searched_when_the_top_ones_give_no_grasp(monkeypatch):
 
     chosen = select(cs.candidates, stage.bin_points, bin, cfg.gripper, 1, repeats=memory).grasps
     assert chosen and memory.allows(chosen[0])
+    # Grasps the memory puts last (near a failed one, most likely the same object) do not end the search either,
+    # and stay candidates.
+    later = Repeats(memory.failed, radius=0.0, defer_radius=0.03)
+    assert all(later.defers(g) for g in top.candidates)
+    cs = fresh.detect_contacts(frame, bin, stage, repeats=later)
+    assert len(cs.steps) > 1 and len(cs.searched) > 2
+    kept = np.array([g.center for g in cs.candidates])
+    assert all(np.min(np.linalg.norm(kept - g.center, axis=1)) < 1e-9 for g in top.candidates)
+    chosen = select(cs.candidates, stage.bin_points, bin, cfg.gripper, 1, repeats=later).grasps
+    assert chosen and not later.defers(chosen[0])
 
 
 def test_missing_weights_name_the_file_and_the_fix(tmp_path):

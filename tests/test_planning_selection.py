@@ -214,3 +214,28 @@ def test_the_repeats_step_drops_failed_grasps_before_the_clearance_step_keeps_an
     assert sel.grasps == (ranked[1],) and len(sel.steps) == 4
     only = select(ranked[:1], np.zeros((0, 3)), BIN, GripperConfig(), 1, repeats=memory)
     assert only.grasps == () and "failed on an earlier capture" in only.reason
+
+
+def test_grasps_near_a_failed_one_go_after_all_the_others_and_are_kept():
+    from planning.selection import Repeats, defer_near, repeats_step
+
+    failed = _closing([0.7, 0.0, 0.05], 0.0)
+    same_object = _closing([0.73, 0.0, 0.06], 90.0)      # 32 mm from the failed centre, another closing line
+    other = _closing([0.6, 0.1, 0.03], 0.0)             # lower: ranked after it
+    also_near = _closing([0.7, 0.035, 0.045], 0.0)      # 35 mm away
+    far_low = _closing([0.55, -0.1, 0.01], 0.0)
+    ranked = (same_object, other, also_near, far_low)
+    memory = Repeats((failed,), radius=0.025, angle_deg=30.0, defer_radius=0.04)
+    assert [memory.defers(g) for g in ranked] == [True, False, True, False]
+    step = repeats_step(ranked, memory)
+    assert step.grasps == (other, far_low, same_object, also_near) and step.reason == ""
+    assert defer_near(ranked, [failed], 0.04) == step.grasps
+    # Nothing failed, or the radius 0: the order is the ranking's.
+    assert defer_near(ranked, [], 0.04) == ranked and defer_near(ranked, [failed], 0.0) == ranked
+    assert repeats_step(ranked, Repeats((failed,), radius=0.0, defer_radius=0.0)).grasps == ranked
+    # A radius below the nearest grasp's distance defers none; when only near grasps are left they are kept.
+    assert defer_near(ranked, [failed], 0.029) == ranked
+    assert repeats_step((same_object, also_near), memory).grasps == (same_object, also_near)
+    # The clearance step keeps its `keep` places for the other object's grasps first.
+    sel = select(ranked, np.zeros((0, 3)), BIN, GripperConfig(), 2, repeats=memory)
+    assert sel.grasps == (other, far_low)

@@ -288,6 +288,43 @@ def test_the_same_spot_closed_across_another_line_is_tried_after_a_failure(cfg):
     assert bb.failure.kind is OutcomeKind.NO_GRASP and "closing within 90 deg" in bb.failure.reason
 
 
+def _beside_and_far():
+    """The highest grasp, one 30 mm from it closing across another line (not a repeat of it, but most likely the
+    same object) and a lower one 80 mm away."""
+    from cell.types import Grasp
+
+    by = np.array([0.0, 1.0, 0.0])
+    beside = Grasp(contact=np.array([0.73, 0.0, 0.049]) - 0.02 * by, width=0.04, approach=np.array([0, 0, -1.0]),
+                   baseline=by)
+    return reachable_grasp(z=0.05), beside, reachable_grasp(x=0.7, y=0.08, z=0.03)
+
+
+def test_after_a_failure_the_next_capture_tries_another_object_first(cfg):
+    top, beside, far = _beside_and_far()
+    cfg1 = cfg.with_overrides(cycle={"retries_per_capture": 0, "failed_grasp_defer": 0.04})
+    first, second, status = _second_cycle_grasp(cfg1, (top, beside, far))
+    assert same(first, top) and same(second, far) and status == Status.SUCCESS
+    # Without the deferral, the grasp beside the failed one (the same object) is tried next.
+    off = cfg1.with_overrides(cycle={"failed_grasp_defer": 0.0})
+    first, second, _ = _second_cycle_grasp(off, (top, beside, far))
+    assert same(first, top) and same(second, beside)
+
+
+def test_a_retry_on_the_same_capture_tries_another_object_first(cfg):
+    top, beside, far = _beside_and_far()
+    on = cfg.with_overrides(cycle={"failed_grasp_defer": 0.04})
+    tree, root, backend, bb = make(on, ScriptedPlanner((top, beside, far)), holds=(2,))
+    run_to_end(tree, root)
+    assert root.status == Status.SUCCESS and len(bb.attempts) == 2
+    assert same(bb.attempts[0].grasp, top) and same(bb.attempts[1].grasp, far)
+    # The grasp beside it stays a candidate, the last one.
+    assert same(bb.ranked[-1], beside) and len(bb.ranked) == 3
+    off = cfg.with_overrides(cycle={"failed_grasp_defer": 0.0})
+    tree, root, backend, bb = make(off, ScriptedPlanner((top, beside, far)), holds=(2,))
+    run_to_end(tree, root)
+    assert same(bb.attempts[1].grasp, beside)
+
+
 class _TakesRepeats(ScriptedPlanner):
     def __init__(self, candidates):
         super().__init__(candidates)

@@ -145,7 +145,7 @@ class NextCandidate(py_trees.behaviour.Behaviour):
         repeats = 0
         last_err = ""
         tried = [a.grasp for a in self.bb.attempts]
-        if tried and i < len(ranked):
+        if tried and i < len(ranked) and self.cfg.cycle.failed_grasp_defer > 0:
             # A retry on the same capture: candidates near this cycle's failed grasps (their object) go last.
             ranked = (*ranked[:i], *selection.defer_near(ranked[i:], tried, self.cfg.cycle.failed_grasp_defer))
             self.bb.ranked = ranked

@@ -9,8 +9,9 @@ or tuned on (docs/own-objects.md)::
     python -m sim_backend.example_parts parts/
     python -m sim_backend.bench --objects-dir parts/ --rounds 50 --workers 2 --diagnose
 
-``--set validation`` writes eleven other parts of the same families (a frustum, a pyramid, a dome, a chamfered
-block, a hex nut, another wedge, a puck, a rod, a T-bar, a box, a double cone): the set on which a setting for
+``--set validation`` writes thirteen other parts of the same families (a frustum, a pyramid, a dome, a chamfered
+block, a hex nut, another wedge, a puck, a rod, a T-bar, a box, a double cone, and two of thin 5 mm stock: an
+angle section and a channel): the set on which a setting for
 parts like these is chosen, so that the example parts stay a measurement of it rather than what it was tuned to.
 Some are modelled away from their file's origin, as CAD often is (a wedge from its corner, a frustum from its
 base).
@@ -80,6 +81,10 @@ def _validation_parts() -> dict:
     wedge = _hull([[0, 0, 0], [60, 0, 0], [0, 0, 30], [0, 45, 0], [60, 45, 0], [0, 45, 30]])
     t_bar = trimesh.util.concatenate([_moved(box((60, 40, 8)), (0, 0, 36)), _moved(box((8, 40, 32)), (0, 0, 16))])
     double_cone = _hull(np.vstack([np.c_[20 * ring, np.zeros(48)], [[0, 0, -30], [0, 0, 30]]]))
+    # Thin walls (as the example L-bracket's leg): an angle section and a channel, 5 mm stock.
+    angle = trimesh.util.concatenate([_moved(box((60, 35, 5)), (0, 0, 2.5)), _moved(box((60, 5, 35)), (0, -15, 17.5))])
+    channel = trimesh.util.concatenate([_moved(box((70, 40, 5)), (0, 0, 2.5)), _moved(box((70, 5, 25)), (0, -17.5, 12.5)),
+                                        _moved(box((70, 5, 25)), (0, 17.5, 12.5))])
     return {
         "frustum_50_30x35": frustum,
         "pyramid_45x35": pyramid,
@@ -92,6 +97,8 @@ def _validation_parts() -> dict:
         "t_bar_60x40x40": t_bar,
         "box_45x30x25": box((45, 30, 25)),
         "double_cone_40x60": double_cone,
+        "angle_60x35x35x5": angle,
+        "channel_70x40x25x5": channel,
     }
 
 

@@ -96,7 +96,8 @@ def test_the_example_parts_all_load_and_fit_the_gripper(tmp_path, kind):
     files = write_parts(tmp_path / "parts", kind)
     s = load_objects_dir(str(tmp_path / "parts"), CellConfig().gripper.max_width)
     assert s.refused == ()
-    assert sorted(o.name for o in s.objects) == sorted(f.stem for f in files) and len(files) == 11
+    assert sorted(o.name for o in s.objects) == sorted(f.stem for f in files)
+    assert len(files) == {"example": 11, "validation": 13}[kind]
     if kind == "validation":   # settings are chosen on other parts than the ones they are measured on
         assert not {f.stem for f in files} & set(SETS["example"]())
     for o in s.objects:   # millimetre CAD, scaled to metres by their objects.toml

@@ -6,10 +6,11 @@ parallel gripper close on exactly those sides. This rule infers them from the 2.
 
 1. **Rim points**: a valid pixel whose neighbours within ``EDGE_RADIUS`` include points lower by more than
    ``MIN_DROP`` (the surface drops away beside it). Its outward direction ``o`` (horizontal, unit) is the mean
-   horizontal offset toward the lower neighbours; the side below the rim is taken as vertical, so ``o`` is the
-   side's outward normal. The contact sits on that side, ``depth`` below the rim:
-   ``depth = clip(min(drop / 2, drop - FINGER_TIP_CLEARANCE), 0, cfg.max_contact_depth)``; rims with a drop too small
-   for a finger tip to pass below the contact are dropped.
+   horizontal offset toward the lower neighbours, unless that leads into the rim's own top: on a top only a few
+   pixels wide (an upright wall's edge) the disc reaches past the far side, whose floor, farther off than the
+   near side's, turns the offsets of every rim of the top toward it. Where the mean position of the neighbours that
+   are not lower (the top) lies ahead along the offsets (and at least ``MIN_SHIFT`` from the pixel), ``o`` points
+   away from it instead. The side below the rim is taken as vertical, so ``o`` is the side's outward normal.
    **Slopes** (``cfg.follow_slopes``): on a rounded part (a ball, a lying cylinder) pixels high up its flank are
    rims too, because its surface falls more than ``MIN_DROP`` within ``EDGE_RADIUS``; measured within that
    disc, their drop is a few millimetres of the flank, so their contacts sit just below them, high on the part,
@@ -69,6 +70,9 @@ from perception.contacts_rule import COLUMN_TOL, WIDTH_MARGIN, ContactSet, block
 EDGE_RADIUS = 0.008
 #: Smallest height step (m) that makes a rim.
 MIN_DROP = 0.008
+#: A rim's outward direction is taken from the mean position of its top's pixels in the disc only where that lies
+#: at least this far (m) from it (a pixel in the middle of a thin top has no side of its own).
+MIN_SHIFT = 0.0005
 #: Free height (m) a finger tip needs below the contact (pad centre to tip, plus margin).
 FINGER_TIP_CLEARANCE = 0.010
 #: Deepest contact below the rim (m) unless configured: ``PerceptionConfig.max_contact_depth``'s default.
@@ -125,7 +129,7 @@ def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry, k: int | None 
     offsets = [(dv, du) for dv in range(-k, k + 1) for du in range(-k, k + 1)
                if not (dv == 0 and du == 0) and dv * dv + du * du <= k * k]
     # The lowest neighbour in the disc (invalid pixels never count as lower) gives the drop, and says which
-    # pixels are rims at all; the outward direction is then summed over the rim pixels only.
+    # pixels are rims at all; the outward direction is then found for the rim pixels only.
     zf = np.where(np.isfinite(z), z, np.inf)
     foot = np.zeros((2 * k + 1, 2 * k + 1), dtype=bool)
     for dv, du in offsets:
@@ -143,13 +147,21 @@ def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry, k: int | None 
     pad = np.full((h + 2 * k, w + 2 * k, 3), np.nan)
     pad[k:k + h, k:k + w] = P
     pc = P[rr, cc]
-    sub = np.zeros((len(rr), 2))
+    toward = np.zeros((len(rr), 2))
+    away = np.zeros((len(rr), 2))
+    count = np.zeros(len(rr))
     with np.errstate(invalid="ignore"):
         for dv, du in offsets:
             nb = pad[rr + k + dv, cc + k + du]
             lower = nb[:, 2] - pc[:, 2] < -MIN_DROP
-            sub += np.where(lower[:, None], nb[:, :2] - pc[:, :2], 0.0)
-    acc[rr, cc] = sub
+            level = nb[:, 2] - pc[:, 2] >= -MIN_DROP
+            toward += np.where(lower[:, None], nb[:, :2] - pc[:, :2], 0.0)
+            away -= np.where(level[:, None], nb[:, :2] - pc[:, :2], 0.0)
+            count += level
+    away /= np.maximum(count, 1)[:, None]
+    # Toward the lower pixels, unless that leads into the rim's own top (module doc: a thin top).
+    into_top = (np.linalg.norm(away, axis=1) >= MIN_SHIFT) & (np.sum(toward * away, axis=1) <= 0)
+    acc[rr, cc] = np.where(into_top[:, None], away, toward)
     # Only rims inside the tile itself (the margin was there to see the drops).
     inside = np.zeros((h, w), dtype=bool)
     inside[tile.row0 - r0:tile.row1 - r0, tile.col0 - c0:tile.col1 - c0] = True

@@ -10,7 +10,7 @@ from cell.config import (BinConfig, CameraConfig, GripperConfig, PerceptionConfi
                          default_intrinsics)
 from cell.types import PGATile, RGBDFrame
 from perception.cloud import crop_to_bin, depth_to_points
-from perception.edge_contacts import EDGE_RADIUS, FINGER_TIP_CLEARANCE, _moved_out, find_edge_contacts
+from perception.edge_contacts import EDGE_RADIUS, FINGER_TIP_CLEARANCE, _moved_out, find_edge_contacts, rim_points
 from perception.synthetic import Box, Sphere, render_depth, top_down_pose
 
 BIN = BinConfig().geometry()
@@ -283,3 +283,35 @@ def test_a_rim_point_whose_samples_do_not_reach_stays_where_it_is():
     np.testing.assert_allclose(moved[0], [0.003, 0.0, 0.05])
     np.testing.assert_allclose(moved[1], pts[1])
     assert not reach[1].any()                  # the caller's mask is not changed
+
+
+def _wall(thick: float):
+    """A thin upright wall, ``thick`` (x), 40 mm long (y), 45 mm tall, seen from 1 m above at x = 0.55: the camera
+    sees its near (-x) side and, past its far side, more floor."""
+    intr = default_intrinsics(CameraConfig())
+    T = top_down_pose(0.55, 0.0, 1.0)
+    depth = render_depth(intr, T, 0.0, boxes=(Box((0.6, -0.02, 0.0), (0.6 + thick, 0.02, 0.045)),))
+    frame = RGBDFrame(np.zeros((intr.height, intr.width, 3), np.uint8), depth, intr, T, 0.0)
+    pts, _ = depth_to_points(depth, intr, T)
+    tile = PGATile(index=0, row0=180, col0=280, row1=300, col1=400, score=1.0, n_couples=10)
+    return frame, tile, pts[crop_to_bin(pts, BIN)]
+
+
+@pytest.mark.parametrize("thick", [0.006, 0.008])
+def test_a_thin_walls_rims_point_out_of_its_own_sides(thick):
+    # A top three pixels wide: the old rule (toward the lower pixels) turned the near side's rims toward the far
+    # side, where more floor is in view, so no couple could form across the wall.
+    frame, tile, _ = _wall(thick)
+    pts, out, _ = rim_points(frame, tile, BIN)
+    top = (pts[:, 2] > 0.04) & (np.abs(pts[:, 1]) < 0.012)   # away from the wall's ends, whose rims point along y
+    near, far = top & (pts[:, 0] < 0.6 + thick / 2), top & (pts[:, 0] > 0.6 + thick / 2)
+    assert near.sum() >= 5 and far.sum() >= 5
+    assert np.all(out[near, 0] < -0.9) and np.all(out[far, 0] > 0.9)
+
+
+def test_a_couple_forms_across_a_thin_wall():
+    # 8 mm: the 6 mm wall's rim pixels lie 4 mm apart, under the couples' least width (WIDTH_MARGIN).
+    frame, tile, scene = _wall(0.008)
+    cs = find_edge_contacts(frame, tile, scene, BIN, CFG, GRIP)
+    across = np.abs(cs.baselines[:, 0]) > 0.9   # (and along it, across its 40 mm: a grasp of its ends)
+    assert across.sum() >= 2 and np.all(cs.widths[across] <= 0.0085)

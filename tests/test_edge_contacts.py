@@ -315,3 +315,17 @@ def test_a_couple_forms_across_a_thin_wall():
     cs = find_edge_contacts(frame, tile, scene, BIN, CFG, GRIP)
     across = np.abs(cs.baselines[:, 0]) > 0.9   # (and along it, across its 40 mm: a grasp of its ends)
     assert across.sum() >= 2 and np.all(cs.widths[across] <= 0.0085)
+
+
+def test_a_rim_beside_a_narrow_gap_points_into_the_gap_not_away_from_the_top_across_it():
+    # A 30 mm tall box and, 4 mm across a gap, a 45 mm tall one: the taller top is not the lower rim's own top.
+    intr = default_intrinsics(CameraConfig())
+    T = top_down_pose(0.64, 0.0, 1.0)
+    depth = render_depth(intr, T, 0.0, boxes=(Box((0.60, -0.03, 0.0), (0.64, 0.03, 0.03)),
+                                              Box((0.644, -0.03, 0.0), (0.684, 0.03, 0.045))))
+    frame = RGBDFrame(np.zeros((intr.height, intr.width, 3), np.uint8), depth, intr, T, 0.0)
+    tile = PGATile(index=0, row0=180, col0=260, row1=300, col1=380, score=1.0, n_couples=10)
+    pts, out, _ = rim_points(frame, tile, BIN)
+    edge = (np.abs(pts[:, 2] - 0.03) < 0.001) & (pts[:, 0] > 0.636) & (np.abs(pts[:, 1]) < 0.02)
+    assert edge.sum() >= 5
+    assert np.all(out[edge, 0] > 0.9)

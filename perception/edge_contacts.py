@@ -8,10 +8,9 @@ parallel gripper close on exactly those sides. This rule infers them from the 2.
    ``MIN_DROP`` (the surface drops away beside it). Its outward direction ``o`` (horizontal, unit) is the mean
    horizontal offset toward the lower neighbours, unless that leads into the rim's own top: on a top only a few
    pixels wide (an upright wall's edge) the disc reaches past the far side, whose floor, farther off than the
-   near side's, turns the offsets of every rim of the top toward it. Where the mean position of the rim's own top
-   in the disc (the neighbours not lower than it that it reaches without crossing a lower pixel: not another
-   object's top across a gap) lies ahead along the offsets (and at least ``MIN_SHIFT`` from the pixel), ``o``
-   points away from it instead. The side below the rim is taken as vertical, so ``o`` is the side's outward normal.
+   near side's, turns the offsets of every rim of the top toward it. Where the mean position of the neighbours that
+   are not lower (the top) lies ahead along the offsets (and at least ``MIN_SHIFT`` from the pixel), ``o`` points
+   away from it instead. The side below the rim is taken as vertical, so ``o`` is the side's outward normal.
    **Slopes** (``cfg.follow_slopes``): on a rounded part (a ball, a lying cylinder) pixels high up its flank are
    rims too, because its surface falls more than ``MIN_DROP`` within ``EDGE_RADIUS``; measured within that
    disc, their drop is a few millimetres of the flank, so their contacts sit just below them, high on the part,
@@ -113,13 +112,6 @@ def rim_radius_px(frame: RGBDFrame) -> int:
     return max(1, int(round(EDGE_RADIUS * frame.intrinsics.fx / max(depth_c, 1e-3))))
 
 
-def _between(dv: int, du: int) -> list[tuple[int, int]]:
-    """The pixel offsets on the straight line from the centre to ``(dv, du)``, neither end included."""
-    n = max(abs(dv), abs(du))
-    pts = {(int(np.rint(dv * i / n)), int(np.rint(du * i / n))) for i in range(1, n)}
-    return sorted(pts - {(0, 0), (dv, du)})
-
-
 def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry, k: int | None = None, pixels: bool = False
                ) -> tuple[np.ndarray, ...]:
     """Rim pixels of the tile: (points (M,3), outward directions (M,3) horizontal unit, drop heights (M,)), and
@@ -158,18 +150,11 @@ def rim_points(frame: RGBDFrame, tile: PGATile, bin: BinGeometry, k: int | None 
     toward = np.zeros((len(rr), 2))
     away = np.zeros((len(rr), 2))
     count = np.zeros(len(rr))
-    # The rim's own top: the neighbours not lower than it that it reaches without crossing a lower (or invalid)
-    # pixel, so another object's top across a gap does not count (the offsets run nearest first, so the pixels
-    # between a neighbour and the rim are known when it is reached).
-    on_top: dict[tuple[int, int], np.ndarray] = {}
     with np.errstate(invalid="ignore"):
-        for dv, du in sorted(offsets, key=lambda o: o[0] * o[0] + o[1] * o[1]):
+        for dv, du in offsets:
             nb = pad[rr + k + dv, cc + k + du]
             lower = nb[:, 2] - pc[:, 2] < -MIN_DROP
             level = nb[:, 2] - pc[:, 2] >= -MIN_DROP
-            for b in _between(dv, du):
-                level &= on_top[b]
-            on_top[(dv, du)] = level
             toward += np.where(lower[:, None], nb[:, :2] - pc[:, :2], 0.0)
             away -= np.where(level[:, None], nb[:, :2] - pc[:, :2], 0.0)
             count += level

@@ -22,14 +22,20 @@ GRIP = GripperConfig()
 X0, X1, TOP = 0.68, 0.72, 0.04
 
 
-def _scene():
+def _seen(cam_x: float, col0: int = 260, **shapes):
+    """(frame, tile, bin cloud) of ``shapes`` (render_depth's keywords) on the floor, seen from 1 m above at
+    ``(cam_x, 0)``, the tile 120 pixels square from row 180 and ``col0``."""
     intr = default_intrinsics(CameraConfig())
-    T = top_down_pose(0.7, 0.0, 1.0)
-    depth = render_depth(intr, T, 0.0, boxes=(Box((X0, -0.065, 0.0), (X1, 0.065, TOP)),))
+    T = top_down_pose(cam_x, 0.0, 1.0)
+    depth = render_depth(intr, T, 0.0, **shapes)
     frame = RGBDFrame(np.zeros((intr.height, intr.width, 3), np.uint8), depth, intr, T, 0.0)
     pts, _ = depth_to_points(depth, intr, T)
-    tile = PGATile(index=0, row0=180, col0=260, row1=300, col1=380, score=1.0, n_couples=10)
+    tile = PGATile(index=0, row0=180, col0=col0, row1=300, col1=col0 + 120, score=1.0, n_couples=10)
     return frame, tile, pts[crop_to_bin(pts, BIN)]
+
+
+def _scene():
+    return _seen(0.7, boxes=(Box((X0, -0.065, 0.0), (X1, 0.065, TOP)),))
 
 
 def test_box_is_gripped_across_its_width_below_the_rims():
@@ -216,14 +222,7 @@ def test_the_relaxed_last_search_takes_a_leaning_side_rather_than_none():
 
 
 def _ball(r: float, noise: float):
-    intr = default_intrinsics(CameraConfig())
-    T = top_down_pose(0.7, 0.0, 1.0)
-    depth = render_depth(intr, T, 0.0, spheres=(Sphere((0.7, 0.0, r), r),), noise_std=noise,
-                         rng=np.random.default_rng(3))
-    frame = RGBDFrame(np.zeros((intr.height, intr.width, 3), np.uint8), depth, intr, T, 0.0)
-    pts, _ = depth_to_points(depth, intr, T)
-    tile = PGATile(index=0, row0=180, col0=260, row1=300, col1=380, score=1.0, n_couples=10)
-    return frame, tile, pts[crop_to_bin(pts, BIN)]
+    return _seen(0.7, spheres=(Sphere((0.7, 0.0, r), r),), noise_std=noise, rng=np.random.default_rng(3))
 
 
 @pytest.mark.parametrize("noise", [0.0, 0.001])
@@ -288,13 +287,7 @@ def test_a_rim_point_whose_samples_do_not_reach_stays_where_it_is():
 def _wall(thick: float):
     """A thin upright wall, ``thick`` (x), 40 mm long (y), 45 mm tall, seen from 1 m above at x = 0.55: the camera
     sees its near (-x) side and, past its far side, more floor."""
-    intr = default_intrinsics(CameraConfig())
-    T = top_down_pose(0.55, 0.0, 1.0)
-    depth = render_depth(intr, T, 0.0, boxes=(Box((0.6, -0.02, 0.0), (0.6 + thick, 0.02, 0.045)),))
-    frame = RGBDFrame(np.zeros((intr.height, intr.width, 3), np.uint8), depth, intr, T, 0.0)
-    pts, _ = depth_to_points(depth, intr, T)
-    tile = PGATile(index=0, row0=180, col0=280, row1=300, col1=400, score=1.0, n_couples=10)
-    return frame, tile, pts[crop_to_bin(pts, BIN)]
+    return _seen(0.55, 280, boxes=(Box((0.6, -0.02, 0.0), (0.6 + thick, 0.02, 0.045)),))
 
 
 @pytest.mark.parametrize("thick", [0.006, 0.008])
@@ -319,12 +312,8 @@ def test_a_couple_forms_across_a_thin_wall():
 
 def test_a_rim_beside_a_narrow_gap_points_into_the_gap_not_away_from_the_top_across_it():
     # A 30 mm tall box and, 4 mm across a gap, a 45 mm tall one: the taller top is not the lower rim's own top.
-    intr = default_intrinsics(CameraConfig())
-    T = top_down_pose(0.64, 0.0, 1.0)
-    depth = render_depth(intr, T, 0.0, boxes=(Box((0.60, -0.03, 0.0), (0.64, 0.03, 0.03)),
-                                              Box((0.644, -0.03, 0.0), (0.684, 0.03, 0.045))))
-    frame = RGBDFrame(np.zeros((intr.height, intr.width, 3), np.uint8), depth, intr, T, 0.0)
-    tile = PGATile(index=0, row0=180, col0=260, row1=300, col1=380, score=1.0, n_couples=10)
+    frame, tile, _ = _seen(0.64, boxes=(Box((0.60, -0.03, 0.0), (0.64, 0.03, 0.03)),
+                                        Box((0.644, -0.03, 0.0), (0.684, 0.03, 0.045))))
     pts, out, _ = rim_points(frame, tile, BIN)
     edge = (np.abs(pts[:, 2] - 0.03) < 0.001) & (pts[:, 0] > 0.636) & (np.abs(pts[:, 1]) < 0.02)
     assert edge.sum() >= 5

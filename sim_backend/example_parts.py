@@ -11,8 +11,8 @@ or tuned on (docs/own-objects.md)::
 
 ``--set validation`` writes thirteen other parts of the same families (a frustum, a pyramid, a dome, a chamfered
 block, a hex nut, another wedge, a puck, a rod, a T-bar, a box, a double cone, and two of thin 5 mm stock: an
-angle section and a channel): the set on which a setting for
-parts like these is chosen, so that the example parts stay a measurement of it rather than what it was tuned to.
+angle section and a channel): the set on which a setting for parts like these is chosen, so that the example
+parts stay a measurement of it rather than what it was tuned to.
 Some are modelled away from their file's origin, as CAD often is (a wedge from its corner, a frustum from its
 base).
 """

@@ -292,8 +292,8 @@ def _wall(thick: float):
 
 @pytest.mark.parametrize("thick", [0.006, 0.008])
 def test_a_thin_walls_rims_point_out_of_its_own_sides(thick):
-    # A top three pixels wide: the old rule (toward the lower pixels) turned the near side's rims toward the far
-    # side, where more floor is in view, so no couple could form across the wall.
+    # A top three pixels wide: the offsets toward the lower pixels alone turn the near side's rims toward the far
+    # side, where more floor is in view, and no couple could form across the wall.
     frame, tile, _ = _wall(thick)
     pts, out, _ = rim_points(frame, tile, BIN)
     top = (pts[:, 2] > 0.04) & (np.abs(pts[:, 1]) < 0.012)   # away from the wall's ends, whose rims point along y

@@ -162,7 +162,10 @@ class AttemptDiagnostics:
     - ``held_after_lift``: an object between both pads after the lift (whatever the gripper reported).
     - ``touched_before_close``: what the arm and gripper touched from the start of the attempt until the close
       (``body:link``, ``; ``-joined, the target included; ``""``: nothing): where an approach stopped short, what
-      stopped it.
+      stopped it. A touch is a contact the physics pushed on.
+    - ``near_before_close``: what came within the simulator's contact margin (about 1 mm) of the arm or
+      gripper in the same span without being touched, the target left out (same format): near misses, which
+      are no collision.
     """
 
     target: str | None = None
@@ -179,6 +182,7 @@ class AttemptDiagnostics:
     lever_arm_m: float | None = None
     held_after_lift: bool | None = None
     touched_before_close: str | None = None
+    near_before_close: str | None = None
 
 
 @dataclass(frozen=True)

@@ -375,6 +375,7 @@ class SimOracleImpl(SimOracle):
         self._recording = False
         self._target: int | None = None
         self._touches: set[tuple[int, int]] | None = None   # (body, robot link) touched; None until an attempt
+        self._near: set[tuple[int, int]] = set()             # (body, robot link) within the contact margin only
         self._diag = AttemptDiagnostics()
         self.placed_total = 0
         world.step_hooks.hooks.append(self._on_step)
@@ -393,6 +394,7 @@ class SimOracleImpl(SimOracle):
 
     def begin_attempt(self, target_point: np.ndarray | None = None, grasp=None) -> None:
         self._touches = set()
+        self._near = set()
         self._target = None
         self._diag = AttemptDiagnostics()
         if grasp is not None:
@@ -522,7 +524,9 @@ class SimOracleImpl(SimOracle):
         if self._touches is None:
             return self._diag
         touched = (f"target {t}" if b == self._target else t for b, t in self._touch_names())
-        return replace(self._diag, touched_before_close="; ".join(sorted(touched)))
+        near = (t for b, t in self._touch_names(self._near - self._touches) if b != self._target)
+        return replace(self._diag, touched_before_close="; ".join(sorted(touched)),
+                       near_before_close="; ".join(sorted(near)))
 
     def _names(self) -> dict[int, str]:
         names = {b: "bin" for b in self.world.bin_bodies}
@@ -531,17 +535,23 @@ class SimOracleImpl(SimOracle):
         names.update({o.body: o.name for o in self.world.objects})
         return names
 
-    def _touch_names(self) -> list[tuple[int, str]]:
-        """(body, "name:link") of everything the robot touched while recording, each once."""
+    def _touch_names(self, pairs: set[tuple[int, int]] | None = None) -> list[tuple[int, str]]:
+        """(body, "name:link") of ``pairs`` (body, robot link), each once; by default, everything the robot
+        touched while recording."""
         names, links = self._names(), self.world.link_names
-        return sorted({(b, f"{names.get(b, f'body{b}')}:{links.get(link, link)}") for b, link in self._touches})
+        pairs = self._touches if pairs is None else pairs
+        return sorted({(b, f"{names.get(b, f'body{b}')}:{links.get(link, link)}") for b, link in pairs})
 
     def _on_step(self) -> None:
         if not self._recording:
             return
         pts = self.world.pb.getContactPoints(bodyA=self.world.robot, physicsClientId=self.world.client)
         robot = self.world.robot
-        self._touches.update((c[2], c[3]) for c in pts if c[2] != robot)
+        # pybullet reports a contact point wherever two shapes come within its contact margin (about 1 mm about a
+        # mesh), gap or not: a touch is a point the solver pushed on.
+        for c in pts:
+            if c[2] != robot:
+                (self._touches if c[9] > 0.0 else self._near).add((c[2], c[3]))
 
     def attempt_truth(self) -> AttemptTruth:
         held = self._between_pads()[0]

@@ -108,6 +108,7 @@ class AttemptRow:
     lever_arm_m: float | None = None
     held_after_lift: bool | None = None
     touched_before_close: str | None = None
+    near_before_close: str | None = None
     #: The planner's search that found the executed grasp (the last of the contact stage's steps, numbers as
     #: ``#``: "top # PGAs", "rim couples without O-PointNet in # tiles", ...); "" for a planner without steps.
     search: str | None = None

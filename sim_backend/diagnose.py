@@ -100,6 +100,7 @@ def load_attempts(folder: Path) -> list[dict]:
                 a[k] = _bool(r.get(k, ""))
             a["target"] = r.get("target") or None
             a["touched_before_close"] = r.get("touched_before_close")  # None in folders made before the column
+            a["near_before_close"] = r.get("near_before_close")
             a["search"] = r.get("search") or None   # the planner's search that found the grasp
             ext, w = a["extent_m"], a["grasp_width_m"]
             a["extent_ratio"] = ext / w if ext is not None and w else None
@@ -220,7 +221,10 @@ def diagnose(rows: list[dict]) -> dict:
         m["top_cause"] = max(m["causes"].items(), key=lambda kv: (kv[1], -CAUSES.index(kv[0])))[0] \
             if m["causes"] else None
     by_model = dict(sorted(models.items(), key=lambda kv: (kv[1]["success_rate"], kv[0])))
+    # Near misses: within the simulator's contact margin of another object or the bin, untouched.
+    near = [a for a in rows if a.get("near_before_close") and a.get("collision") is False]
     return {"attempts": len(rows), "failures": sum(counts.values()), "causes": ranked, "factors": factors,
+            "near_misses": len(near) if any(a.get("near_before_close") is not None for a in rows) else None,
             "models": by_model,
             "searches": dict(sorted(searches.items(), key=lambda kv: -kv[1]["attempts"])),
             "close_force_n_p5_p50_p95": [float(np.percentile(held, q)) for q in (5, 50, 95)] if held else None,
@@ -263,6 +267,9 @@ def report_md(d: dict) -> str:
     if d.get("searches"):
         lines += ["", "| the planner's search that found the grasp | attempts | success |", "|---|---|---|"]
         lines += [f"| {name} | {e['attempts']} | {100 * e['success_rate']:.1f} % |" for name, e in d["searches"].items()]
+    if d.get("near_misses") is not None:
+        lines += ["", f"{d['near_misses']} attempts without a collision came within the simulator's contact margin "
+                  "(about 1 mm) of another object or the bin before the close."]
     if d.get("arm_blocked_touched"):
         lines += ["", "| an approach stopped short (arm blocked) touched | attempts |", "|---|---|"]
         lines += [f"| {what} | {k} |" for what, k in d["arm_blocked_touched"].items()]

@@ -104,6 +104,18 @@ def test_what_a_blocked_approach_touched_is_counted_by_kind():
     assert "| bin with the palm/arm | 2 |" in report_md(d)
 
 
+def test_near_misses_are_counted_apart_from_collisions():
+    rows = [_row(success=True, near_before_close="ru2:finger_left"),
+            _row(success=True, near_before_close=""),
+            _row(collision=True, touched_before_close="ru3:finger_left", near_before_close="ru2:finger_right"),
+            _row(success=True, near_before_close="bin:link6; ru4:finger_right")]
+    d = diagnose(rows)
+    assert d["near_misses"] == 2   # the collision is not a near miss as well
+    assert "2 attempts without a collision came within" in report_md(d)
+    old = diagnose([_row(success=True, near_before_close=None)])   # a folder made before the column
+    assert old["near_misses"] is None and "contact margin" not in report_md(old)
+
+
 @pytest.mark.sim
 @pytest.mark.slow
 def test_a_sim_round_records_what_the_simulator_knew_about_each_attempt(tmp_path):
@@ -118,6 +130,7 @@ def test_a_sim_round_records_what_the_simulator_knew_about_each_attempt(tmp_path
     for a in executed:
         assert 0.0 <= a["approach_tilt_deg"] <= 90.0 and a["grasp_width_m"] > 0
         assert a["touched_before_close"] is not None   # measured ("" when nothing was touched)
+        assert a["near_before_close"] is not None
         assert a["search"] is None   # the geometric planner names no searches
         # The opening the approach started with, and the one the close began from (a push only widens it).
         assert a["opening_m"] > a["grasp_width_m"] and a["pushed_open_m"] > -0.003

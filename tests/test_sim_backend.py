@@ -450,3 +450,41 @@ def test_the_oracle_says_where_each_object_left_in_the_bin_lies():
         assert left[b.name].height_m > left[a.name].height_m
     finally:
         be.world.close()
+
+
+@pytest.mark.sim
+def test_a_near_miss_inside_the_contact_margin_is_no_collision_and_a_push_is():
+    """pybullet reports a contact point wherever a shape comes within its contact margin of the fingers, gap or
+    not: the oracle counts as touched only what the physics pushed on, and names the rest a near miss."""
+    cfg = CellConfig().with_overrides(sim={"objects": 1, "seed": 3}, camera={"depth_noise": False})
+    be = make_sim_backend(cfg)
+    try:
+        w = be.world
+        pb, c, obj = w.pb, w.client, w.objects[0]
+        finger = next(j for j, n in w.link_names.items() if n == "finger_left")
+        pb.changeDynamics(obj.body, -1, mass=0, physicsClientId=c)   # held in place beside the finger
+        orn = pb.getBasePositionAndOrientation(obj.body, physicsClientId=c)[1]
+
+        def place(gap):
+            for _ in range(5):   # along the closest points' normal until the object is ``gap`` from the finger
+                p = min(pb.getClosestPoints(obj.body, w.robot, 5.0, linkIndexB=finger, physicsClientId=c),
+                        key=lambda q: q[8])
+                pos = np.asarray(pb.getBasePositionAndOrientation(obj.body, physicsClientId=c)[0])
+                pb.resetBasePositionAndOrientation(obj.body, (pos + np.asarray(p[7]) * (gap - p[8])).tolist(), orn,
+                                                   physicsClientId=c)
+            be.oracle.begin_attempt()
+            w.step(10)
+            return be.oracle.diagnostics(), be.oracle.attempt_truth()
+
+        d, truth = place(0.0005)
+        # The margin reported it (a contact point 0.5 mm off), and nothing pushed: a near miss.
+        assert pb.getContactPoints(bodyA=w.robot, bodyB=obj.body, physicsClientId=c)
+        assert d.near_before_close == f"{obj.name}:finger_left" and d.touched_before_close == ""
+        assert not truth.collision
+        d, truth = place(-0.0005)
+        assert d.touched_before_close == f"{obj.name}:finger_left" and d.near_before_close == ""
+        assert truth.collision and truth.collision_with == (f"{obj.name}:finger_left",)
+        d, truth = place(0.003)   # outside the margin: nothing at all
+        assert d.touched_before_close == "" and d.near_before_close == "" and not truth.collision
+    finally:
+        be.world.close()

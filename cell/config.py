@@ -119,6 +119,7 @@ class BinConfig(_Section):
             size_x=self.size_x,
             size_y=self.size_y,
             wall_height=self.wall_height,
+            wall_thickness=self.wall_thickness,
             x_limit=self.x_limit if self.x_limit is not None else self.size_x / 2,
             y_limit=self.y_limit if self.y_limit is not None else self.size_y / 2,
         )
@@ -293,6 +294,9 @@ class MotionConfig(_Section):
     pregrasp_above_rim: float = Field(0.03, ge=0.0, le=0.5,
                                       description="the pre-grasp is at least this far above the bin's top plane, m")
     lift_height: float = Field(0.20, gt=0.0, le=0.8, description="lift above the bin's top plane, m")
+    arm_bin_clearance: float = Field(
+        0.01, ge=0.0, le=0.2,
+        description="the arm's links keep at least this far from the bin's walls on the approach and lift, m")
     # Home is where the camera captures from: out of its view, above the place bin (so placing ends at home).
     home_joints: tuple[float, float, float, float, float, float] = (
         1.571, -1.5, 1.5, -1.571, -1.571, 0.0)

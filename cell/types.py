@@ -128,7 +128,8 @@ class RGBDFrame:
 @dataclass(frozen=True)
 class BinGeometry:
     """The pick bin in the base frame: the centre of its floor's top surface, inner floor size, wall height,
-    and the half sizes of the safe rectangle of the approach-region filter (paper eqs. 6-8) on its top plane."""
+    the half sizes of the safe rectangle of the approach-region filter (paper eqs. 6-8) on its top plane, and
+    the walls' thickness."""
 
     center: tuple[float, float, float]
     size_x: float
@@ -136,6 +137,19 @@ class BinGeometry:
     wall_height: float
     x_limit: float
     y_limit: float
+    wall_thickness: float = 0.01
+
+    def wall_boxes(self) -> np.ndarray:
+        """The four walls as axis-aligned boxes (4, 2, 3): each wall's lower and upper corner, floor to top."""
+        cx, cy, cz = self.center
+        hx, hy, t = self.size_x / 2, self.size_y / 2, self.wall_thickness
+        z0, z1 = cz, self.top_z
+        return np.array([
+            [[cx + hx, cy - hy - t, z0], [cx + hx + t, cy + hy + t, z1]],
+            [[cx - hx - t, cy - hy - t, z0], [cx - hx, cy + hy + t, z1]],
+            [[cx - hx, cy + hy, z0], [cx + hx, cy + hy + t, z1]],
+            [[cx - hx, cy - hy - t, z0], [cx + hx, cy - hy, z1]],
+        ])
 
     @property
     def floor_z(self) -> float:

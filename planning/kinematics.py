@@ -223,8 +223,10 @@ def ik_solutions(
 
 
 def _nearest_branches(solutions: np.ndarray, q_seed: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-                      weights: np.ndarray | None, accept: Callable[[np.ndarray], bool] | None) -> np.ndarray:
-    """The rule of :func:`ik_solutions` applied to a set of wrapped solutions."""
+                      weights: np.ndarray | None, accept: Callable[[np.ndarray], bool] | None,
+                      first: bool = False) -> np.ndarray:
+    """The rule of :func:`ik_solutions` applied to a set of wrapped solutions; ``first``: only the nearest
+    accepted one (``accept`` is then asked nearest first, until it says yes)."""
     seed = _check_q(q_seed)
     lo = np.asarray(lower, dtype=float).reshape(6)
     hi = np.asarray(upper, dtype=float).reshape(6)
@@ -243,11 +245,15 @@ def _nearest_branches(solutions: np.ndarray, q_seed: np.ndarray, lower: np.ndarr
             options = q[jn] + 2 * np.pi * np.arange(k_min[jn], k_max[jn] + 1)
             cand[jn] = options[np.argmin(np.abs(options - seed[jn]))]
         cand = np.clip(cand, lo, hi)  # only moves a joint that sits within eps of its limit
-        if accept is not None and not accept(cand):
-            continue
         found.append((float(np.sqrt(np.sum(w * (cand - seed) ** 2))), cand))
     found.sort(key=lambda cq: cq[0])
-    return np.array([q for _, q in found]).reshape(-1, 6)
+    kept: list[np.ndarray] = []
+    for _, q in found:
+        if accept is None or accept(q):
+            kept.append(q)
+            if first:
+                break
+    return np.array(kept).reshape(-1, 6)
 
 
 def ik(
@@ -261,7 +267,8 @@ def ik(
 ) -> np.ndarray | None:
     """The IK solution within ``[lower, upper]`` closest to ``q_seed`` (also considering the ±2 pi equivalents
     of each joint), or ``None`` if there is none; see :func:`ik_solutions` for the distance and ``accept``."""
-    sols = ik_solutions(T_base_flange, q_seed, lower, upper, weights, dh, accept)
+    solutions = ik_all(T_base_flange, dh, q6_singular=float(wrap_angle(_check_q(q_seed)[5])))
+    sols = _nearest_branches(solutions, q_seed, lower, upper, weights, accept, first=True)
     return sols[0].copy() if len(sols) else None
 
 

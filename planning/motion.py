@@ -25,6 +25,44 @@ PATH_STEP = 0.02
 MAX_JOINT_STEP = 0.5
 
 _RZ_PI = np.diag([-1.0, -1.0, 1.0, 1.0])  # rotation by pi about the tool z axis
+#: Spacing of the points along each link's axis that are kept clear of the bin's walls, m.
+LINK_SAMPLE_STEP = 0.02
+
+
+def link_points(frames: list[np.ndarray], radii) -> tuple[np.ndarray, np.ndarray]:
+    """Points along the arm's links at the joints of ``frames`` (``fk_all``), each with the radius of the ball
+    about it that its link fills: link i as the DH model draws it (the sim twin's shape), a cylinder from frame
+    i-1 along its z axis, then to frame i. On a real UR the upper arm and forearm sit off that line; the wrist
+    links lie on it. The joints' housings round the links' ends; at the flange the balls stop a radius short and
+    a ring of points (radius 0) marks the wrist's edge, so that they do not reach into the gripper below it."""
+    pts, rs = [], []
+    for i in range(6):
+        A, z, C = frames[i][:3, 3], frames[i][:3, 2], frames[i + 1][:3, 3]
+        B = A + z * float((C - A) @ z)
+        r = float(radii[i])
+        segments = [(P, Q) for P, Q in ((A, B), (B, C)) if np.linalg.norm(Q - P) > 1e-9] or [(A, C)]
+        for k, (P, Q) in enumerate(segments):
+            length = float(np.linalg.norm(Q - P))
+            if i == 5 and k == len(segments) - 1 and length > r:   # the wrist's end face at the flange
+                Q = Q - (Q - P) * (r / length)
+                length -= r
+            n = max(1, math.ceil(length / LINK_SAMPLE_STEP))
+            pts.append(P + np.linspace(0.0, 1.0, n + 1)[:, None] * (Q - P))
+            rs.append(np.full(n + 1, r))
+    x, y = frames[6][:3, 0], frames[6][:3, 1]
+    ang = np.linspace(0.0, 2 * np.pi, 12, endpoint=False)[:, None]
+    pts.append(frames[6][:3, 3] + float(radii[5]) * (np.cos(ang) * x + np.sin(ang) * y))
+    rs.append(np.zeros(len(ang)))
+    return np.concatenate(pts), np.concatenate(rs)
+
+
+def links_clear_of(boxes: np.ndarray, frames: list[np.ndarray], radii, clearance: float) -> bool:
+    """Whether every link keeps more than ``clearance`` (m) from each of ``boxes`` ((k, 2, 3): axis-aligned
+    boxes' lower and upper corners, e.g. ``BinGeometry.wall_boxes()``) at the joints of ``frames``."""
+    p, r = link_points(frames, radii)
+    q = p[:, None, :]
+    gap = np.linalg.norm(q - np.clip(q, boxes[None, :, 0], boxes[None, :, 1]), axis=2)
+    return bool(np.all(gap > (r + clearance)[:, None]))
 
 
 def _ro(a: np.ndarray) -> np.ndarray:
@@ -108,12 +146,17 @@ class _Solver:
     min_link_z: float
     max_joint_step: float
     kin: kin.Kinematics = kin.NOMINAL_UR10
+    walls: np.ndarray | None = None       # BinGeometry.wall_boxes(): what the links keep clear of
+    clearance: float = 0.0
 
     def accept(self, q: np.ndarray) -> bool:
         # The elbow, wrist 1 and wrist 2 (origins of DH frames 2-4) must stay above min_link_z: this rules out
         # the "reach under the table" branches that the closest-solution rule would otherwise pick.
         frames = self.kin.fk_all(q)
-        return all(frames[i][2, 3] >= self.min_link_z for i in (2, 3, 4))
+        if not all(frames[i][2, 3] >= self.min_link_z for i in (2, 3, 4)):
+            return False
+        # A wrist that reaches over a wall into the bin for a tilted grasp beside it would hit the wall.
+        return self.walls is None or links_clear_of(self.walls, frames, self.kin.model.link_radii_m, self.clearance)
 
     def solve(self, T_base_tcp: np.ndarray, seed: np.ndarray) -> np.ndarray | None:
         return self.kin.ik(T_base_tcp @ self.T_tcp_flange, seed, self.lower, self.upper, accept=self.accept)
@@ -126,8 +169,10 @@ class _Solver:
         p = np.round(T[:3, 3], 4).tolist()
         return UnreachableError(
             f"{what} at TCP position {p} has no {self.kin.model.name} IK solution within the joint limits with "
-            f"the elbow and "
-            f"wrist above z = {self.min_link_z:.3f} m; the grasp is out of the arm's reach from here")
+            f"the elbow and wrist above z = {self.min_link_z:.3f} m"
+            + (f" and the links {1000 * self.clearance:.0f} mm clear of the bin's walls" if self.walls is not None
+               else "")
+            + "; the grasp is out of the arm's reach from here")
 
     def walk(self, path: list[np.ndarray], q0: np.ndarray, name: str) -> np.ndarray:
         q_prev = q0
@@ -205,7 +250,8 @@ def plan_pick(
     the straight approach and lift lines (``step`` apart, each solved from the previous one) is reachable with
     no joint moving more than ``max_joint_step`` between neighbours (farther branches are tried in order when
     a nearer one fails). Solutions with the elbow or wrist (DH frames 2-4) below
-    ``min_link_z`` (default: ``bin.floor_z``) are not used. Both finger orderings (``b`` and ``-b``, i.e. tool
+    ``min_link_z`` (default: ``bin.floor_z``), or with a link (:func:`link_points`) within
+    ``motion.arm_bin_clearance`` of the bin's walls, are not used. Both finger orderings (``b`` and ``-b``, i.e. tool
     turned by pi about ``a``) are planned; the one whose pregrasp joints are closer to ``q_seed`` (the same
     arm, so in effect the wrist-3 rotation closer to the seed) wins, the unflipped one on a tie.
 
@@ -221,6 +267,8 @@ def plan_pick(
         min_link_z=bin.floor_z if min_link_z is None else float(min_link_z),
         max_joint_step=float(max_joint_step),
         kin=kinematics if kinematics is not None else kin.NOMINAL_UR10,
+        walls=bin.wall_boxes(),
+        clearance=float(motion.arm_bin_clearance),
     )
     w = np.asarray(kin.DEFAULT_JOINT_WEIGHTS)
     best: tuple[float, PickPlan] | None = None

@@ -71,6 +71,9 @@ class URModel:
     rated_payload_kg: float
     reach_m: float
     link_masses_kg: Six = field(default=_ZERO6)   # published link masses (the sim twin's links), shoulder .. wrist 3
+    #: Each link as a cylinder of this radius (m) along its DH offsets, shoulder .. wrist 3: the sim twin's links
+    #: and what the planner keeps clear of the bin's walls. A UR10's; an arm with thicker links needs its own.
+    link_radii_m: Six = (0.075, 0.06, 0.05, 0.045, 0.045, 0.04)
 
     @property
     def label(self) -> str:

@@ -20,7 +20,6 @@ from cell.config import GripperConfig
 from planning.collision import FINGER_TIP
 from planning.kinematics import NOMINAL_UR10, Kinematics
 
-_RADII = (0.075, 0.06, 0.05, 0.045, 0.045, 0.04)
 _EFFORT = (330.0, 330.0, 150.0, 56.0, 56.0, 56.0)
 _VELOCITY = (2.09, 2.09, 3.14, 3.14, 3.14, 3.14)
 
@@ -81,10 +80,11 @@ def ur10_gripper_urdf(gripper: GripperConfig, lower: tuple[float, ...], upper: t
     origin = (0.0, 0.0, 0.0, 0.0)  # z, x, alpha, theta offset of the previous link's fixed transform
     for i in range(6):
         name = f"link{i + 1}"
-        body = _cyl(d[i], _RADII[i], "z") + _cyl(a[i], _RADII[i], "x", offset_z=d[i])
+        r = m.link_radii_m[i]
+        body = _cyl(d[i], r, "z") + _cyl(a[i], r, "x", offset_z=d[i])
         length = abs(d[i]) + abs(a[i])
         com = f"{a[i] / 2:.6f} 0 {d[i] / 2:.6f}"
-        parts.append(f'<link name="{name}">{_inertial(masses[i], _RADII[i], max(length, 0.05), com)}{body}</link>')
+        parts.append(f'<link name="{name}">{_inertial(masses[i], r, max(length, 0.05), com)}{body}</link>')
         parts.append(
             f'<joint name="joint{i + 1}" type="revolute"><parent link="{parent}"/><child link="{name}"/>'
             f'{_origin(*origin)}<axis xyz="0 0 1"/>'

@@ -172,12 +172,17 @@ def test_linear_path_ends_spacing_and_slerp():
         linear_path(T0, T1, 0.0)
 
 
-def test_min_link_z_rules_out_reaching_under_the_table():
+def test_min_link_z_rules_out_reaching_under_the_table(monkeypatch):
     # with the rule off, the closest solution to a q1 = 0 seed for a target on the +x side reaches under the
     # base plane; the default rule (bin floor, z = 0) keeps every link above it
     g = _grasp([0.68, 0.02, 0.03])
-    free = plan_pick(g, HOME, CFG.motion, CFG.gripper, BIN, min_link_z=-10.0)
+    with monkeypatch.context() as m:
+        # That branch also passes through the bin's walls, which rule it out by themselves: here they do not.
+        m.setattr(motion, "links_clear_of", lambda *a: True)
+        free = plan_pick(g, HOME, CFG.motion, CFG.gripper, BIN, min_link_z=-10.0)
     assert min(fk_all(free.q_grasp)[i][2, 3] for i in (2, 3, 4)) < 0.0
+    assert not motion.links_clear_of(BIN.wall_boxes(), fk_all(free.q_grasp), kinematics.NOMINAL_UR10.model.link_radii_m,
+                                     CFG.motion.arm_bin_clearance)
     safe = plan_pick(g, HOME, CFG.motion, CFG.gripper, BIN)
     assert min(fk_all(safe.q_grasp)[i][2, 3] for i in (2, 3, 4)) >= 0.0
 
@@ -196,3 +201,38 @@ def test_pregrasp_of_a_grasp_above_the_rim_backs_off_the_configured_distance():
     g = _grasp([0.68, 0.02, BIN.top_z + 0.05])
     plan = plan_pick(g, np.asarray(CFG.motion.home_joints), CFG.motion, CFG.gripper, BIN)
     np.testing.assert_allclose(plan.T_base_pregrasp[:3, 3], g.center - 0.10 * g.approach, atol=1e-12)
+
+
+def test_a_wrist_that_would_reach_over_a_wall_rules_the_grasp_out(monkeypatch):
+    # 80 mm from the +x wall, tilted 25 deg: leaning out over the wall, the wrist meets it; leaning into the
+    # bin, it is clear
+    seed = np.asarray(CFG.motion.home_joints)
+    t = math.radians(25.0)
+    over = _grasp([0.90, 0.0, 0.04], b=(math.cos(t), 0.0, -math.sin(t)))
+    into = _grasp([0.90, 0.0, 0.04], b=(math.cos(t), 0.0, math.sin(t)))
+    assert over.approach[0] < 0 < into.approach[0]   # the tool's axis rises toward the wall for ``over``
+    plan_pick(into, seed, CFG.motion, CFG.gripper, BIN)
+    with pytest.raises(UnreachableError, match="clear of the bin's walls"):
+        plan_pick(over, seed, CFG.motion, CFG.gripper, BIN)
+    with monkeypatch.context() as m:   # without the check the arm gets there ... through the wall
+        m.setattr(motion, "links_clear_of", lambda *a: True)
+        plan = plan_pick(over, seed, CFG.motion, CFG.gripper, BIN)
+    radii = kinematics.NOMINAL_UR10.model.link_radii_m
+    assert not motion.links_clear_of(BIN.wall_boxes(), fk_all(plan.q_grasp), radii, 0.0)
+
+
+def test_link_points_follow_the_links_and_stop_short_of_the_gripper():
+    q = np.asarray(CFG.motion.home_joints)
+    frames = fk_all(q)
+    radii = kinematics.NOMINAL_UR10.model.link_radii_m
+    p, r = motion.link_points(frames, radii)
+    # every frame origin up to wrist 3's is a point of the links; no ball reaches below the flange
+    for F in frames[:6]:
+        assert np.min(np.linalg.norm(p - F[:3, 3], axis=1)) < 1e-9
+    down = frames[6][:3, 2]   # the tool's axis, out of the flange into the gripper
+    near = np.linalg.norm(p - frames[6][:3, 3], axis=1) < 0.12   # wrist 3 and the end of wrist 2
+    assert near.sum() > 12 and np.max((p[near] - frames[6][:3, 3]) @ down + r[near]) <= 1e-9
+    # a box around wrist 2 is hit; the same box 0.5 m away is not
+    box = np.array([frames[5][:3, 3] - 0.01, frames[5][:3, 3] + 0.01])[None]
+    assert not motion.links_clear_of(box, frames, radii, 0.0)
+    assert motion.links_clear_of(box + np.array([0.0, 0.0, 0.5]), frames, radii, 0.0)

@@ -295,8 +295,9 @@ class MotionConfig(_Section):
                                       description="the pre-grasp is at least this far above the bin's top plane, m")
     lift_height: float = Field(0.20, gt=0.0, le=0.8, description="lift above the bin's top plane, m")
     arm_bin_clearance: float = Field(
-        0.01, ge=0.0, le=0.2,
-        description="the arm's links keep at least this far from the bin's walls on the approach and lift, m")
+        0.003, ge=0.0, le=0.2,
+        description="the arm's links keep at least this far from the bin's walls on the approach and lift, m "
+                    "(as the gripper's swept check keeps from the bin)")
     # Home is where the camera captures from: out of its view, above the place bin (so placing ends at home).
     home_joints: tuple[float, float, float, float, float, float] = (
         1.571, -1.5, 1.5, -1.571, -1.571, 0.0)

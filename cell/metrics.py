@@ -41,7 +41,9 @@ def collision_free_rate(collisions: Iterable[bool | None]) -> float | None:
     ``collisions`` holds one flag per attempt: True (touched something), False (touched nothing) or None (not
     checked). None is left out of both counts: a real cell checks no contacts, and in sim an attempt that
     stopped before its contacts were judged (the arm did not reach its approach pose, a plan that was never
-    executed) carries no flag. A collision during lift or transport does not count against the rate.
+    executed) carries no flag. A collision during lift or transport does not count against the rate. In sim a
+    touch is a contact the physics pushed on; a pass within the simulator's contact margin (about 1 mm) is a
+    near miss, not a collision (``AttemptDiagnostics.near_before_close``).
     """
     known = [c for c in collisions if c is not None]
     return sum(not c for c in known) / len(known) if known else None

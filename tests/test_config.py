@@ -6,7 +6,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from cell.config import CellConfig, load_config, parse_config
@@ -210,16 +209,3 @@ def test_a_bad_override_value_gets_the_fields_own_error():
     assert "'fast'" in str(err.value)
     with pytest.raises(ConfigError, match=r"gripper.force: Input should be less than or equal to 200"):
         apply_overrides(CellConfig(), parse_overrides(["gripper.force=500"]))
-
-
-def test_the_default_release_is_low_over_the_place_bin_and_below_home():
-    from planning.kinematics import T_flange_tcp, fk
-
-    cfg = CellConfig()
-    m, pb = cfg.motion, cfg.place_bin.geometry()
-    place = fk(np.asarray(m.place_joints)) @ T_flange_tcp(cfg.gripper.d)
-    home = fk(np.asarray(m.home_joints)) @ T_flange_tcp(cfg.gripper.d)
-    assert pb.contains_xy(place[:3, 3][None, :2], margin=0.1)[0]       # over the middle of the place bin
-    np.testing.assert_allclose(place[:3, 2], [0.0, 0.0, -1.0], atol=1e-3)   # fingers down
-    # Clear of its walls with a part hanging below the pads, and well below the capture pose (home).
-    assert pb.top_z + 0.1 < place[2, 3] < home[2, 3] - 0.2

@@ -298,13 +298,11 @@ class MotionConfig(_Section):
         0.003, ge=0.0, le=0.2,
         description="the arm's links keep at least this far from the bin's walls on the approach and lift, m "
                     "(as the gripper's swept check keeps from the bin)")
-    # Home is where the camera captures from: out of its view, above the place bin (its TCP 0.52 m up).
+    # Home is where the camera captures from: out of its view, above the place bin (so placing ends at home).
     home_joints: tuple[float, float, float, float, float, float] = (
         1.571, -1.5, 1.5, -1.571, -1.571, 0.0)
-    # The release: straight below home, the TCP 0.25 m above the place bin's floor (0.13 m above its walls), so
-    # that a part falls a short way and stays in the bin; the next cycle's "Go home" lifts it back out.
     place_joints: tuple[float, float, float, float, float, float] = (
-        1.571, -1.395, 1.872, -2.048, -1.571, 0.0)
+        1.571, -1.5, 1.5, -1.571, -1.571, 0.0)
     #: Where a run leaves the arm (through the safety checks, when it ended safely); None: home_joints.
     park_joints: tuple[float, float, float, float, float, float] | None = None
     joint_lower: tuple[float, float, float, float, float, float] = (
